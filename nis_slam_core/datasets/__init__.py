@@ -1,0 +1,1 @@
+"""RGB-D dataset readers, each in its published layout."""

@@ -1,0 +1,1 @@
+"""Spatial encodings of 3-D points: permutohedral lattice, cube hash grid, positional."""

@@ -1,0 +1,1 @@
+"""The project's own synthetic indoor scenes with exact ground truth."""
