@@ -1,0 +1,202 @@
+"""The one typed configuration of NIS-SLAM: dataclasses, loaded from and saved to YAML.
+
+The CLI, the ROS nodes and the tests all build a :class:`SlamConfig`. Defaults are the paper's
+(Implementation Details); ``configs/*.yaml`` hold the per-dataset overrides. Unknown keys and
+wrongly typed values are errors, never silently ignored.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration file or override does not match the schema."""
+
+
+@dataclass
+class EncodingConfig:
+    """Spatial feature encoding of 3-D points (paper Sec. Tetrahedron-based Representation)."""
+
+    kind: Literal["permutohedral", "hashgrid"] = "permutohedral"  # "hashgrid" = cube ablation
+    n_levels: int = 16
+    n_features: int = 2  # per level
+    log2_hashmap_size: int = 16  # table entries per level = 2**this
+    finest_scale: float = 0.02  # metres: lattice scale of the finest level (see permutohedral.py)
+    coarsest_scale: float = 1.0  # metres
+    backend: Literal["auto", "reference", "compiled"] = "auto"
+    n_frequencies: int = 8  # positional encoding frequencies -> 6 * n = 48 channels
+
+
+@dataclass
+class ModelConfig:
+    """Decoder sizes (paper: 2 FC layers, 32 wide; SDF + 15-d latent)."""
+
+    hidden_dim: int = 32
+    latent_dim: int = 15
+    truncation: float = 0.05  # metres; the SDF output is in units of this distance
+    seed: int = 0
+
+
+@dataclass
+class RenderConfig:
+    """SDF volume rendering (paper Sec. SDF-based Volume Rendering)."""
+
+    n_uniform: int = 32  # M_c samples between near and far
+    n_surface: int = 11  # M_f samples around the measured depth
+    surface_range: float = 0.05  # metres: half-width of the near-surface sample interval
+    near: float = 0.1  # metres
+    far: float = 5.0  # metres; also the largest depth used
+    delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
+
+
+@dataclass
+class LossConfig:
+    """Loss weights lambda_1..6 (paper Sec. Objective Functions)."""
+
+    color: float = 5.0
+    depth: float = 0.1
+    free_space: float = 1000.0
+    sdf: float = 10.0
+    semantic: float = 1.0
+    smoothness: float = 1e-6
+    fusion_alpha: float = 1.0  # alpha: weight of the multi-view fused target in L_sem
+    smoothness_points: int = 512  # points in the small random regions of L_reg
+    smoothness_epsilon: float = 0.02  # metres: perturbation of L_reg
+
+
+@dataclass
+class OptimConfig:
+    """Adam settings (paper: lr 0.01, betas (0.9, 0.999), eps 1e-15)."""
+
+    lr: float = 0.01
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-15
+
+
+@dataclass
+class MappingConfig:
+    """Keyframe bundle adjustment (paper Sec. Mapping)."""
+
+    iterations: int = 100  # per mapping step (Replica 100, ScanNet 50)
+    first_frame_iterations: int = 500
+    rays: int = 2048  # M_m rays per iteration, drawn from the keyframe ray database
+    keyframe_every: int = 5  # k: a keyframe and a BA step every k frames
+    rays_per_keyframe: int = 2048  # ray subset stored per keyframe (Co-SLAM style)
+    optimize_poses: bool = True
+    pose_lr: float = 1e-3
+    bounds_margin: float = 0.5  # metres added around the first frame's points for the map box
+
+
+@dataclass
+class TrackingConfig:
+    """Per-frame pose optimisation against the frozen map (paper Sec. Tracking)."""
+
+    iterations: int = 40
+    rays: int = 1024  # M_t
+    lr: float = 1e-3
+    delta_max: float = 0.02  # metres, start of the sine schedule
+    delta_min: float = 0.005  # metres, end of the sine schedule
+    confidence_sampling: bool = True  # False: uniform pixel sampling (ablation)
+    progressive_delta: bool = True  # False: fixed delta (ablation)
+
+
+@dataclass
+class SemanticConfig:
+    """Semantic field and multi-view fusion (paper Sec. Multi-view Noisy Semantic Fusion)."""
+
+    n_classes: int = 10
+    fusion: bool = True  # False: no multi-view fusion (ablation)
+    fusion_frames: int = 4  # k previous non-keyframes warped into each keyframe
+
+
+@dataclass
+class SlamConfig:
+    """Everything NIS-SLAM needs, in one place."""
+
+    device: str = "cpu"
+    threads: int = 2
+    seed: int = 0
+    encoding: EncodingConfig = field(default_factory=EncodingConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    semantic: SemanticConfig = field(default_factory=SemanticConfig)
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    """Check ``value`` against a field annotation, converting ints to floats where allowed."""
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        if value not in typing.get_args(annotation):
+            raise ConfigError(f"{where}: {value!r} is not one of {typing.get_args(annotation)}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation in (int, bool, str):
+        if not isinstance(value, annotation) or (annotation is int and isinstance(value, bool)):
+            raise ConfigError(f"{where}: expected {annotation.__name__}, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported annotation {annotation!r}")
+
+
+def _apply(obj: Any, data: dict[str, Any], where: str) -> None:
+    """Recursively write a mapping onto a dataclass instance, rejecting unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in names:
+            raise ConfigError(f"unknown config key {path!r}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _apply(current, value, path)
+        else:
+            setattr(obj, key, _coerce(value, hints[key], path))
+
+
+def config_from_dict(data: dict[str, Any], base: SlamConfig | None = None) -> SlamConfig:
+    """Build a config from nested plain data (as read from YAML) over ``base`` or defaults."""
+    cfg = copy.deepcopy(base) if base is not None else SlamConfig()
+    _apply(cfg, data or {}, "")
+    return cfg
+
+
+def load_config(path: str | Path, base: SlamConfig | None = None) -> SlamConfig:
+    """Read a YAML config file (safe loader) over ``base`` or the defaults."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    try:
+        return config_from_dict(data or {}, base)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+
+
+def config_to_dict(cfg: SlamConfig) -> dict[str, Any]:
+    """Plain nested data for YAML output."""
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg: SlamConfig, path: str | Path) -> None:
+    """Write the config as YAML (loadable by :func:`load_config`)."""
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))

@@ -1,0 +1,35 @@
+"""nis-slam-ros: NIS-SLAM (neural implicit semantic RGB-D SLAM) as a ROS 2 node system.
+
+Installs two Python packages: ``nis_slam_core`` (no ROS) and ``nis_slam_ros`` (rclpy nodes).
+Works with pip (``pip install -e .``) and, as an ament_python package, with colcon.
+"""
+
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+PACKAGE = "nis_slam_ros"
+HERE = Path(__file__).parent
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="NIS-SLAM: neural implicit semantic RGB-D SLAM as ROS 2 nodes",
+    long_description=(HERE / "README.md").read_text() if (HERE / "README.md").exists() else "",
+    long_description_content_type="text/markdown",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    packages=find_packages(include=["nis_slam_core", "nis_slam_core.*", "nis_slam_ros", "nis_slam_ros.*"]),
+    package_data={
+        "nis_slam_core": ["encoding/csrc/*.cpp", "encoding/*.so", "segmentation/*.yaml"],
+        "nis_slam_ros": ["config/*.xml", "config/*.yaml"],
+    },
+    data_files=[
+        # ament index marker + manifest, so colcon / ros2 tools see the package.
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+    ],
+    entry_points={
+        "console_scripts": [],
+    },
+)
