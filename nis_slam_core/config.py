@@ -93,7 +93,7 @@ class MappingConfig:
     rays_per_keyframe: int = 2048  # ray subset stored per keyframe (Co-SLAM style)
     optimize_poses: bool = True
     pose_lr: float = 1e-3
-    bounds_margin: float = 0.5  # metres added around the first frame's points for the map box
+    map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
 
 
 @dataclass

@@ -1,0 +1,55 @@
+"""The typed config: defaults are the paper's, YAML round-trips, bad keys/values are errors."""
+
+import pytest
+
+from nis_slam_core.config import ConfigError, SlamConfig, config_from_dict, load_config, save_config
+
+
+def test_paper_defaults():
+    cfg = SlamConfig()
+    assert (cfg.loss.color, cfg.loss.depth, cfg.loss.free_space, cfg.loss.sdf) == (5.0, 0.1, 1000.0, 10.0)
+    assert (cfg.loss.semantic, cfg.loss.smoothness) == (1.0, 1e-6)
+    assert cfg.model.truncation == 0.05 and cfg.model.hidden_dim == 32 and cfg.model.latent_dim == 15
+    assert cfg.encoding.n_levels == 16 and cfg.encoding.n_features == 2 and cfg.encoding.finest_scale == 0.02
+    assert cfg.optim.lr == 0.01 and cfg.optim.eps == 1e-15
+    assert cfg.tracking.iterations == 40 and cfg.mapping.iterations == 100
+
+
+def test_yaml_round_trip(tmp_path):
+    cfg = config_from_dict({"tracking": {"iterations": 7, "confidence_sampling": False}, "encoding": {"kind": "hashgrid"}})
+    path = tmp_path / "c.yaml"
+    save_config(cfg, path)
+    again = load_config(path)
+    assert again == cfg and again.tracking.iterations == 7 and again.encoding.kind == "hashgrid"
+
+
+def test_override_does_not_mutate_base():
+    base = SlamConfig()
+    new = config_from_dict({"mapping": {"rays": 16}}, base)
+    assert new.mapping.rays == 16 and base.mapping.rays == 2048
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"nope": 1}, "unknown config key 'nope'"),
+        ({"tracking": {"iters": 1}}, "tracking.iters"),
+        ({"tracking": {"iterations": "ten"}}, "expected int"),
+        ({"tracking": {"iterations": True}}, "expected int"),
+        ({"render": {"delta": "x"}}, "expected a number"),
+        ({"encoding": {"kind": "cube"}}, "not one of"),
+        ({"tracking": 3}, "expected a mapping"),
+    ],
+)
+def test_bad_values_are_errors(data, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict(data)
+
+
+def test_missing_and_invalid_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracking: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
