@@ -1,0 +1,119 @@
+"""SDF-based volume rendering of colour, depth and semantics (paper Sec. SDF-based Volume Rendering).
+
+Rays: ``origin + z * direction`` with ``direction = R_wc @ K^-1 [u, v, 1]``, so ``z`` is the
+depth along the camera's optical axis in metres (the quantity a depth camera measures).
+Samples: M_c stratified-uniform samples in [near, far] plus M_f uniform samples in
+``depth +- surface_range`` (depth-guided sampling, replaces importance sampling).
+Weights: the Gaussian bell ``w_i = exp(-s_i^2 / delta^2)`` of the signed distance ``s_i`` in
+metres (``delta`` in metres), restricted to the truncation band and cut after the first surface
+crossing so that surfaces hidden behind the first one get no weight, then normalised along the ray.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .model import ImplicitMap
+
+
+@dataclass
+class Rays:
+    """A batch of R camera rays in world coordinates. origins, directions: [R,3] metres."""
+
+    origins: torch.Tensor
+    directions: torch.Tensor
+
+
+@dataclass
+class RenderResult:
+    """Rendered ray properties. rgb: [R,3]; depth: [R] metres; sem_prob: [R,C] or None;
+    z: [R,M] sample depths (metres); sdf: [R,M] (truncation units); weights: [R,M]."""
+
+    rgb: torch.Tensor | None
+    depth: torch.Tensor
+    sem_prob: torch.Tensor | None
+    z: torch.Tensor
+    sdf: torch.Tensor
+    weights: torch.Tensor
+
+
+def pixel_rays(c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor, fx: float, fy: float, cx: float, cy: float) -> Rays:
+    """Rays through pixels (u, v) [R] of a camera with pose c2w [4,4] or per-ray poses [R,4,4]."""
+    dirs_cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], dim=-1)
+    if c2w.dim() == 2:
+        return Rays(origins=c2w[:3, 3].expand_as(dirs_cam), directions=dirs_cam @ c2w[:3, :3].T)
+    return Rays(origins=c2w[:, :3, 3], directions=torch.einsum("rij,rj->ri", c2w[:, :3, :3], dirs_cam))
+
+
+def sample_depths(
+    depth: torch.Tensor,
+    n_uniform: int,
+    n_surface: int,
+    near: float,
+    far: float,
+    surface_range: float,
+    generator: torch.Generator | None = None,
+    perturb: bool = True,
+) -> torch.Tensor:
+    """Depth-guided sample depths [R, M_c + M_f], sorted, in metres.
+
+    depth: [R] measured depth (metres, 0 = unknown). Rays with unknown depth get their M_f
+    samples spread uniformly over [near, far] too.
+    """
+    r = depth.shape[0]
+    dev = depth.device
+    bins = torch.linspace(0.0, 1.0, n_uniform + 1, device=dev)[:-1]
+    jitter = torch.rand(r, n_uniform, device=dev, generator=generator) if perturb else torch.full((r, n_uniform), 0.5, device=dev)
+    z_uniform = near + (far - near) * (bins + jitter / n_uniform)
+    if n_surface == 0:
+        return z_uniform
+    valid = depth > 0
+    t = torch.rand(r, n_surface, device=dev, generator=generator) if perturb else torch.linspace(0, 1, n_surface, device=dev).expand(r, -1)
+    lo = torch.where(valid, (depth - surface_range).clamp(min=near), torch.full_like(depth, near))
+    hi = torch.where(valid, depth + surface_range, torch.full_like(depth, far))
+    z_surface = lo[:, None] + (hi - lo)[:, None] * t
+    return torch.sort(torch.cat([z_uniform, z_surface], dim=1), dim=1).values
+
+
+def bell_weights(sdf: torch.Tensor, z: torch.Tensor, truncation: float, delta: float) -> torch.Tensor:
+    """Normalised rendering weights [R,M] from sdf [R,M] (truncation units) at sorted depths z.
+
+    ``delta`` (metres) is the bell width. Only samples inside the truncation band (|sdf| < 1)
+    weigh, so a wide coarse-stage bell is not biased by free space; samples more than one
+    truncation behind the first positive-to-negative zero crossing get zero weight (the first
+    visible surface wins).
+    """
+    s = sdf * truncation
+    w = torch.exp(-(s * s) / (delta * delta)) * (sdf.abs() < 1).to(sdf.dtype)
+    crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
+    has_crossing = crossing.any(dim=1)
+    first = torch.argmax(crossing.to(torch.int8), dim=1)
+    z_surf = torch.gather(z, 1, first[:, None]).squeeze(1)
+    limit = torch.where(has_crossing, z_surf + truncation, torch.full_like(z_surf, float("inf")))
+    w = w * (z <= limit[:, None]).to(w.dtype)
+    return w / (w.sum(dim=1, keepdim=True) + 1e-8)
+
+
+def render_rays(
+    model: ImplicitMap,
+    rays: Rays,
+    z: torch.Tensor,
+    delta: float,
+    color: bool = True,
+    semantics: bool = True,
+) -> RenderResult:
+    """Render R rays at sample depths z [R,M]: colour, depth, semantic probabilities."""
+    r, m = z.shape
+    points = rays.origins[:, None, :] + z[..., None] * rays.directions[:, None, :]
+    q = model.query(points.reshape(-1, 3), color=color, semantics=semantics)
+    sdf = q.sdf.reshape(r, m)
+    weights = bell_weights(sdf, z, model.cfg.model.truncation, delta)
+    rgb = (weights[..., None] * q.rgb.reshape(r, m, 3)).sum(dim=1) if color else None
+    sem = None
+    if semantics:
+        probs = torch.softmax(q.sem_logits.reshape(r, m, -1), dim=-1)
+        sem = (weights[..., None] * probs).sum(dim=1)
+    depth = (weights * z).sum(dim=1)
+    return RenderResult(rgb=rgb, depth=depth, sem_prob=sem, z=z, sdf=sdf, weights=weights)

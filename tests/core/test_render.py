@@ -1,0 +1,63 @@
+"""Ray generation, depth-guided sampling and the Gaussian bell weights."""
+
+import torch
+
+from nis_slam_core.render import bell_weights, pixel_rays, sample_depths
+
+
+def _pose(yaw: float, t) -> torch.Tensor:
+    c, s = torch.cos(torch.tensor(yaw)), torch.sin(torch.tensor(yaw))
+    p = torch.eye(4)
+    p[:3, :3] = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    p[:3, 3] = torch.tensor(t)
+    return p
+
+
+def test_pixel_rays_project_back():
+    fx, fy, cx, cy = 500.0, 480.0, 320.0, 240.0
+    c2w = _pose(0.3, [1.0, -2.0, 0.5])
+    u = torch.tensor([0.0, 320.0, 639.0])
+    v = torch.tensor([0.0, 240.0, 479.0])
+    rays = pixel_rays(c2w, u, v, fx, fy, cx, cy)
+    z = torch.tensor([0.7, 1.5, 3.0])
+    world = rays.origins + z[:, None] * rays.directions
+    cam = (world - c2w[:3, 3]) @ c2w[:3, :3]
+    assert torch.allclose(cam[:, 2], z, atol=1e-5)
+    assert torch.allclose(fx * cam[:, 0] / cam[:, 2] + cx, u, atol=1e-3)
+    assert torch.allclose(fy * cam[:, 1] / cam[:, 2] + cy, v, atol=1e-3)
+    # per-ray poses give the same rays
+    batched = pixel_rays(c2w.expand(3, 4, 4), u, v, fx, fy, cx, cy)
+    assert torch.allclose(batched.directions, rays.directions) and torch.allclose(batched.origins, rays.origins)
+
+
+def test_sample_depths_guided_by_depth():
+    g = torch.Generator().manual_seed(0)
+    depth = torch.tensor([1.0, 2.5, 0.0])
+    z = sample_depths(depth, 16, 8, near=0.1, far=4.0, surface_range=0.05, generator=g)
+    assert z.shape == (3, 24)
+    assert torch.all(z[:, 1:] >= z[:, :-1])
+    assert torch.all((z >= 0.1) & (z <= 4.05))
+    for i, d in enumerate([1.0, 2.5]):
+        assert ((z[i] - d).abs() <= 0.05).sum() >= 8  # the M_f near-surface samples
+    # stratified: one uniform sample per bin
+    zu = sample_depths(depth, 16, 0, 0.1, 4.0, 0.05, generator=g)
+    bins = ((zu - 0.1) / (3.9 / 16)).floor()
+    assert torch.equal(bins, torch.arange(16.0).expand(3, -1))
+
+
+def test_bell_weights_render_the_first_surface():
+    tr, delta = 0.05, 0.01
+    z = torch.linspace(0.5, 3.0, 400)[None]
+    wall = 1.2
+    sdf = ((wall - z) / tr).clamp(-1, 1)  # truncated SDF of a wall at 1.2 m
+    w = bell_weights(sdf, z, tr, delta)
+    assert torch.allclose(w.sum(), torch.tensor(1.0), atol=1e-5)
+    assert abs(float((w * z).sum()) - wall) < 1e-3
+    # a second wall behind the first (sdf positive again after 2.0 m) gets no weight
+    sdf2 = torch.where(z > 2.0, ((2.5 - z) / tr).clamp(-1, 1), sdf)
+    w2 = bell_weights(sdf2, z, tr, delta)
+    assert float(w2[z > 2.0].sum()) == 0.0
+    assert abs(float((w2 * z).sum()) - wall) < 1e-3
+    # a wider bell still centres on the surface (the coarse stage of progressive tracking)
+    w3 = bell_weights(sdf, z, tr, 0.04)
+    assert abs(float((w3 * z).sum()) - wall) < 5e-3
