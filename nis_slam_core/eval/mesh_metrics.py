@@ -107,10 +107,11 @@ def point_cloud_metrics(rec_points: np.ndarray, gt_points: np.ndarray, *,
 def mesh_metrics(rec: MeshLike, gt: MeshLike, *, num_points: int = 200_000, seed: int = 0,
                  completion_ratio_threshold: float = 0.05,
                  fscore_threshold: float = 0.05) -> ReconstructionMetrics:
-    """Sample ``num_points`` on each mesh (seeds ``seed`` and ``seed + 1``), then
-    ``point_cloud_metrics``. Cull ``rec`` first (``cull_reconstruction``) to follow the paper."""
+    """Sample ``num_points`` on each mesh (both with ``seed``, so identical meshes score exactly
+    0), then ``point_cloud_metrics``. Cull ``rec`` first (``cull_reconstruction``) as the paper
+    does."""
     rec_pts = sample_surface(rec.vertices, rec.faces, num_points, seed)
-    gt_pts = sample_surface(gt.vertices, gt.faces, num_points, seed + 1)
+    gt_pts = sample_surface(gt.vertices, gt.faces, num_points, seed)
     return point_cloud_metrics(rec_pts, gt_pts, completion_ratio_threshold=completion_ratio_threshold,
                                fscore_threshold=fscore_threshold)
 

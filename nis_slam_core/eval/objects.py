@@ -71,7 +71,7 @@ def evaluate_objects_by_id(rec: Mapping[Hashable, MeshLike], gt: Mapping[Hashabl
             missing.append(key)
             continue
         rec_pts = sample_surface(rec_mesh.vertices, rec_mesh.faces, num_points, seed)
-        gt_pts = sample_surface(gt_mesh.vertices, gt_mesh.faces, num_points, seed + 1)
+        gt_pts = sample_surface(gt_mesh.vertices, gt_mesh.faces, num_points, seed)
         per_object[key] = point_cloud_metrics(rec_pts, gt_pts, completion_ratio_threshold=threshold,
                                               fscore_threshold=threshold)
     if not per_object:
