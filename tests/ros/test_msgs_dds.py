@@ -221,3 +221,37 @@ def test_core_imports_with_an_empty_environment():
                             timeout=60)
     assert result.returncode == 0, result.stderr
     assert Path(result.stdout.strip()).resolve() == REPO / "nis_slam_core" / "__init__.py"
+
+
+def test_messages_import_with_an_empty_environment():
+    """The build contract: nothing sourced, no variables, typesupport libraries found."""
+    code = ("import rclpy, nis_slam_msgs.msg, nis_slam_msgs.srv\n"
+            "from rclpy.type_support import check_for_type_support\n"
+            "for name in ('Keyframe', 'KeyframePoses', 'MapUpdate', 'Segmentation',"
+            " 'SemanticMesh'):\n"
+            "    check_for_type_support(getattr(nis_slam_msgs.msg, name))\n"
+            "for name in ('RenderView', 'Reset', 'SaveMap'):\n"
+            "    check_for_type_support(getattr(nis_slam_msgs.srv, name))\n"
+            "print(nis_slam_msgs.msg.__file__)\n")
+    result = subprocess.run([sys.executable, "-c", code], cwd="/", env={},
+                            stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert Path(result.stdout.strip()).is_relative_to(REPO / "install")
+
+
+def test_env_sh_matches_dds_environ():
+    result = subprocess.run(
+        ["bash", "-c", "source scripts/env.sh && source scripts/env.sh && env -0"],
+        cwd=REPO, env={"PATH": "/usr/bin:/bin"}, stdin=subprocess.DEVNULL,
+        capture_output=True, timeout=30)
+    assert result.returncode == 0, result.stderr.decode()
+    shell = dict(item.split("=", 1) for item in result.stdout.decode().split("\0") if item)
+    expected = dds.dds_environ({})
+    for name in ("RMW_IMPLEMENTATION", "FASTRTPS_DEFAULT_PROFILES_FILE",
+                 "FASTDDS_DEFAULT_PROFILES_FILE", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        assert shell[name] == expected[name], name
+    assert shell["AMENT_PREFIX_PATH"].split(":") == [str(REPO / "install"), str(REPO / ".venv")]
+    library_path = shell["LD_LIBRARY_PATH"].split(":")
+    assert str(REPO / "install" / "lib") in library_path
+    assert len(library_path) == len(set(library_path))  # sourcing twice added nothing
