@@ -258,14 +258,12 @@ def extract_mesh(
     if label_fn is not None:
         out = _eval_chunked(label_fn, verts, chunk, device)
         if out.ndim == 2:
-            if np.issubdtype(out.dtype, np.floating) and not np.all(np.isfinite(out)):
-                rows = ~np.all(np.isfinite(out), axis=1)
+            labels = np.argmax(out, axis=1)
+            bad_rows = ~np.all(np.isfinite(out), axis=1)
+            if bad_rows.any():
                 log.warning("extract_mesh: %d vertices with non-finite class scores "
-                            "labelled %d", int(rows.sum()), UNKNOWN_LABEL)
-                labels = np.where(rows, UNKNOWN_LABEL,
-                                  np.argmax(np.nan_to_num(out, nan=-np.inf), axis=1))
-            else:
-                labels = np.argmax(out, axis=1)
+                            "labelled %d", int(bad_rows.sum()), UNKNOWN_LABEL)
+                labels[bad_rows] = UNKNOWN_LABEL
         elif out.ndim == 1:
             if np.issubdtype(out.dtype, np.floating):
                 raise ValueError("label_fn returning [N] must give integer class ids")
@@ -501,7 +499,7 @@ def write_ply(path: str | os.PathLike, mesh: SemanticMesh) -> None:
         raise ValueError("too many vertices for int32 PLY face indices")
     face["idx"] = mesh.faces
     with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii", errors="strict"))
+        f.write(("\n".join(header) + "\n").encode("utf-8"))
         f.write(vert.tobytes())
         f.write(face.tobytes())
 
@@ -523,21 +521,22 @@ def _parse_ply_header(f) -> tuple[str, list[tuple[str, int, list]], list[str]]:
         key = parts[0]
         if key == "end_header":
             break
-        if key == "format":
-            fmt = parts[1]
-        elif key == "comment":
-            comments.append(line.decode("utf-8", errors="replace").rstrip("\r\n")[len("comment "):])
-        elif key == "element":
-            elements.append((parts[1], int(parts[2]), []))
-        elif key == "property":
-            if not elements:
-                raise ValueError("PLY property before any element")
-            if parts[1] == "list":
-                elements[-1][2].append((parts[4], "list", _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]]))
-            else:
-                if parts[1] not in _PLY_TYPES:
-                    raise ValueError(f"unknown PLY property type {parts[1]!r}")
-                elements[-1][2].append((parts[2], "scalar", _PLY_TYPES[parts[1]], None))
+        try:
+            if key == "format":
+                fmt = parts[1]
+            elif key == "comment":
+                comments.append(line.decode("utf-8", errors="replace").rstrip("\r\n")[len("comment "):])
+            elif key == "element":
+                elements.append((parts[1], int(parts[2]), []))
+            elif key == "property":
+                if not elements:
+                    raise ValueError("PLY property before any element")
+                if parts[1] == "list":
+                    elements[-1][2].append((parts[4], "list", _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]]))
+                else:
+                    elements[-1][2].append((parts[2], "scalar", _PLY_TYPES[parts[1]], None))
+        except (IndexError, KeyError, ValueError) as exc:
+            raise ValueError(f"malformed PLY header line {line!r}: {exc}") from None
     if fmt is None:
         raise ValueError("PLY header has no format line")
     return fmt, elements, comments

@@ -291,3 +291,31 @@ def test_split_objects_components():
     assert [o.class_id for o in big] == [2, 5]
     # Unlabelled meshes have no objects.
     assert split_objects(extract_mesh(sdf, CUBE, voxel_size=0.1)) == []
+
+
+def test_non_finite_class_scores_give_unknown_label(caplog):
+    def scores(p):
+        s = torch.stack([p[:, 0], -p[:, 0]], 1)
+        return torch.where((p[:, 2] > 0)[:, None], torch.full_like(s, float("nan")), s)
+
+    with caplog.at_level(logging.WARNING, logger="nis_slam_core.mesh"):
+        m = extract_mesh(sphere_sdf(0.5), CUBE, voxel_size=0.1, label_fn=scores)
+    top = m.vertices[:, 2] > 0
+    assert np.all(m.labels[top] == UNKNOWN_LABEL) and np.all(m.labels[~top] >= 0)
+    assert f"{int(top.sum())} vertices with non-finite class scores" in caplog.text
+
+
+def test_ply_unicode_class_names_and_malformed_header(tmp_path):
+    m = SemanticMesh(np.eye(3), np.array([[0, 1, 2]]), labels=np.array([0, 1, 1]),
+                     class_names=("chaise longue", "étagère"))
+    write_ply(tmp_path / "u.ply", m)
+    back = read_ply(tmp_path / "u.ply")
+    assert back.class_names == ("chaise longue", "étagère") and back.class_colors is None
+    np.testing.assert_array_equal(back.labels, [0, 1, 1])
+    with pytest.raises(ValueError, match="line break"):
+        write_ply(tmp_path / "n.ply", SemanticMesh(np.eye(3), np.array([[0, 1, 2]]),
+                                                   class_names=("a\nb",)))
+    (tmp_path / "h.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\n"
+                                     b"property quux x\nend_header\n")
+    with pytest.raises(ValueError, match="malformed PLY header"):
+        read_ply(tmp_path / "h.ply")
