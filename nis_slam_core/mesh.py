@@ -7,9 +7,10 @@ The map is reached only through callables, so this works with any model:
 * ``color_fn(vertices: torch [N,3]) -> torch [N,3]`` RGB in 0..1;
 * ``label_fn(vertices: torch [N,3]) -> torch [N,C]`` class logits/probabilities or ``[N]`` ids.
 
-Cameras use the OpenCV convention (x right, y down, z forward), poses are camera-to-world
-``[4,4]``, intrinsics ``[[fx,0,cx],[0,fy,cy],[0,0,1]]`` with pixel ``(row v, col u)`` centred
-at integer ``(u, v)``.
+Cameras follow ``nis_slam_core.geometry``: OpenCV axes (x right, y down, z forward), poses
+camera-to-world ``[4,4]``, pixel ``(row v, col u)`` centred at integer ``(u, v)``; intrinsics
+are a ``geometry.Intrinsics`` or a ``[[fx,0,cx],[0,fy,cy],[0,0,1]]`` matrix plus the image size
+``(H, W)``.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from skimage import measure
+
+from nis_slam_core.geometry import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -365,20 +368,44 @@ def split_objects(mesh: SemanticMesh, min_faces: int = 50,
 # --------------------------------------------------------------------------------------------
 
 
-def _per_camera_intrinsics(intrinsics: np.ndarray, k: int) -> np.ndarray:
-    intrinsics = np.asarray(intrinsics, dtype=np.float64)
-    if intrinsics.shape == (3, 3):
-        return np.broadcast_to(intrinsics, (k, 3, 3))
-    if intrinsics.shape == (k, 3, 3):
-        return intrinsics
-    raise ValueError(f"intrinsics must be (3,3) or ({k},3,3), got {intrinsics.shape}")
+def camera_matrices(intrinsics: Intrinsics | Sequence[Intrinsics] | np.ndarray,
+                    image_size: tuple[int, int] | None, num_cameras: int
+                    ) -> tuple[np.ndarray, tuple[int, int]]:
+    """Per-camera 3x3 matrices [K,3,3] and the image size (H, W).
+
+    ``intrinsics`` is an ``Intrinsics`` (or one per camera, all of one image size; lens
+    distortion is ignored), with ``image_size`` omitted or equal to its (height, width); or a
+    (3,3) / (K,3,3) array, with ``image_size`` = (H, W) required.
+    """
+    if isinstance(intrinsics, Intrinsics):
+        intrinsics = [intrinsics]
+    if isinstance(intrinsics, (list, tuple)) and intrinsics and isinstance(intrinsics[0], Intrinsics):
+        sizes = {(i.height, i.width) for i in intrinsics}
+        if len(sizes) != 1:
+            raise ValueError(f"cameras of different image sizes {sorted(sizes)}")
+        size = sizes.pop()
+        if image_size is not None and tuple(int(x) for x in image_size) != size:
+            raise ValueError(f"image_size {tuple(image_size)} != intrinsics (H, W) {size}")
+        ks = np.stack([i.K for i in intrinsics])
+    else:
+        if image_size is None:
+            raise ValueError("image_size (H, W) is required with an intrinsics matrix")
+        size = (int(image_size[0]), int(image_size[1]))
+        ks = np.asarray(intrinsics, dtype=np.float64)
+    if ks.shape in ((3, 3), (1, 3, 3)):
+        ks = np.broadcast_to(ks.reshape(3, 3), (num_cameras, 3, 3))
+    if ks.shape != (num_cameras, 3, 3):
+        raise ValueError(f"intrinsics must be (3,3) or ({num_cameras},3,3), got {ks.shape}")
+    if size[0] < 1 or size[1] < 1:
+        raise ValueError(f"image size must be positive, got {size}")
+    return ks, size
 
 
 def visible_mask(
     points: np.ndarray,
     poses_c2w: np.ndarray,
-    intrinsics: np.ndarray,
-    image_size: tuple[int, int],
+    intrinsics: Intrinsics | Sequence[Intrinsics] | np.ndarray,
+    image_size: tuple[int, int] | None = None,
     *,
     depth_maps: Sequence[np.ndarray] | np.ndarray | None = None,
     depth_margin: float = 0.05,
@@ -387,9 +414,9 @@ def visible_mask(
 ) -> np.ndarray:
     """bool [N]: the point is seen by at least one camera.
 
-    A camera sees a point when its camera-frame depth z is in ``[min_depth, max_depth]``, it
-    projects inside the image (``image_size`` = (H, W); pixel centres at integers, so
-    ``-0.5 <= u < W-0.5``) and, if ``depth_maps`` ([K,H,W] metres) are given, it is not more
+    Cameras: poses_c2w [K,4,4] and intrinsics as in ``camera_matrices``. A camera sees a point
+    when its camera-frame depth z is in ``[min_depth, max_depth]``, it projects inside the
+    image (H, W) (pixel centres at integers, so ``-0.5 <= u < W-0.5``) and, if ``depth_maps`` ([K,H,W] metres) are given, it is not more
     than ``depth_margin`` behind the depth at its nearest pixel: ``z <= D + depth_margin``.
     Depth pixels that are NaN or <= 0 are "no measurement" and see nothing; ``+inf`` means
     "nothing there" (rendered background) and sees everything along the ray.
@@ -397,8 +424,7 @@ def visible_mask(
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     poses = np.asarray(poses_c2w, dtype=np.float64).reshape(-1, 4, 4)
     k = len(poses)
-    ks = _per_camera_intrinsics(intrinsics, k)
-    h, w = int(image_size[0]), int(image_size[1])
+    ks, (h, w) = camera_matrices(intrinsics, image_size, k)
     if depth_maps is not None and len(depth_maps) != k:
         raise ValueError(f"{k} poses but {len(depth_maps)} depth maps")
     if not np.all(np.isfinite(poses)):
@@ -431,8 +457,8 @@ def visible_mask(
 def cull_mesh(
     mesh: SemanticMesh,
     poses_c2w: np.ndarray,
-    intrinsics: np.ndarray,
-    image_size: tuple[int, int],
+    intrinsics: Intrinsics | Sequence[Intrinsics] | np.ndarray,
+    image_size: tuple[int, int] | None = None,
     *,
     depth_maps: Sequence[np.ndarray] | np.ndarray | None = None,
     depth_margin: float = 0.05,

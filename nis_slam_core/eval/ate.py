@@ -1,8 +1,8 @@
 """Trajectory evaluation: TUM files, timestamp association, Horn/Umeyama alignment, ATE, RPE.
 
 Poses are camera-to-world ``[4,4]`` float64 in metres. A TUM trajectory file has one pose per
-line, ``timestamp tx ty tz qx qy qz qw`` (Hamilton quaternion, scalar last); ``#`` starts a
-comment. ATE follows the TUM benchmark / the paper: associate by timestamp, align the estimated
+line, ``timestamp tx ty tz qx qy qz qw`` (Hamilton quaternion, scalar last; conversions from
+``nis_slam_core.geometry``); ``#`` starts a comment. ATE follows the TUM benchmark / the paper: associate by timestamp, align the estimated
 positions to ground truth with Horn's closed form (Umeyama; rotation + translation, scale only
 on request), then RMSE of the position differences.
 """
@@ -16,66 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nis_slam_core.geometry import pose_to_tum, rotation_angle, tum_to_pose
+
 log = logging.getLogger(__name__)
 
 
 def to_cm(metres: float) -> float:
     """Metres -> centimetres."""
     return 100.0 * float(metres)
-
-
-# --------------------------------------------------------------------------------------------
-# Quaternions (x, y, z, w)
-# --------------------------------------------------------------------------------------------
-
-
-def _quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """Unit quaternions [N,4] (x,y,z,w) -> rotation matrices [N,3,3]."""
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
-
-
-def _rot_to_quat(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices [N,3,3] -> unit quaternions [N,4] (x,y,z,w), w >= 0 (Shepperd)."""
-    r = np.asarray(r, dtype=np.float64).reshape(-1, 3, 3)
-    tr = np.trace(r, axis1=1, axis2=2)
-    diag = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
-    # Candidates from the largest of (w, x, y, z) for numerical stability.
-    cand = np.stack([tr, diag[:, 0], diag[:, 1], diag[:, 2]], axis=1)
-    best = np.argmax(cand, axis=1)
-    q = np.empty((len(r), 4))
-    for i in range(len(r)):
-        m = r[i]
-        if best[i] == 0:
-            s = math.sqrt(max(tr[i] + 1.0, 0.0)) * 2
-            q[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s,
-                    0.25 * s]
-        elif best[i] == 1:
-            s = math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0)) * 2
-            q[i] = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s,
-                    (m[2, 1] - m[1, 2]) / s]
-        elif best[i] == 2:
-            s = math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0)) * 2
-            q[i] = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s,
-                    (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0)) * 2
-            q[i] = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s,
-                    (m[1, 0] - m[0, 1]) / s]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 3] < 0] *= -1
-    return q
-
-
-def _rotation_angle(r: np.ndarray) -> np.ndarray:
-    """Rotation angle (radians) of rotation matrices [N,3,3]."""
-    cos = (np.trace(r, axis1=1, axis2=2) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 # --------------------------------------------------------------------------------------------
@@ -103,21 +51,6 @@ class Trajectory:
     def positions(self) -> np.ndarray:
         """float64 [N,3] camera centres in the world."""
         return self.poses[:, :3, 3]
-
-
-def poses_from_tum(rows: np.ndarray) -> np.ndarray:
-    """[N,7] ``tx ty tz qx qy qz qw`` -> [N,4,4] poses (quaternions normalised)."""
-    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :3] = _quat_to_rot(rows[:, 3:])
-    poses[:, :3, 3] = rows[:, :3]
-    return poses
-
-
-def poses_to_tum(poses: np.ndarray) -> np.ndarray:
-    """[N,4,4] poses -> [N,7] ``tx ty tz qx qy qz qw``."""
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    return np.concatenate([poses[:, :3, 3], _rot_to_quat(poses[:, :3, :3])], axis=1)
 
 
 def read_tum_trajectory(path: str | os.PathLike) -> Trajectory:
@@ -153,7 +86,7 @@ def read_tum_trajectory(path: str | os.PathLike) -> Trajectory:
                     "zero quaternion", path, dropped)
     stamps_a = np.array(stamps, dtype=np.float64)
     order = np.argsort(stamps_a, kind="stable")
-    poses = poses_from_tum(np.array(rows).reshape(-1, 7))
+    poses = tum_to_pose(np.array(rows).reshape(-1, 7))
     return Trajectory(stamps_a[order], poses[order])
 
 
@@ -161,7 +94,7 @@ def write_tum_trajectory(path: str | os.PathLike, trajectory: Trajectory) -> Non
     """Write a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per line)."""
     if not np.all(np.isfinite(trajectory.poses)) or not np.all(np.isfinite(trajectory.timestamps)):
         raise ValueError("trajectory contains non-finite values")
-    rows = poses_to_tum(trajectory.poses)
+    rows = pose_to_tum(trajectory.poses)
     with open(path, "w") as f:
         f.write("# timestamp tx ty tz qx qy qz qw\n")
         for t, r in zip(trajectory.timestamps, rows):
@@ -378,7 +311,7 @@ def rpe_from_poses(est_poses: np.ndarray, gt_poses: np.ndarray, delta: int = 1) 
     rel_gt = np.linalg.inv(gt[:-delta]) @ gt[delta:]
     err = np.linalg.inv(rel_gt) @ rel_est
     t = np.linalg.norm(err[:, :3, 3], axis=1)
-    r = _rotation_angle(err[:, :3, :3])
+    r = rotation_angle(err[:, :3, :3])
     return RpeResult(
         trans_rmse=float(np.sqrt(np.mean(t ** 2))), trans_mean=float(t.mean()),
         trans_median=float(np.median(t)), trans_max=float(t.max()),

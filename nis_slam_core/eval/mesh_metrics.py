@@ -22,7 +22,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nis_slam_core.eval.raster import render_depth
-from nis_slam_core.mesh import SemanticMesh, cull_mesh
+from nis_slam_core.geometry import Intrinsics
+from nis_slam_core.mesh import SemanticMesh, camera_matrices, cull_mesh
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +120,8 @@ def mesh_metrics(rec: MeshLike, gt: MeshLike, *, num_points: int = 200_000, seed
 def cull_reconstruction(
     rec: MeshLike,
     poses_c2w: np.ndarray,
-    intrinsics: np.ndarray,
-    image_size: tuple[int, int],
+    intrinsics: Intrinsics | Sequence[Intrinsics] | np.ndarray,
+    image_size: tuple[int, int] | None = None,
     *,
     depth_maps: Sequence[np.ndarray] | np.ndarray | None = None,
     occluder: MeshLike | None = None,
@@ -130,7 +131,8 @@ def cull_reconstruction(
     """``rec`` as a ``SemanticMesh`` (attributes kept if it is one) with only the faces whose
     three vertices some camera saw; unreferenced vertices dropped.
 
-    Frustum culling (NICE-SLAM) always; occlusion culling too when ``depth_maps`` ([K,H,W]
+    Cameras: poses_c2w [K,4,4] and intrinsics as in ``mesh.camera_matrices``. Frustum culling
+    (NICE-SLAM) always; occlusion culling too when ``depth_maps`` ([K,H,W]
     metres, e.g. GT depth) are given, or when ``occluder`` (e.g. the GT mesh) is given, whose
     depth is rendered per camera (``render_depth``): a vertex counts as seen only if it is at
     most ``depth_margin`` behind that depth. Rendering costs one rasterisation per pose: pass a
@@ -140,12 +142,11 @@ def cull_reconstruction(
         raise ValueError("give depth_maps or occluder, not both")
     mesh = rec if isinstance(rec, SemanticMesh) else SemanticMesh(rec.vertices, rec.faces)
     poses = np.asarray(poses_c2w, dtype=np.float64).reshape(-1, 4, 4)
+    ks, size = camera_matrices(intrinsics, image_size, len(poses))
     if occluder is not None:
-        ks = np.asarray(intrinsics, dtype=np.float64)
-        ks = np.broadcast_to(ks, (len(poses), 3, 3)) if ks.shape == (3, 3) else ks
-        depth_maps = [render_depth(occluder.vertices, occluder.faces, p, kk, image_size)
+        depth_maps = [render_depth(occluder.vertices, occluder.faces, p, kk, size)
                       for p, kk in zip(poses, ks)]
-    culled = cull_mesh(mesh, poses, intrinsics, image_size, depth_maps=depth_maps,
+    culled = cull_mesh(mesh, poses, ks, size, depth_maps=depth_maps,
                        depth_margin=depth_margin, max_depth=max_depth)
     log.info("cull_reconstruction: kept %d of %d faces", culled.num_faces, mesh.num_faces)
     return culled

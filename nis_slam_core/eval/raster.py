@@ -1,32 +1,36 @@
 """Depth rendering of a triangle mesh by z-buffer rasterisation (numpy, CPU).
 
 Used to cull reconstructed geometry hidden behind the ground-truth surface. Camera
-conventions as in ``nis_slam_core.mesh``: OpenCV axes, camera-to-world pose, pixel centres at
-integer (u, v).
+conventions as in ``nis_slam_core.mesh`` / ``nis_slam_core.geometry``: OpenCV axes,
+camera-to-world pose, pixel centres at integer (u, v); intrinsics an ``Intrinsics`` or a 3x3
+matrix with ``image_size`` (H, W).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from nis_slam_core.geometry import Intrinsics
+from nis_slam_core.mesh import camera_matrices
+
 _PIXEL_BUDGET = 1 << 21  # candidate pixels processed at once
 
 
 def render_depth(vertices: np.ndarray, faces: np.ndarray, pose_c2w: np.ndarray,
-                 intrinsics: np.ndarray, image_size: tuple[int, int], *,
-                 near: float = 1e-3) -> np.ndarray:
+                 intrinsics: Intrinsics | np.ndarray, image_size: tuple[int, int] | None = None,
+                 *, near: float = 1e-3) -> np.ndarray:
     """float32 [H,W] depth (camera z, metres) of the nearest surface; ``inf`` where none.
 
     Perspective-correct depth interpolation; a pixel is covered when its centre is inside the
     projected triangle (edges inclusive). Triangles with any vertex closer than ``near`` are
     skipped (no near-plane clipping), which can only leave pixels farther or empty.
     """
-    h, w = int(image_size[0]), int(image_size[1])
+    ks, (h, w) = camera_matrices(intrinsics, image_size, 1)
+    k = ks[0]
     depth = np.full(h * w, np.inf, np.float64)
     verts = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     pose = np.asarray(pose_c2w, dtype=np.float64)
-    k = np.asarray(intrinsics, dtype=np.float64)
     if len(faces) == 0:
         return depth.reshape(h, w).astype(np.float32)
     pc = (verts - pose[:3, 3]) @ pose[:3, :3]

@@ -319,3 +319,21 @@ def test_ply_unicode_class_names_and_malformed_header(tmp_path):
                                      b"property quux x\nend_header\n")
     with pytest.raises(ValueError, match="malformed PLY header"):
         read_ply(tmp_path / "h.ply")
+
+
+def test_cameras_given_as_intrinsics_objects():
+    from nis_slam_core.geometry import Intrinsics
+
+    intr = Intrinsics.from_matrix(K, width=SIZE[1], height=SIZE[0])
+    verts, faces = _plane(-4, 4, -1, 1, 2.0)
+    m = SemanticMesh(verts, faces)
+    by_matrix = cull_mesh(m, np.eye(4)[None], K, SIZE)
+    by_object = cull_mesh(m, np.eye(4)[None], intr)
+    np.testing.assert_array_equal(by_object.faces, by_matrix.faces)
+    assert cull_mesh(m, np.eye(4)[None], [intr], SIZE).num_faces == by_matrix.num_faces
+    with pytest.raises(ValueError, match="image_size"):
+        cull_mesh(m, np.eye(4)[None], intr, (SIZE[1], SIZE[0]))  # (W, H) by mistake
+    with pytest.raises(ValueError, match="image_size"):
+        cull_mesh(m, np.eye(4)[None], K)
+    with pytest.raises(ValueError):
+        cull_mesh(m, np.stack([np.eye(4)] * 2), np.stack([K] * 3), SIZE)

@@ -12,8 +12,6 @@ from nis_slam_core.eval.ate import (
     ate_from_positions,
     evaluate_ate,
     evaluate_rpe,
-    poses_from_tum,
-    poses_to_tum,
     read_tum_trajectory,
     rpe_from_poses,
     to_cm,
@@ -49,17 +47,18 @@ def test_tum_round_trip(tmp_path):
     np.testing.assert_allclose([float(x) for x in first[4:]], q, atol=1e-8)
 
 
-def test_tum_conversion_identity_and_known_rotation():
-    row = np.array([[1.0, 2.0, 3.0, 0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])  # 90 deg about z
-    pose = poses_from_tum(row)[0]
-    np.testing.assert_allclose(pose[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
-    np.testing.assert_allclose(pose[:3, 3], [1, 2, 3])
-    np.testing.assert_allclose(poses_to_tum(pose[None]), row, atol=1e-12)
-    # 180-degree rotations (trace -1) convert stably.
-    flip = np.diag([1.0, -1.0, -1.0])
-    np.testing.assert_allclose(poses_from_tum(poses_to_tum(np.block([[flip, np.zeros((3, 1))],
-                                                                       [np.zeros((1, 3)), 1]])[None]))[0, :3, :3],
-                               flip, atol=1e-12)
+def test_tum_file_quaternion_convention(tmp_path):
+    path = tmp_path / "rot.txt"
+    s, c = np.sin(np.pi / 4), np.cos(np.pi / 4)
+    path.write_text(f"0.5 1 2 3 0 0 {s} {c}\n")  # 90 degrees about z, scalar last
+    traj = read_tum_trajectory(path)
+    np.testing.assert_allclose(traj.poses[0, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(traj.positions[0], [1, 2, 3])
+    # 180-degree rotations (trace -1) survive a write/read round trip.
+    flip = np.eye(4)
+    flip[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    write_tum_trajectory(path, Trajectory([0.0], flip[None]))
+    np.testing.assert_allclose(read_tum_trajectory(path).poses[0], flip, atol=1e-9)
 
 
 def test_read_tum_comments_unsorted_and_bad_rows(tmp_path, caplog):
