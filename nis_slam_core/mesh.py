@@ -169,7 +169,7 @@ def _eval_chunked(fn: TensorFn, points: np.ndarray | None, chunk: int, device: t
         origin_t = torch.as_tensor(origin, dtype=torch.float32, device=device)
     else:
         total = len(points)
-    outputs = []
+    result: np.ndarray | None = None
     with torch.no_grad():
         for start in range(0, total, chunk):
             stop = min(start + chunk, total)
@@ -188,10 +188,14 @@ def _eval_chunked(fn: TensorFn, points: np.ndarray | None, chunk: int, device: t
                 raise ValueError(
                     f"callable returned {tuple(out.shape)} for {stop - start} points"
                 )
-            outputs.append(out.detach().to("cpu"))
-    if not outputs:
-        return np.zeros((0,), np.float32)
-    return torch.cat(outputs, dim=0).numpy()
+            out_np = out.detach().to("cpu").numpy()
+            if result is None:  # allocated once, so peak memory is the output plus one chunk
+                result = np.empty((total,) + out_np.shape[1:], out_np.dtype)
+            elif out_np.shape[1:] != result.shape[1:]:
+                raise ValueError(f"callable returned shape {out_np.shape[1:]} per point after "
+                                 f"{result.shape[1:]}")
+            result[start:stop] = out_np
+    return np.zeros((0,), np.float32) if result is None else result
 
 
 def extract_mesh(
@@ -229,7 +233,7 @@ def extract_mesh(
         sdf = sdf[:, 0]
     if sdf.ndim != 1:
         raise ValueError(f"sdf_fn must return [N] values, got shape {sdf.shape}")
-    volume = sdf.astype(np.float32).reshape(shape)
+    volume = sdf.astype(np.float32, copy=False).reshape(shape)
     bad = ~np.isfinite(volume)
     num_bad = int(bad.sum())
     if num_bad:
@@ -282,11 +286,12 @@ def extract_mesh(
 
 
 def default_palette(num_classes: int) -> np.ndarray:
-    """Deterministic, distinct uint8 [C,3] colours (the PASCAL VOC bit-interleaved colormap)."""
+    """Deterministic, distinct uint8 [C,3] colours: the PASCAL VOC bit-interleaved colormap
+    from its entry 1 on, so no class is black (black is left for unknown)."""
     palette = np.zeros((num_classes, 3), np.uint8)
     for c in range(num_classes):
         r = g = b = 0
-        cid = c
+        cid = c + 1
         for shift in range(7, -1, -1):
             r |= (cid & 1) << shift
             g |= ((cid >> 1) & 1) << shift

@@ -337,3 +337,10 @@ def test_cameras_given_as_intrinsics_objects():
         cull_mesh(m, np.eye(4)[None], K)
     with pytest.raises(ValueError):
         cull_mesh(m, np.stack([np.eye(4)] * 2), np.stack([K] * 3), SIZE)
+
+
+def test_default_palette_is_distinct_and_never_black():
+    pal = default_palette(64)
+    assert len({tuple(c) for c in pal}) == 64
+    assert not np.any(np.all(pal == 0, axis=1))
+    np.testing.assert_array_equal(pal[:2], [[128, 0, 0], [0, 128, 0]])
