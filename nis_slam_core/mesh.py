@@ -421,8 +421,9 @@ def visible_mask(
 
     Cameras: poses_c2w [K,4,4] and intrinsics as in ``camera_matrices``. A camera sees a point
     when its camera-frame depth z is in ``[min_depth, max_depth]``, it projects inside the
-    image (H, W) (pixel centres at integers, so ``-0.5 <= u < W-0.5``) and, if ``depth_maps`` ([K,H,W] metres) are given, it is not more
-    than ``depth_margin`` behind the depth at its nearest pixel: ``z <= D + depth_margin``.
+    image (H, W) (pixel centres at integers, so ``-0.5 <= u < W-0.5``) and, if ``depth_maps``
+    ([K,H,W] metres) are given, it is not more than ``depth_margin`` behind the depth at its
+    nearest pixel: ``z <= D + depth_margin``.
     Depth pixels that are NaN or <= 0 are "no measurement" and see nothing; ``+inf`` means
     "nothing there" (rendered background) and sees everything along the ray.
     """

@@ -2,9 +2,10 @@
 
 Poses are camera-to-world ``[4,4]`` float64 in metres. A TUM trajectory file has one pose per
 line, ``timestamp tx ty tz qx qy qz qw`` (Hamilton quaternion, scalar last; conversions from
-``nis_slam_core.geometry``); ``#`` starts a comment. ATE follows the TUM benchmark / the paper: associate by timestamp, align the estimated
-positions to ground truth with Horn's closed form (Umeyama; rotation + translation, scale only
-on request), then RMSE of the position differences.
+``nis_slam_core.geometry``); ``#`` starts a comment. ATE follows the TUM benchmark and the
+paper: associate by timestamp, align the estimated positions to ground truth with Horn's
+closed form (Umeyama; rotation + translation, scale only on request), then RMSE of the
+position differences.
 """
 
 from __future__ import annotations

@@ -125,7 +125,8 @@ def test_render_depth_matches_ray_casting_on_sphere():
     d = render_depth(sphere.vertices, sphere.faces, pose, K, SIZE)
     # Exact intersection of each pixel ray with the triangles (Moller-Trumbore, vectorised).
     vs, us = np.mgrid[20:40:3, 30:50:3]
-    rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones_like(us, float)], -1).reshape(-1, 3)
+    rays = np.stack([(us - K[0, 2]) / K[0, 0], (vs - K[1, 2]) / K[1, 1], np.ones_like(us, float)], -1)
+    rays = rays.reshape(-1, 3)
     tri = sphere.vertices[sphere.faces] - pose[:3, 3]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     p = np.cross(rays[:, None], e2[None])

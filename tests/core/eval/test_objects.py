@@ -17,7 +17,8 @@ CHAIR, TABLE, LAMP, FLOOR = 1, 2, 3, 0
 
 
 def box(centre, size=0.4):
-    return trimesh.creation.box(extents=[size] * 3, transform=trimesh.transformations.translation_matrix(centre))
+    transform = trimesh.transformations.translation_matrix(centre)
+    return trimesh.creation.box(extents=[size] * 3, transform=transform)
 
 
 def test_by_id_identical_offset_and_missing():
