@@ -45,13 +45,21 @@ PREFIX_SITE="$PREFIX/lib/python$PYVER/site-packages"
 PTH="$VENV_SITE/nis_slam_msgs_prefix.pth"
 HOOK="$VENV_SITE/nis_slam_msgs_prefix.py"
 
-# Everything the build result depends on: the interface sources, this script, and the
-# identity of the venv (a recreated venv has a new pyvenv.cfg inode/mtime).
+# One build at a time (make -j, two shells).
+mkdir -p "$ROOT/build"
+if command -v flock >/dev/null 2>&1; then
+  exec 9>"$ROOT/build/.nis_slam_msgs.lock"
+  flock 9
+fi
+
+# Everything the build result depends on: the interface sources, this script, the identity
+# of the venv (a recreated venv has a new pyvenv.cfg inode/mtime) and its ROS wheel versions.
 fingerprint() {
   {
     (cd "$SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
     sha256sum "${BASH_SOURCE[0]}"
     stat -c '%i %Y' "$VENV/pyvenv.cfg"
+    (cd "$VENV_SITE" && ls -d ros_*.dist-info)
     echo "$ROOT"
   } | sha256sum | cut -d' ' -f1
 }
@@ -76,6 +84,11 @@ unset PYTHONPATH COLCON_PREFIX_PATH ROS_DISTRO _ROS_WHEELS_BOOTSTRAP_COMPLETE
 # it replaces exactly those two kinds of paths, and only when they do not exist, by this
 # python's include dir and numpy's include dir found by FindPython3. Any other missing path
 # still fails the build.
+# A build folder configured for another source folder (the repository moved) cannot be reused.
+if [[ -f "$BUILD/CMakeCache.txt" ]] \
+    && ! grep -qxF "CMAKE_HOME_DIRECTORY:INTERNAL=$SRC" "$BUILD/CMakeCache.txt"; then
+  rm -rf "$BUILD"
+fi
 mkdir -p "$BUILD"
 FIX_CMAKE="$BUILD/fix_manylinux_python_includes.cmake"
 cat > "$FIX_CMAKE.tmp" <<'CMAKE'
