@@ -157,7 +157,7 @@ def run_driver(args, node, executor) -> dict:
             "rtt_min_s": min(times) if times else None,
             "mismatches": diffs[:20],
         }
-        if name.startswith("keyframe") and not name.endswith("poses"):
+        if hasattr(msg, "color"):
             report["samples"][name]["color_size"] = [msg.color.width, msg.color.height]
 
     for name, (client, request) in clients.items():

@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 PEER = HERE / "dds_peer.py"
 
-#: Every message type msg_defs/msg defines, with the sample names that carry it.
+#: Every message type msg_defs/msg defines; the DDS test must exchange each of them.
 EXPECTED_TYPES = {"Keyframe", "KeyframePoses", "MapUpdate", "Segmentation", "SemanticMesh"}
 SERVICES = {"save_map", "reset", "render_view"}
 
@@ -255,3 +255,39 @@ def test_env_sh_matches_dds_environ():
     library_path = shell["LD_LIBRARY_PATH"].split(":")
     assert str(REPO / "install" / "lib") in library_path
     assert len(library_path) == len(set(library_path))  # sourcing twice added nothing
+
+
+def test_apply_dds_environment_in_process_before_rclpy_init():
+    """The way a node uses it: apply in-process, then rclpy.init(); Fast DDS takes the profile."""
+    code = f"""
+import os, sys
+sys.path.insert(0, {str(REPO)!r})
+from nis_slam_ros import dds
+dds.apply_dds_environment(domain_id={1 + (os.getpid() + 50) % 100})
+import rclpy
+rclpy.init()
+node = rclpy.create_node('nis_slam_dds_apply_test')
+segments = [line.split() for line in open('/proc/self/maps')]
+largest = max((int(f[0].split('-')[1], 16) - int(f[0].split('-')[0], 16)
+               for f in segments if len(f) >= 6 and f[5].startswith('/dev/shm/fastrtps_')),
+              default=0)
+try:
+    dds.apply_dds_environment()
+    raised = False
+except RuntimeError:
+    raised = True
+node.destroy_node()
+rclpy.shutdown()
+print(os.environ['RMW_IMPLEMENTATION'], os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'], largest,
+      raised)
+"""
+    result = subprocess.run([sys.executable, "-c", code], cwd="/",
+                            env={"HOME": os.environ.get("HOME", "/root")},
+                            stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    rmw, profile, segment, raised = result.stdout.split()
+    assert rmw == "rmw_fastrtps_cpp"
+    assert profile == str(dds.PROFILE_PATH)
+    assert int(segment) >= 64 * MIB
+    assert raised == "True"
