@@ -13,8 +13,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 class SegmenterConfig:
     """How :class:`~nis_slam_core.segmentation.OnnxSegmenter` runs a model.
 
-    A value of None means "take it from the model file": its metadata (written by the
-    project's exporters) or its static input shape; failing that the defaults below.
+    A value of None means "take it from the model file": its static input shape or its
+    metadata (written by the project's exporters); failing that the defaults below.
     ``mean``/``std`` are per RGB channel in 0..1 units: ``x = (rgb / 255 - mean) / std``.
     """
 

@@ -122,6 +122,7 @@ def export_mask2former(
         torch.onnx.export(
             wrapper, (x,), str(out), input_names=["pixel_values"],
             output_names=["class_logits", "mask_logits"], opset_version=opset, dynamo=True, verbose=False,
+            external_data=False,
         )
     names = class_names_of(model)
     write_metadata(out, ModelMetadata("mask2former", tuple(mean), tuple(std), names))

@@ -14,6 +14,7 @@ KEY_FORMAT = "nis_slam.output_format"
 KEY_MEAN = "nis_slam.mean"
 KEY_STD = "nis_slam.std"
 KEY_CLASSES = "nis_slam.class_names"
+KEY_INPUT_SIZE = "nis_slam.input_size"
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class ModelMetadata:
     mean: tuple[float, float, float] | None = None
     std: tuple[float, float, float] | None = None
     class_names: tuple[str, ...] | None = None
+    input_size: tuple[int, int] | None = None  # (h, w) to feed a model with dynamic H/W
 
 
 def write_metadata(path: str | Path, meta: ModelMetadata) -> None:
@@ -34,6 +36,7 @@ def write_metadata(path: str | Path, meta: ModelMetadata) -> None:
         KEY_MEAN: None if meta.mean is None else json.dumps(list(meta.mean)),
         KEY_STD: None if meta.std is None else json.dumps(list(meta.std)),
         KEY_CLASSES: None if meta.class_names is None else json.dumps(list(meta.class_names)),
+        KEY_INPUT_SIZE: None if meta.input_size is None else json.dumps(list(meta.input_size)),
     }
     kept = [p for p in model.metadata_props if p.key not in values]
     del model.metadata_props[:]
@@ -69,9 +72,19 @@ def parse_metadata(props: dict[str, str], where: str) -> ModelMetadata:
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise ModelLoadError(f"{where}: metadata {KEY_CLASSES} must be a list of strings")
         names = tuple(names)
+    size = None
+    if KEY_INPUT_SIZE in props:
+        try:
+            size = json.loads(props[KEY_INPUT_SIZE])
+        except json.JSONDecodeError:
+            size = None
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+            raise ModelLoadError(f"{where}: metadata {KEY_INPUT_SIZE} must be a JSON list [h, w] of positive ints")
+        size = (size[0], size[1])
     return ModelMetadata(
         output_format=fmt,
         mean=_triple(props[KEY_MEAN], KEY_MEAN, where) if KEY_MEAN in props else None,
         std=_triple(props[KEY_STD], KEY_STD, where) if KEY_STD in props else None,
         class_names=names,
+        input_size=size,
     )

@@ -57,6 +57,7 @@ class OnnxSegmenter:
         if min(self.std) <= 0:
             raise ValueError(f"std must be positive, got {self.std}")
         self._input_name, self._static_size = self._check_input(path)
+        self._default_size = meta.input_size
         self.output_format, self._outputs, model_classes = self._check_outputs(
             path, cfg.output_format or meta.output_format or "auto"
         )
@@ -147,10 +148,16 @@ class OnnxSegmenter:
         return self.session.get_providers()
 
     def input_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
-        """Network input (h, w) for an image of ``image_size`` (H, W)."""
+        """Network input (h, w) for an image of ``image_size`` (H, W).
+
+        A fixed-size model's own size; else the config's; else the size the model file's
+        metadata names; else the image size rounded up to ``size_divisor``.
+        """
         if self._static_size is not None:
             return self._static_size
         cfg, d = self.config, self.config.size_divisor
+        if cfg.input_height is None and cfg.input_width is None and self._default_size is not None:
+            return self._default_size
         h = cfg.input_height or int(math.ceil(image_size[0] / d) * d)
         w = cfg.input_width or int(math.ceil(image_size[1] / d) * d)
         return h, w

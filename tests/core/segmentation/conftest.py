@@ -20,7 +20,7 @@ def export(module: torch.nn.Module, path: Path, size: tuple[int, int], output_na
         warnings.simplefilter("ignore")
         torch.onnx.export(
             module.eval(), (x,), str(path), input_names=["pixel_values"], output_names=output_names,
-            dynamo=True, dynamic_shapes=shapes, verbose=False,
+            dynamo=True, dynamic_shapes=shapes, verbose=False, external_data=False,
         )
     return path
 

@@ -103,6 +103,16 @@ def test_metadata_sets_normalisation_and_classes(onnx_dir):
     assert OnnxSegmenter(path, config=SegmenterConfig(mean=(0.0, 0.0, 0.0))).mean == (0.0, 0.0, 0.0)
 
 
+def test_metadata_input_size_for_dynamic_model(logits_path, tmp_path):
+    path = tmp_path / "sized.onnx"
+    path.write_bytes(logits_path.read_bytes())
+    write_metadata(path, ModelMetadata(input_size=(64, 96)))
+    assert OnnxSegmenter(path).input_size((480, 640)) == (64, 96)
+    cfg = SegmenterConfig(input_height=32, input_width=32)
+    assert OnnxSegmenter(path, config=cfg).input_size((480, 640)) == (32, 32)
+    assert OnnxSegmenter(path).segment(np.zeros((48, 64, 3), np.uint8)).labels.shape == (48, 64)
+
+
 def test_threads_and_provider_fallback(logits_path):
     seg = OnnxSegmenter(logits_path, config=SegmenterConfig(num_threads=1, providers=("CUDAExecutionProvider", "CPUExecutionProvider")))
     assert seg.session.get_session_options().intra_op_num_threads == 1
