@@ -30,6 +30,8 @@ setup(
         ("share/" + PACKAGE, ["package.xml"]),
     ],
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "nis-slam = nis_slam_core.cli:main",
+        ],
     },
 )

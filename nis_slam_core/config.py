@@ -93,6 +93,7 @@ class MappingConfig:
     rays_per_keyframe: int = 2048  # ray subset stored per keyframe (Co-SLAM style)
     optimize_poses: bool = True
     pose_lr: float = 1e-3
+    mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
 
 
@@ -116,6 +117,7 @@ class SemanticConfig:
     n_classes: int = 10
     fusion: bool = True  # False: no multi-view fusion (ablation)
     fusion_frames: int = 4  # k previous non-keyframes warped into each keyframe
+    downsample: int = 4  # semantic maps are kept at 1/downsample of the image resolution
 
 
 @dataclass

@@ -1,0 +1,225 @@
+"""The ``nis-slam`` command line: run NIS-SLAM offline on a dataset folder, evaluate results.
+
+    nis-slam run PATH --out DIR [--dataset KIND] [--config FILE] [--intrinsics fx,fy,cx,cy]
+                 [--depth-scale S] [--max-frames N] [--gt-poses]
+                 [--labels-dir DIR [--confidence-dir DIR] --classes FILE]
+    nis-slam eval --out DIR [--trajectory FILE --gt-trajectory FILE] [--mesh FILE --gt-mesh FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .config import ConfigError, SlamConfig, load_config, save_config
+from .datasets import DatasetError, open_sequence
+from .datasets.base import read_label_image
+from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
+from .geometry import Intrinsics
+from .mesh import read_ply, semantic_colored, write_ply
+from .model import save_checkpoint
+from .slam import Semantics2D, Slam
+
+log = logging.getLogger("nis_slam")
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _floats(text: str, n: int, name: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n:
+        raise argparse.ArgumentTypeError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def read_classes(path: Path) -> list[str]:
+    """Class names from a YAML file: a list of names, or a mapping with ``classes`` / ``names``
+    (entries may be names or ``{name: ...}`` mappings)."""
+    data = yaml.safe_load(Path(path).read_text())
+    if isinstance(data, dict):
+        data = data.get("classes", data.get("names"))
+    if not isinstance(data, list) or not data:
+        raise ValueError(f"{path}: expected a list of class names (or a 'classes' list)")
+    return [str(c["name"]) if isinstance(c, dict) else str(c) for c in data]
+
+
+def _config_for(kind: str, path: str | None) -> SlamConfig:
+    """configs/<kind>.yaml (the paper's per-dataset defaults) under an optional user file."""
+    cfg = SlamConfig()
+    default = CONFIG_DIR / f"{kind}.yaml"
+    if default.is_file():
+        cfg = load_config(default, cfg)
+    if path:
+        cfg = load_config(path, cfg)
+    return cfg
+
+
+def _frame_semantics(args, seq, frame, n_classes: int) -> Semantics2D | None:
+    if not args.labels_dir:
+        return None
+    stem = Path(seq.color_paths[frame.index]).stem
+    labels = read_label_image(Path(args.labels_dir) / f"{stem}.png")
+    conf = None
+    if args.confidence_dir:
+        conf = read_label_image(Path(args.confidence_dir) / f"{stem}.png").astype(np.float32) / 255.0
+    return Semantics2D.from_labels(labels, n_classes, conf)
+
+
+def _plot_trajectory(out: Path, est: Trajectory, gt: Trajectory | None, errors: np.ndarray | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2 if errors is not None else 1, figsize=(11 if errors is not None else 6, 5))
+    ax = axes[0] if errors is not None else axes
+    p = est.positions
+    ax.plot(p[:, 0], p[:, 1], label="NIS-SLAM", lw=1.5)
+    if gt is not None:
+        ax.plot(gt.positions[:, 0], gt.positions[:, 1], "--", label="ground truth", lw=1.0)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("trajectory (top view)")
+    ax.axis("equal")
+    ax.legend()
+    if errors is not None:
+        axes[1].plot(errors * 100)
+        axes[1].set_xlabel("frame")
+        axes[1].set_ylabel("position error [cm]")
+        axes[1].set_title("ATE over time")
+    fig.tight_layout()
+    fig.savefig(out / "trajectory.png", dpi=110)
+    plt.close(fig)
+
+
+def cmd_run(args) -> int:
+    from tqdm import tqdm
+
+    intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
+    seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale)
+    cfg = _config_for(seq.kind, args.config)
+    if args.gt_poses:
+        cfg.mapping.optimize_poses = False
+    classes = read_classes(args.classes) if args.classes else list(getattr(seq, "class_names", None) or [])
+    if args.labels_dir and not classes:
+        raise ValueError("--labels-dir needs --classes FILE")
+    n_classes = len(classes) if classes else cfg.semantic.n_classes
+    cfg.semantic.n_classes = n_classes
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / "config.yaml")
+    cam: Intrinsics = seq.intrinsics
+    slam = Slam(cfg, cam, n_classes, use_gt_poses=args.gt_poses)
+    n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
+    stamps: list[float] = []
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        for i in tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame"):
+            frame = seq[i]
+            res = slam.process(i, frame.color, frame.depth, _frame_semantics(args, seq, frame, n_classes), frame.pose_gt)
+            if res is not None:
+                stamps.append(float(frame.timestamp))
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted: writing what was computed so far")
+    wall = time.perf_counter() - t0
+    if slam.mapper.model is None:
+        log.error("no frame could be used; nothing written")
+        return 1
+    _, poses = slam.trajectory()
+    est = Trajectory(np.asarray(stamps), poses)
+    write_tum_trajectory(out / "trajectory.txt", est)
+    save_checkpoint(out / "map.npz", slam.mapper.model, slam.mapper.version,
+                    extra={"classes": classes, "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height]})
+    mesh = slam.mesh(class_names=classes or None)
+    write_ply(out / "mesh.ply", mesh)
+    write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
+    metrics: dict = {"frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost, "wall_s": wall,
+                     "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}
+    gt = None
+    gt_poses = [p for p in seq.poses_gt[: n]]
+    if not args.gt_poses and all(p is not None for p in gt_poses) and len(stamps) >= 3:
+        gt = Trajectory(np.asarray(seq.timestamps[: n], dtype=np.float64), np.stack(gt_poses))
+        ate = evaluate_ate(est, gt)
+        metrics["ate"] = ate.as_report()
+        _plot_trajectory(out, est, gt, ate.errors)
+    else:
+        _plot_trajectory(out, est, None, None)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, dict)} | {"out": str(out)}))
+    return 130 if interrupted else 0
+
+
+def cmd_eval(args) -> int:
+    result: dict = {}
+    if args.trajectory:
+        if not args.gt_trajectory:
+            raise ValueError("--trajectory needs --gt-trajectory")
+        result["ate"] = evaluate_ate(read_tum_trajectory(args.trajectory), read_tum_trajectory(args.gt_trajectory)).as_report()
+    if args.mesh:
+        if not args.gt_mesh:
+            raise ValueError("--mesh needs --gt-mesh")
+        from .eval.mesh_metrics import mesh_metrics
+
+        result["mesh"] = mesh_metrics(read_ply(args.mesh), read_ply(args.gt_mesh)).as_report()
+    if not result:
+        raise ValueError("nothing to evaluate: give --trajectory/--gt-trajectory and/or --mesh/--gt-mesh")
+    text = json.dumps(result, indent=2)
+    if args.out:
+        Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nis-slam", description="NIS-SLAM: neural implicit semantic RGB-D SLAM")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run SLAM on a dataset folder")
+    r.add_argument("path")
+    r.add_argument("--out", required=True)
+    r.add_argument("--dataset", choices=["tum", "replica", "scannet", "7scenes", "synthetic"])
+    r.add_argument("--config")
+    r.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels")
+    r.add_argument("--depth-scale", type=float, help="raw depth units per metre")
+    r.add_argument("--max-frames", type=int)
+    r.add_argument("--gt-poses", action="store_true", help="map with the ground-truth poses (no tracking)")
+    r.add_argument("--labels-dir", help="one label PNG per frame, named like the colour image")
+    r.add_argument("--confidence-dir", help="8-bit confidence PNGs (255 = 1.0), named like the colour image")
+    r.add_argument("--classes", help="YAML file with the class names")
+    r.set_defaults(func=cmd_run)
+    e = sub.add_parser("eval", help="metrics of a trajectory and/or mesh against ground truth")
+    e.add_argument("--trajectory")
+    e.add_argument("--gt-trajectory")
+    e.add_argument("--mesh")
+    e.add_argument("--gt-mesh")
+    e.add_argument("--out", help="write the metrics JSON here too")
+    e.set_defaults(func=cmd_eval)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""The hybrid implicit semantic map: lattice features + positional encoding -> SDF, colour, class.
+
+Paper Sec. Tetrahedron-based Representation: the geometry MLP decodes [PE(p), F(p)] into a
+signed distance and a 15-d latent h; the colour MLP decodes [F(p), h] (sigmoid); the semantic
+MLP decodes [PE(p), h] with h detached (stop-gradient from semantics to geometry).
+
+The SDF output is in units of the truncation distance (``ModelConfig.truncation``, metres):
+``sdf = 1`` is free space at least one truncation in front of a surface.
+
+Parameters travel between processes as a :class:`MapSnapshot` (flat float32 array + layout +
+version), never as a pickle.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .config import EncodingConfig, SlamConfig, config_from_dict, config_to_dict
+
+
+def make_grid_encoding(cfg: EncodingConfig) -> nn.Module:
+    """The multi-resolution feature encoding chosen by ``cfg.kind`` (lattice or cube ablation)."""
+    kwargs = dict(
+        n_levels=cfg.n_levels,
+        n_features=cfg.n_features,
+        log2_hashmap_size=cfg.log2_hashmap_size,
+        finest_scale=cfg.finest_scale,
+        coarsest_scale=cfg.coarsest_scale,
+        backend=cfg.backend,
+    )
+    if cfg.kind == "permutohedral":
+        from .encoding.permutohedral import PermutohedralEncoding
+
+        return PermutohedralEncoding(**kwargs)
+    from .encoding.hashgrid import HashGridEncoding
+
+    return HashGridEncoding(**kwargs)
+
+
+def _mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
+    """Two fully connected layers with a ReLU between them (paper: 2 FC layers, 32 wide)."""
+    return nn.Sequential(nn.Linear(n_in, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, n_out))
+
+
+@dataclass
+class MapQuery:
+    """Decoded properties of N points. sdf: [N] (truncation units); rgb: [N,3] in 0..1 or
+    None; sem_logits: [N,C] or None."""
+
+    sdf: torch.Tensor
+    rgb: torch.Tensor | None
+    sem_logits: torch.Tensor | None
+
+
+@dataclass
+class MapSnapshot:
+    """A versioned, pickle-free copy of every map parameter and buffer.
+
+    data: float32 [P] all tensors concatenated in ``names`` order; shapes: their shapes;
+    bounds: [2,3] metres (min, max corner of the box the positional encoding normalises to).
+    """
+
+    version: int
+    names: list[str]
+    shapes: list[tuple[int, ...]]
+    data: np.ndarray
+    bounds: np.ndarray
+
+
+class ImplicitMap(nn.Module):
+    """Lattice-feature + PE implicit map of one scene.
+
+    bounds: [2,3] metres, the box mapped to [0,1]^3 for the positional encoding (points outside
+    still decode; the lattice itself is unbounded). n_classes: semantic classes C.
+    """
+
+    def __init__(self, cfg: SlamConfig, bounds: torch.Tensor | np.ndarray, n_classes: int):
+        super().__init__()
+        from .encoding.positional import PositionalEncoding
+
+        self.cfg = cfg
+        self.n_classes = int(n_classes)
+        bounds = torch.as_tensor(np.array(bounds, dtype=np.float32)).reshape(2, 3)
+        if not torch.all(bounds[1] > bounds[0]):
+            raise ValueError(f"map bounds must have max > min, got {bounds.tolist()}")
+        self.register_buffer("bounds", bounds)
+        torch.manual_seed(cfg.model.seed)
+        self.grid = make_grid_encoding(cfg.encoding)
+        self.pe = PositionalEncoding(cfg.encoding.n_frequencies)
+        hidden, latent = cfg.model.hidden_dim, cfg.model.latent_dim
+        self.geo = _mlp(self.pe.out_dim + self.grid.out_dim, hidden, 1 + latent)
+        self.color = _mlp(self.grid.out_dim + latent, hidden, 3)
+        self.semantic = _mlp(self.pe.out_dim + latent, hidden, self.n_classes)
+
+    def normalize(self, points: torch.Tensor) -> torch.Tensor:
+        """World metres [N,3] -> [0,1]^3 inside the map box."""
+        return (points - self.bounds[0]) / (self.bounds[1] - self.bounds[0])
+
+    def query(self, points: torch.Tensor, color: bool = True, semantics: bool = True) -> MapQuery:
+        """Decode points [N,3] (world metres). Colour and semantics are skipped when not needed."""
+        feats = self.grid(points)
+        pe = self.pe(self.normalize(points))
+        geo = self.geo(torch.cat([pe, feats], dim=-1))
+        sdf, latent = geo[:, 0], geo[:, 1:]
+        rgb = torch.sigmoid(self.color(torch.cat([feats, latent], dim=-1))) if color else None
+        sem = self.semantic(torch.cat([pe, latent.detach()], dim=-1)) if semantics else None
+        return MapQuery(sdf=sdf, rgb=rgb, sem_logits=sem)
+
+    def sdf(self, points: torch.Tensor) -> torch.Tensor:
+        """Signed distance [N] in truncation units at points [N,3] (world metres)."""
+        return self.query(points, color=False, semantics=False).sdf
+
+    def features(self, points: torch.Tensor) -> torch.Tensor:
+        """Multi-resolution lattice features [N, L*F] (for the smoothness term)."""
+        return self.grid(points)
+
+    def size_bytes(self) -> int:
+        """Bytes of all learnable parameters (float32), the paper's 'memory' figure."""
+        return sum(p.numel() * p.element_size() for p in self.parameters())
+
+    # --- pickle-free transport and checkpoints -------------------------------------------
+    def snapshot(self, version: int) -> MapSnapshot:
+        """All parameters and buffers as one flat float32 array with its layout."""
+        state = self.state_dict()
+        names = list(state.keys())
+        data = np.concatenate(
+            [state[n].detach().to("cpu", torch.float32).reshape(-1).numpy() for n in names]
+        ).astype(np.float32, copy=False)
+        return MapSnapshot(
+            version=int(version),
+            names=names,
+            shapes=[tuple(state[n].shape) for n in names],
+            data=data,
+            bounds=self.bounds.cpu().numpy().astype(np.float64),
+        )
+
+    def load_snapshot(self, snap: MapSnapshot) -> None:
+        """Overwrite parameters from a snapshot; a layout mismatch is a clear error."""
+        state = self.state_dict()
+        if list(state.keys()) != list(snap.names):
+            raise ValueError("map snapshot layout does not match this map (different config?)")
+        sizes = [int(np.prod(s)) for s in snap.shapes]
+        if sum(sizes) != snap.data.size:
+            raise ValueError(f"map snapshot holds {snap.data.size} values, layout needs {sum(sizes)}")
+        if not np.all(np.isfinite(snap.data)):
+            raise ValueError("map snapshot contains non-finite values")
+        for name, shape in zip(snap.names, snap.shapes):  # validate everything before copying
+            if tuple(state[name].shape) != tuple(shape):
+                raise ValueError(f"map snapshot layout: {name} has shape {tuple(shape)}, expected {tuple(state[name].shape)}")
+        offset = 0
+        with torch.no_grad():
+            for name, shape, size in zip(snap.names, snap.shapes, sizes):
+                target = state[name]
+                chunk = torch.from_numpy(snap.data[offset:offset + size].reshape(shape))
+                target.copy_(chunk.to(target.dtype))
+                offset += size
+
+
+def save_checkpoint(path: str | Path, model: ImplicitMap, snap_version: int, extra: dict | None = None) -> None:
+    """Write a map checkpoint as a pickle-free ``.npz`` (arrays + JSON metadata)."""
+    snap = model.snapshot(snap_version)
+    meta = {
+        "format": "nis-slam-map/1",
+        "version": snap.version,
+        "names": snap.names,
+        "shapes": [list(s) for s in snap.shapes],
+        "n_classes": model.n_classes,
+        "config": config_to_dict(model.cfg),
+        "extra": extra or {},
+    }
+    buf = io.BytesIO()
+    np.savez(buf, data=snap.data, bounds=snap.bounds, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+    Path(path).write_bytes(buf.getvalue())
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ImplicitMap, dict]:
+    """Read a checkpoint written by :func:`save_checkpoint` (never unpickles). Returns (map, meta)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"map checkpoint not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data, bounds = z["data"], z["bounds"]
+            meta = json.loads(z["meta"].tobytes().decode())
+    except (ValueError, KeyError, OSError) as exc:
+        raise ValueError(f"{path}: not a nis-slam map checkpoint ({exc})") from exc
+    if meta.get("format") != "nis-slam-map/1":
+        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r}")
+    cfg = config_from_dict(meta["config"])
+    model = ImplicitMap(cfg, bounds, meta["n_classes"])
+    model.load_snapshot(MapSnapshot(meta["version"], meta["names"], [tuple(s) for s in meta["shapes"]], data, bounds))
+    return model.to(device), meta
