@@ -1,0 +1,111 @@
+// Python bindings of the CPU encoding kernels (float32, contiguous CPU tensors).
+#include <torch/extension.h>
+
+#include "common.h"
+
+#ifndef NIS_ENC_BUILD_ID
+#define NIS_ENC_BUILD_ID unversioned
+#endif
+#define NIS_ENC_STR2(x) #x
+#define NIS_ENC_STR(x) NIS_ENC_STR2(x)
+
+namespace {
+
+// The marker lets the loader check, without importing, that this binary was built from the
+// current sources (see _build.py).
+const char kBuildId[] = "NIS_ENC_BUILD_ID=" NIS_ENC_STR(NIS_ENC_BUILD_ID) ";";
+
+void check_f32_cpu(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
+}
+
+nis_enc::Problem make_problem(const at::Tensor& x, const at::Tensor& table,
+                              const at::Tensor& scale, const at::Tensor& shift) {
+  check_f32_cpu(x, "x");
+  check_f32_cpu(table, "table");
+  check_f32_cpu(scale, "scale");
+  check_f32_cpu(shift, "shift");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "x must be [N,3]");
+  TORCH_CHECK(table.dim() == 3, "table must be [L,T,F]");
+  const int64_t L = table.size(0), T = table.size(1);
+  TORCH_CHECK(T > 0 && (T & (T - 1)) == 0 && T <= (int64_t(1) << 31),
+              "table size must be a power of two <= 2^31");
+  TORCH_CHECK(scale.dim() == 2 && scale.size(0) == L && scale.size(1) == 3, "scale must be [L,3]");
+  TORCH_CHECK(shift.dim() == 2 && shift.size(0) == L && shift.size(1) == 3, "shift must be [L,3]");
+  nis_enc::Problem p;
+  p.x = x.data_ptr<float>();
+  p.n_points = x.size(0);
+  p.table = table.data_ptr<float>();
+  p.n_levels = (int)L;
+  p.table_size = T;
+  p.n_features = (int)table.size(2);
+  p.scale = scale.data_ptr<float>();
+  p.shift = shift.data_ptr<float>();
+  p.n_threads = std::max(1, at::get_num_threads());
+  return p;
+}
+
+using ForwardFn = void (*)(const nis_enc::Problem&, float*);
+using BackwardFn = void (*)(const nis_enc::Problem&, const float*, float*, float*);
+
+at::Tensor forward(ForwardFn fn, const at::Tensor& x, const at::Tensor& table,
+                   const at::Tensor& scale, const at::Tensor& shift) {
+  const nis_enc::Problem p = make_problem(x, table, scale, shift);
+  at::Tensor out = at::empty({x.size(0), table.size(0) * table.size(2)}, x.options());
+  {
+    pybind11::gil_scoped_release no_gil;
+    fn(p, out.data_ptr<float>());
+  }
+  return out;
+}
+
+std::vector<at::Tensor> backward(BackwardFn fn, const at::Tensor& grad_out, const at::Tensor& x,
+                                 const at::Tensor& table, const at::Tensor& scale,
+                                 const at::Tensor& shift, bool need_x, bool need_table) {
+  const nis_enc::Problem p = make_problem(x, table, scale, shift);
+  check_f32_cpu(grad_out, "grad_out");
+  TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
+                  grad_out.size(1) == table.size(0) * table.size(2),
+              "grad_out must be [N, L*F]");
+  at::Tensor gx = need_x ? at::empty_like(x) : at::Tensor();
+  at::Tensor gt = need_table ? at::zeros_like(table) : at::Tensor();
+  {
+    pybind11::gil_scoped_release no_gil;
+    fn(p, grad_out.data_ptr<float>(), need_table ? gt.data_ptr<float>() : nullptr,
+       need_x ? gx.data_ptr<float>() : nullptr);
+  }
+  return {gx, gt};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "CPU kernels of the permutohedral-lattice and cube hash encodings";
+  m.def("build_id", []() { return std::string(kBuildId); });
+  m.def(
+      "permutohedral_forward",
+      [](const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
+         const at::Tensor& shift) { return forward(nis_enc::permutohedral_forward, x, table, scale, shift); },
+      "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]");
+  m.def(
+      "permutohedral_backward",
+      [](const at::Tensor& g, const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
+         const at::Tensor& shift, bool need_x, bool need_table) {
+        return backward(nis_enc::permutohedral_backward, g, x, table, scale, shift, need_x, need_table);
+      },
+      "grad_out [N, L*F], ... -> [grad_x [N,3] or undefined, grad_table [L,T,F] or undefined]");
+  m.def(
+      "hashgrid_forward",
+      [](const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
+         const at::Tensor& shift) { return forward(nis_enc::hashgrid_forward, x, table, scale, shift); },
+      "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]");
+  m.def(
+      "hashgrid_backward",
+      [](const at::Tensor& g, const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
+         const at::Tensor& shift, bool need_x, bool need_table) {
+        return backward(nis_enc::hashgrid_backward, g, x, table, scale, shift, need_x, need_table);
+      },
+      "grad_out [N, L*F], ... -> [grad_x [N,3] or undefined, grad_table [L,T,F] or undefined]");
+}

@@ -1,0 +1,320 @@
+// Shared pieces of the CPU encoding kernels: the spatial hash, a float floor that matches
+// torch.floor for finite input, and the forward/backward drivers over points and levels.
+//
+// A cell type (PermutoCell, CubeCell) locates a chunk of kChunk points at one level in
+// structure-of-arrays form (branch-free loops the compiler vectorises): K vertex indices and
+// weights per point, plus what it needs to differentiate the weights w.r.t. the points. The
+// drivers do the table gathers/scatters. The Python reference implementations mirror every
+// float operation of the cells in the same order, so the discrete decisions (floor, rounding,
+// ranking) agree bit for bit and the outputs agree to float rounding.
+#pragma once
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <vector>
+
+namespace nis_enc {
+
+// Points located together per level; their inputs and vertex data stay in L1.
+constexpr int kChunk = 128;
+// Chunks per thread task in the point-parallel loops: each task runs level by level over its
+// kGroup * kChunk points, so one level's table stays in cache while it is used.
+constexpr int kGroup = 16;
+// Points per block in the level-parallel backward (bounds its scratch to kBlock*(L*F + 3*threads)
+// floats).
+constexpr int64_t kBlock = 65536;
+
+// Instant-NGP spatial hash of an integer 3-D key, reduced to [0, mask] (table size mask + 1,
+// a power of two). Unsigned arithmetic: wrap-around is defined.
+constexpr uint32_t kPrime1 = 2654435761u;
+constexpr uint32_t kPrime2 = 805459861u;
+inline uint32_t spatial_hash(int32_t a, int32_t b, int32_t c, uint32_t mask) {
+  return ((uint32_t)a ^ (uint32_t)b * kPrime1 ^ (uint32_t)c * kPrime2) & mask;
+}
+
+// floor(v) as an int (matches torch.floor for finite input). Input is clamped to +-2^30 first (NaN maps to the upper bound), so the
+// conversion is always defined; any finite lattice coordinate the encodings accept is inside.
+inline int32_t floor_int(float v) {
+  v = v < 1073741824.0f ? v : 1073741824.0f;
+  v = v > -1073741824.0f ? v : -1073741824.0f;
+  const int32_t i = (int32_t)v;
+  return i - (int32_t)(v < (float)i);
+}
+
+// ceil(v) as an int, same clamping as floor_int.
+inline int32_t ceil_int(float v) {
+  v = v < 1073741824.0f ? v : 1073741824.0f;
+  v = v > -1073741824.0f ? v : -1073741824.0f;
+  const int32_t i = (int32_t)v;
+  return i + (int32_t)(v > (float)i);
+}
+
+// Problem description shared by both encodings. x: [N,3]; table: [L,T,F]; scale, shift: [L,3].
+struct Problem {
+  const float* x;
+  int64_t n_points;
+  const float* table;
+  int n_levels;
+  int64_t table_size;  // T, a power of two
+  int n_features;      // F
+  const float* scale;
+  const float* shift;
+  int n_threads;
+};
+
+// A chunk of points in structure-of-arrays form.
+struct Points {
+  float c[3][kChunk];
+  int n;
+};
+
+inline void load_points(const Problem& p, int64_t n0, Points& pts) {
+  pts.n = (int)std::min<int64_t>(kChunk, p.n_points - n0);
+  const float* x = p.x + 3 * n0;
+  for (int i = 0; i < pts.n; ++i) {
+    pts.c[0][i] = x[3 * i];
+    pts.c[1][i] = x[3 * i + 1];
+    pts.c[2][i] = x[3 * i + 2];
+  }
+  for (int i = pts.n; i < kChunk; ++i) pts.c[0][i] = pts.c[1][i] = pts.c[2][i] = 0.0f;
+}
+
+// Points ahead whose table rows are prefetched in the gather/scatter loops (random access).
+constexpr int kPrefetch = 8;
+
+template <class Cell>
+inline void prefetch_rows(const typename Cell::Chunk& cell, int i, const float* rows, int F,
+                          bool for_write) {
+  if (i >= cell.n) return;
+  for (int k = 0; k < Cell::K; ++k) {
+    const float* r = rows + (int64_t)cell.idx[k][i] * F;
+    if (for_write) {
+      __builtin_prefetch(r, 1);
+    } else {
+      __builtin_prefetch(r, 0);
+    }
+  }
+}
+
+// Forward: out[n, l*F + f] = sum_k w_k table[l, idx_k, f]. Parallel over point groups.
+template <class Cell, int FT>
+void forward_impl(const Problem& p, float* out) {
+  constexpr int K = Cell::K;
+  constexpr int64_t kGroupPoints = (int64_t)kGroup * kChunk;
+  const int L = p.n_levels;
+  const int F = FT > 0 ? FT : p.n_features;
+  const int64_t LF = (int64_t)L * F;
+  const uint32_t mask = (uint32_t)(p.table_size - 1);
+  const int64_t n_groups = (p.n_points + kGroupPoints - 1) / kGroupPoints;
+#pragma omp parallel num_threads(p.n_threads)
+  {
+    std::vector<Points> pts(kGroup);
+    typename Cell::Chunk cell;
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t grp = 0; grp < n_groups; ++grp) {
+      const int64_t g0 = grp * kGroupPoints;
+      const int n_chunks = (int)((std::min(p.n_points, g0 + kGroupPoints) - g0 + kChunk - 1) / kChunk);
+      for (int c = 0; c < n_chunks; ++c) load_points(p, g0 + (int64_t)c * kChunk, pts[c]);
+      for (int l = 0; l < L; ++l) {
+        const float* tl = p.table + (int64_t)l * p.table_size * F;
+        for (int c = 0; c < n_chunks; ++c) {
+          Cell::locate(pts[c], p.scale + 3 * l, p.shift + 3 * l, mask, cell);
+          float* o = out + (g0 + (int64_t)c * kChunk) * LF + (int64_t)l * F;
+          for (int i = 0; i < cell.n; ++i, o += LF) {
+            prefetch_rows<Cell>(cell, i + kPrefetch, tl, F, false);
+            if constexpr (FT > 0) {
+              float acc[FT];
+              for (int f = 0; f < FT; ++f) acc[f] = 0.0f;
+              for (int k = 0; k < K; ++k) {
+                const float* e = tl + (int64_t)cell.idx[k][i] * FT;
+                const float w = cell.w[k][i];
+                for (int f = 0; f < FT; ++f) acc[f] += w * e[f];
+              }
+              for (int f = 0; f < FT; ++f) o[f] = acc[f];
+            } else {
+              for (int f = 0; f < F; ++f) o[f] = 0.0f;
+              for (int k = 0; k < K; ++k) {
+                const float* e = tl + (int64_t)cell.idx[k][i] * F;
+                const float w = cell.w[k][i];
+                for (int f = 0; f < F; ++f) o[f] += w * e[f];
+              }
+            }
+          }
+        }
+      }
+    }
+  }
+}
+
+// For one located chunk at one level: G[k][i] = sum_f g_if table[idx_ki, f] (when need_x) and
+// gt[idx_ki, f] += w_ki g_if (when gt is given). g points at the chunk's first gradient row,
+// rows g_stride apart.
+template <class Cell, int FT>
+inline void chunk_vertex_grads(const typename Cell::Chunk& cell, int n, const float* tl,
+                               float* __restrict gt, const float* g, int64_t g_stride,
+                               int F_runtime, float (*__restrict G)[kChunk], bool need_x) {
+  constexpr int K = Cell::K;
+  const int F = FT > 0 ? FT : F_runtime;
+  for (int i = 0; i < n; ++i, g += g_stride) {
+    if (gt != nullptr) prefetch_rows<Cell>(cell, i + kPrefetch, gt, F, true);
+    if (need_x) prefetch_rows<Cell>(cell, i + kPrefetch, tl, F, false);
+    for (int k = 0; k < K; ++k) {
+      const int64_t base = (int64_t)cell.idx[k][i] * F;
+      if (gt != nullptr) {
+        const float w = cell.w[k][i];
+        for (int f = 0; f < F; ++f) gt[base + f] += w * g[f];
+      }
+      if (need_x) {
+        float s = 0.0f;
+        for (int f = 0; f < F; ++f) s += g[f] * tl[base + f];
+        G[k][i] = s;
+      }
+    }
+  }
+}
+
+// Backward. grad_table (zeroed [L,T,F]) and grad_x ([N,3]) are each optional (nullptr).
+// With grad_table: levels are split across threads, so every table row is written by one
+// thread only (no atomics, deterministic). Without grad_table: parallel over points.
+template <class Cell, int FT>
+void backward_impl(const Problem& p, const float* grad_out, float* grad_table, float* grad_x) {
+  constexpr int K = Cell::K;
+  const int L = p.n_levels;
+  const int F = FT > 0 ? FT : p.n_features;
+  const int64_t LF = (int64_t)L * F;
+  const uint32_t mask = (uint32_t)(p.table_size - 1);
+  const bool need_x = grad_x != nullptr;
+  if (grad_table == nullptr && !need_x) return;
+
+  if (grad_table == nullptr) {
+    constexpr int64_t kGroupPoints = (int64_t)kGroup * kChunk;
+    const int64_t n_groups = (p.n_points + kGroupPoints - 1) / kGroupPoints;
+#pragma omp parallel num_threads(p.n_threads)
+    {
+      std::vector<Points> pts(kGroup);
+      typename Cell::Chunk cell;
+      float G[K][kChunk];
+      std::vector<float> gx((size_t)kGroup * 3 * kChunk);
+#pragma omp for schedule(dynamic, 1)
+      for (int64_t grp = 0; grp < n_groups; ++grp) {
+        const int64_t g0 = grp * kGroupPoints;
+        const int n_chunks = (int)((std::min(p.n_points, g0 + kGroupPoints) - g0 + kChunk - 1) / kChunk);
+        for (int c = 0; c < n_chunks; ++c) load_points(p, g0 + (int64_t)c * kChunk, pts[c]);
+        std::fill(gx.begin(), gx.end(), 0.0f);
+        for (int l = 0; l < L; ++l) {
+          const float* tl = p.table + (int64_t)l * p.table_size * F;
+          for (int c = 0; c < n_chunks; ++c) {
+            const int64_t n0 = g0 + (int64_t)c * kChunk;
+            Cell::locate(pts[c], p.scale + 3 * l, p.shift + 3 * l, mask, cell);
+            chunk_vertex_grads<Cell, FT>(cell, cell.n, tl, nullptr, grad_out + n0 * LF + l * F,
+                                         LF, F, G, true);
+            float* q = gx.data() + (size_t)c * 3 * kChunk;
+            Cell::grad_x(cell, G, p.scale + 3 * l, q, q + kChunk, q + 2 * kChunk);
+          }
+        }
+        for (int c = 0; c < n_chunks; ++c) {
+          const float* q = gx.data() + (size_t)c * 3 * kChunk;
+          float* o = grad_x + 3 * (g0 + (int64_t)c * kChunk);
+          for (int i = 0; i < pts[c].n; ++i) {
+            o[3 * i] = q[i];
+            o[3 * i + 1] = q[kChunk + i];
+            o[3 * i + 2] = q[2 * kChunk + i];
+          }
+        }
+      }
+    }
+    return;
+  }
+
+  // Level-parallel: blocks of kBlock points. Per block: grad_out is transposed to
+  // [L][points][F] (each level then streams its slice), thread t handles levels t, t + nt, ...
+  // (a fixed assignment: deterministic sums) and accumulates its position gradients in a
+  // private [3][kBlock] buffer; the buffers are summed in thread order at the end.
+  const int nt = std::max(1, std::min(p.n_threads, L));
+  const int64_t bsize = std::min<int64_t>(kBlock, p.n_points);
+  std::vector<float> gT((size_t)L * bsize * F);
+  std::vector<float> acc(need_x ? (size_t)nt * 3 * bsize : 0);
+  for (int64_t b0 = 0; b0 < p.n_points; b0 += bsize) {
+    const int64_t nb = std::min(bsize, p.n_points - b0);
+#pragma omp parallel num_threads(nt)
+    {
+      Points pts;
+      typename Cell::Chunk cell;
+      float G[K][kChunk];
+#pragma omp for schedule(static)
+      for (int64_t i = 0; i < nb; ++i) {
+        const float* src = grad_out + (b0 + i) * LF;
+        for (int l = 0; l < L; ++l) {
+          for (int f = 0; f < F; ++f) gT[((size_t)l * bsize + i) * F + f] = src[l * F + f];
+        }
+      }
+      const int tid = omp_get_thread_num();
+      float* a = need_x ? acc.data() + (size_t)tid * 3 * bsize : nullptr;
+      if (need_x) std::fill(a, a + 3 * bsize, 0.0f);
+#pragma omp for schedule(static, 1)
+      for (int l = 0; l < L; ++l) {
+        const float* tl = p.table + (int64_t)l * p.table_size * F;
+        float* gt = grad_table + (int64_t)l * p.table_size * F;
+        const float* gl = gT.data() + (size_t)l * bsize * F;
+        for (int64_t c0 = 0; c0 < nb; c0 += kChunk) {
+          load_points(p, b0 + c0, pts);
+          Cell::locate(pts, p.scale + 3 * l, p.shift + 3 * l, mask, cell);
+          chunk_vertex_grads<Cell, FT>(cell, pts.n, tl, gt, gl + c0 * F, F, F, G, need_x);
+          if (need_x) {
+            Cell::grad_x(cell, G, p.scale + 3 * l, a + c0, a + bsize + c0, a + 2 * bsize + c0);
+          }
+        }
+      }
+      if (need_x) {
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < nb; ++i) {
+          float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f;
+          for (int t = 0; t < nt; ++t) {
+            const float* q = acc.data() + (size_t)t * 3 * bsize;
+            s0 += q[i];
+            s1 += q[bsize + i];
+            s2 += q[2 * bsize + i];
+          }
+          float* out = grad_x + 3 * (b0 + i);
+          out[0] = s0;
+          out[1] = s1;
+          out[2] = s2;
+        }
+      }
+    }
+  }
+}
+
+// Dispatch on the feature count: 1, 2, 4 and 8 get unrolled register accumulators.
+template <class Cell>
+void forward_dispatch(const Problem& p, float* out) {
+  switch (p.n_features) {
+    case 1: forward_impl<Cell, 1>(p, out); break;
+    case 2: forward_impl<Cell, 2>(p, out); break;
+    case 4: forward_impl<Cell, 4>(p, out); break;
+    case 8: forward_impl<Cell, 8>(p, out); break;
+    default: forward_impl<Cell, 0>(p, out); break;
+  }
+}
+
+template <class Cell>
+void backward_dispatch(const Problem& p, const float* g, float* gt, float* gx) {
+  switch (p.n_features) {
+    case 1: backward_impl<Cell, 1>(p, g, gt, gx); break;
+    case 2: backward_impl<Cell, 2>(p, g, gt, gx); break;
+    case 4: backward_impl<Cell, 4>(p, g, gt, gx); break;
+    case 8: backward_impl<Cell, 8>(p, g, gt, gx); break;
+    default: backward_impl<Cell, 0>(p, g, gt, gx); break;
+  }
+}
+
+void permutohedral_forward(const Problem& p, float* out);
+void permutohedral_backward(const Problem& p, const float* grad_out, float* grad_table,
+                            float* grad_x);
+void hashgrid_forward(const Problem& p, float* out);
+void hashgrid_backward(const Problem& p, const float* grad_out, float* grad_table,
+                       float* grad_x);
+
+}  // namespace nis_enc
