@@ -36,6 +36,14 @@ def _conv_bn(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     )
 
 
+def _separable(dim: int) -> nn.Sequential:
+    """Depthwise 3x3 + pointwise 1x1 conv, each with BN + ReLU (cheap at stride 4)."""
+    return nn.Sequential(
+        nn.Conv2d(dim, dim, 3, 1, 1, groups=dim, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True),
+        nn.Conv2d(dim, dim, 1, bias=False), nn.BatchNorm2d(dim), nn.ReLU(inplace=True),
+    )
+
+
 class Backbone(nn.Module):
     """[B, 3, H, W] -> features at strides 4, 8, 16, 32."""
 
@@ -55,12 +63,13 @@ class Backbone(nn.Module):
 
 
 class PixelDecoder(nn.Module):
-    """FPN: backbone features -> mask features [B, D, H/4, W/4] and memories at 32, 16, 8."""
+    """FPN (separable smoothing convs): backbone features -> mask features [B, D, H/4, W/4]
+    and memories at strides 32, 16, 8."""
 
     def __init__(self, channels: tuple[int, ...], dim: int) -> None:
         super().__init__()
         self.lateral = nn.ModuleList(nn.Conv2d(c, dim, 1) for c in channels)
-        self.smooth = nn.ModuleList(_conv_bn(dim, dim) for _ in channels)
+        self.smooth = nn.ModuleList(_separable(dim) for _ in channels)
         self.mask_proj = nn.Conv2d(dim, dim, 1)
 
     def forward(self, feats: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
@@ -144,33 +153,49 @@ class TinyMask2Former(nn.Module):
         self.class_head = nn.Linear(d, cfg.n_classes + 1)
         self.mask_head = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
 
-    def _predict(self, x: torch.Tensor, mask_feat: torch.Tensor, next_size: torch.Size | None):
+    def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queries [B, Q, D] -> class logits [B, Q, C+1] and mask embeddings [B, Q, D]."""
         x = self.norm(x)
-        cls = self.class_head(x)
-        masks = torch.einsum("bqd,bdhw->bqhw", self.mask_head(x), mask_feat)
-        bias = None
-        if next_size is not None:  # masked attention: attend where the mask says foreground
-            m = F.interpolate(masks.detach(), size=next_size, mode="bilinear", align_corners=False)
-            bias = ((m.sigmoid() < 0.5).to(m.dtype) * -1e4).flatten(2)[:, None]  # [B, 1, Q, hw]
-        return cls, masks, bias
+        return self.class_head(x), self.mask_head(x)
 
-    def forward_all(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Predictions (class logits, mask logits) before and after each decoder layer."""
+    @staticmethod
+    def _masks(emb: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """Mask logits [B, Q, h, w] = embeddings [B, Q, D] . features [B, D, h, w]."""
+        b, q = emb.shape[:2]
+        return (emb @ feat.flatten(2)).reshape(b, q, feat.shape[-2], feat.shape[-1])
+
+    @staticmethod
+    def _attention_bias(emb: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """Masked attention: -1e4 where the predicted mask (at the memory's size) is background.
+
+        Bilinear resizing is linear, so resizing the mask features first equals resizing the
+        mask logits (Mask2Former's order) at a fraction of the cost. A query whose mask is
+        empty gets the same bias everywhere, i.e. attends everywhere.
+        """
+        logits = emb.detach() @ feat.flatten(2)  # [B, Q, hw]
+        return ((logits < 0).to(logits.dtype) * -1e4)[:, None]
+
+    def _decode(self, x: torch.Tensor, all_outputs: bool) -> list[tuple[torch.Tensor, torch.Tensor]]:
         mask_feat, mems = self.pixel_decoder(self.backbone(x))
         b = x.shape[0]
         memories = [m.flatten(2).transpose(1, 2) + self.level_embed[i] for i, m in enumerate(mems)]
         positions = [sine_position(m, self.cfg.dim) for m in mems]
+        small = [F.interpolate(mask_feat, size=m.shape[-2:], mode="bilinear", align_corners=False) for m in mems]
         q = self.query_feat.expand(b, -1, -1)
         qpos = self.query_pos.expand(b, -1, -1)
-        cls, masks, bias = self._predict(q, mask_feat, mems[0].shape[-2:])
-        preds = [(cls, masks)]
+        cls, emb = self._heads(q)
+        preds = [(cls, self._masks(emb, mask_feat))] if all_outputs else []
         for i, layer in enumerate(self.layers):
             lvl = i % 3
-            q = layer(q, qpos, memories[lvl], positions[lvl], bias)
-            nxt = mems[(i + 1) % 3].shape[-2:] if i + 1 < len(self.layers) else None
-            cls, masks, bias = self._predict(q, mask_feat, nxt)
-            preds.append((cls, masks))
+            q = layer(q, qpos, memories[lvl], positions[lvl], self._attention_bias(emb, small[lvl]))
+            cls, emb = self._heads(q)
+            if all_outputs or i == len(self.layers) - 1:
+                preds.append((cls, self._masks(emb, mask_feat)))
         return preds
 
+    def forward_all(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Predictions (class logits, mask logits) before and after each decoder layer."""
+        return self._decode(x, all_outputs=True)
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.forward_all(x)[-1]
+        return self._decode(x, all_outputs=False)[-1]

@@ -194,10 +194,9 @@ class OnnxSegmenter:
         image = check_image(image)
         size = image.shape[:2]
         probs = self.model_probabilities(image)
-        full = resize_probabilities(probs, size)
-        labels, confidence = labels_and_confidence(full)
+        labels, confidence = labels_and_confidence(probs, size)
         out = None
         if self.config.return_probabilities:
             d = self.config.probabilities_downsample
-            out = full if d == 1 else resize_probabilities(probs, (max(1, size[0] // d), max(1, size[1] // d)))
+            out = resize_probabilities(probs, (max(1, size[0] // d), max(1, size[1] // d)))
         return SegmentationResult(labels=labels, confidence=confidence, probabilities=out)

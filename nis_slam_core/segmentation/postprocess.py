@@ -86,8 +86,26 @@ def resize_probabilities(probabilities: np.ndarray, size: tuple[int, int]) -> np
     return chunks[0] if len(chunks) == 1 else np.concatenate(chunks, axis=2)
 
 
-def labels_and_confidence(probabilities_hwc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """[H, W, C] probabilities -> labels [H, W] uint16 (argmax) and confidence [H, W] float32."""
-    labels = probabilities_hwc.argmax(axis=2)
-    confidence = np.take_along_axis(probabilities_hwc, labels[..., None], axis=2)[..., 0]
-    return labels.astype(np.uint16), np.clip(confidence, 0.0, 1.0).astype(np.float32)
+def labels_and_confidence(probabilities: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Argmax and max of the probabilities [C, h, w] resized bilinearly to ``size`` (H, W).
+
+    -> labels [H, W] uint16, confidence [H, W] float32 in 0..1. One channel plane at a time
+    (numpy's argmax over a short last axis is several times slower); ties go to the lower id.
+    """
+    c, h, w = probabilities.shape
+    height, width = size
+
+    def plane(i: int) -> np.ndarray:
+        p = probabilities[i]
+        if (h, w) == (height, width):
+            return p
+        return cv2.resize(np.ascontiguousarray(p), (width, height), interpolation=cv2.INTER_LINEAR)
+
+    best = np.array(plane(0), dtype=np.float32, copy=True)
+    labels = np.zeros((height, width), np.uint16)
+    for i in range(1, c):
+        p = plane(i)
+        better = p > best
+        np.copyto(best, p, where=better)
+        np.putmask(labels, better, i)
+    return labels, np.clip(best, 0.0, 1.0, out=best)

@@ -27,7 +27,7 @@ def test_mask2former_hand_computed():
     expected = np.array([[[0.4 / 0.975, 0.425 / 0.7625]], [[0.575 / 0.975, 0.3375 / 0.7625]]])
     assert p.shape == (2, 1, 2) and p.dtype == np.float32
     np.testing.assert_allclose(p, expected, rtol=1e-6)
-    labels, conf = labels_and_confidence(resize_probabilities(p, (1, 2)))
+    labels, conf = labels_and_confidence(p, (1, 2))
     assert labels.dtype == np.uint16 and labels.tolist() == [[1, 0]]
     np.testing.assert_allclose(conf, [[0.575 / 0.975, 0.425 / 0.7625]], rtol=1e-6)
 
@@ -51,6 +51,18 @@ def test_resize_matches_torch_bilinear_and_keeps_sum():
     ref = torch.nn.functional.interpolate(torch.from_numpy(p)[None], size=(24, 28), mode="bilinear", align_corners=False)
     np.testing.assert_allclose(out, ref[0].permute(1, 2, 0).numpy(), atol=1e-5)
     np.testing.assert_allclose(out.sum(-1), 1.0, atol=1e-5)
+
+
+def test_labels_and_confidence_equal_argmax_of_resized():
+    rng = np.random.default_rng(1)
+    p = rng.random((7, 6, 8)).astype(np.float32)
+    p /= p.sum(0, keepdims=True)
+    labels, conf = labels_and_confidence(p, (45, 61))
+    full = resize_probabilities(p, (45, 61))
+    assert (labels == full.argmax(-1)).mean() > 0.999
+    np.testing.assert_allclose(conf, full.max(-1), atol=1e-6)
+    tie = np.full((3, 2, 2), 1 / 3, np.float32)
+    assert labels_and_confidence(tie, (2, 2))[0].tolist() == [[0, 0], [0, 0]]
 
 
 def test_resize_single_channel_and_many_channels():
