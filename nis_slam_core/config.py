@@ -59,12 +59,18 @@ class RenderConfig:
 
 @dataclass
 class LossConfig:
-    """Loss weights lambda_1..6 (paper Sec. Objective Functions)."""
+    """Loss weights lambda_1..6 (paper Sec. Objective Functions).
+
+    The paper lists free space 1e3 and SDF 10; with L_sdf in metres^2 as the paper writes it,
+    that ordering leaves the surface nearly unconstrained (tests/core/test_mapping.py's wall:
+    2.2 cm median depth error) while the swapped pair, which is also Co-SLAM's Replica setting
+    that NIS-SLAM builds on, fits it to 1.7 mm. So the defaults are free space 10, SDF 1000.
+    """
 
     color: float = 5.0
     depth: float = 0.1
-    free_space: float = 1000.0
-    sdf: float = 10.0
+    free_space: float = 10.0
+    sdf: float = 1000.0
     semantic: float = 1.0
     smoothness: float = 1e-6
     fusion_alpha: float = 1.0  # alpha: weight of the multi-view fused target in L_sem

@@ -7,7 +7,8 @@ from nis_slam_core.config import ConfigError, SlamConfig, config_from_dict, load
 
 def test_paper_defaults():
     cfg = SlamConfig()
-    assert (cfg.loss.color, cfg.loss.depth, cfg.loss.free_space, cfg.loss.sdf) == (5.0, 0.1, 1000.0, 10.0)
+    # free space / SDF swapped w.r.t. the paper's text (see LossConfig): Co-SLAM's setting
+    assert (cfg.loss.color, cfg.loss.depth, cfg.loss.free_space, cfg.loss.sdf) == (5.0, 0.1, 10.0, 1000.0)
     assert (cfg.loss.semantic, cfg.loss.smoothness) == (1.0, 1e-6)
     assert cfg.model.truncation == 0.05 and cfg.model.hidden_dim == 32 and cfg.model.latent_dim == 15
     assert cfg.encoding.n_levels == 16 and cfg.encoding.n_features == 2 and cfg.encoding.finest_scale == 0.02
