@@ -169,8 +169,12 @@ class RGBDSequence(Sequence[RGBDFrame]):
         self._undistort_maps = None
         if undistort and intrinsics.has_distortion:
             self._undistort_maps = cv2.initUndistortRectifyMap(
-                intrinsics.K, np.asarray(intrinsics.distortion), None, intrinsics.K,
-                intrinsics.size, cv2.CV_32FC1,
+                intrinsics.K,
+                np.asarray(intrinsics.distortion),
+                None,
+                intrinsics.K,
+                intrinsics.size,
+                cv2.CV_32FC1,
             )
             intrinsics = intrinsics.undistorted()
         self.intrinsics = intrinsics

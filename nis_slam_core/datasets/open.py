@@ -14,9 +14,16 @@ from nis_slam_core.geometry import Intrinsics
 
 READERS: dict[str, type[RGBDSequence]] = {
     cls.kind: cls
-    for cls in (TumSequence, ReplicaSequence, ScanNetSequence, SevenScenesSequence, SyntheticSequence)
+    for cls in (
+        TumSequence,
+        ReplicaSequence,
+        ScanNetSequence,
+        SevenScenesSequence,
+        SyntheticSequence,
+    )
 }
-"""Reader class per kind: ``"tum"``, ``"replica"``, ``"scannet"``, ``"7scenes"``, ``"synthetic"``."""
+"""Reader class per kind: ``"tum"``, ``"replica"``, ``"scannet"``, ``"7scenes"``,
+``"synthetic"``."""
 
 
 def _kind_of(path: Path) -> str | None:

@@ -65,9 +65,7 @@ class ReplicaSequence(RGBDSequence):
     ) -> None:
         root = require_dir(root)
         results = require_dir(root / "results")
-        ids = sorted(
-            int(m.group(1)) for p in results.iterdir() if (m := _FRAME_RE.match(p.name))
-        )
+        ids = sorted(int(m.group(1)) for p in results.iterdir() if (m := _FRAME_RE.match(p.name)))
         if not ids:
             raise FileNotFoundError(f"no results/frame%06d.jpg images in {root}")
         if ids != list(range(len(ids))):

@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 
 from nis_slam_core.datasets.base import (
-    DatasetError,
     PathLike,
     RGBDSequence,
     log,
@@ -53,7 +52,9 @@ class ScanNetSequence(RGBDSequence):
         root = require_dir(root)
         for sub in ("color", "depth", "pose"):
             require_dir(root / sub)
-        ids = sorted(int(m.group(1)) for p in (root / "depth").iterdir() if (m := _ID_RE.match(p.name)))
+        ids = sorted(
+            int(m.group(1)) for p in (root / "depth").iterdir() if (m := _ID_RE.match(p.name))
+        )
         if not ids:
             raise FileNotFoundError(f"no depth/%d.png images in {root}")
         colors = []
@@ -75,7 +76,9 @@ class ScanNetSequence(RGBDSequence):
         self.color_intrinsics = None
         if color_file.is_file():
             ch, cw = read_color(colors[0]).shape[:2]
-            self.color_intrinsics = Intrinsics.from_matrix(read_matrix_file(color_file, (4, 4)), cw, ch)
+            self.color_intrinsics = Intrinsics.from_matrix(
+                read_matrix_file(color_file, (4, 4)), cw, ch
+            )
         if intrinsics is None:
             if depth_file.is_file():
                 intrinsics = Intrinsics.from_matrix(read_matrix_file(depth_file, (4, 4)), w, h)

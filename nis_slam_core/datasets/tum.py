@@ -33,7 +33,9 @@ TUM_MAX_DT = 0.02
 
 FREIBURG_INTRINSICS: dict[int, Intrinsics] = {
     1: Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
-    2: Intrinsics(520.9, 521.0, 325.1, 249.7, 640, 480, (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
+    2: Intrinsics(
+        520.9, 521.0, 325.1, 249.7, 640, 480, (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)
+    ),
     3: Intrinsics(535.4, 539.2, 320.1, 247.6, 640, 480),
 }
 """TUM's published per-camera calibration (colour camera; fr3 images are pre-undistorted)."""
@@ -194,7 +196,9 @@ class TumSequence(RGBDSequence):
         self.freiburg = freiburg_camera(root)
         if intrinsics is None:
             if self.freiburg is None:
-                log.warning("%s: no Freiburg camera in the folder name; ROS default intrinsics", root)
+                log.warning(
+                    "%s: no Freiburg camera in the folder name; ROS default intrinsics", root
+                )
             intrinsics = FREIBURG_INTRINSICS.get(self.freiburg, TUM_DEFAULT_INTRINSICS)
         super().__init__(
             root,

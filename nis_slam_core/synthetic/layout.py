@@ -200,14 +200,24 @@ class _Builder:
         if fp[0] < -lx / 2 or fp[1] < -ly / 2 or fp[2] > lx / 2 or fp[3] > ly / 2:
             return False
         for o in self.footprints:
-            if fp[0] < o[2] + margin and o[0] < fp[2] + margin and fp[1] < o[3] + margin and o[1] < fp[3] + margin:
+            if (
+                fp[0] < o[2] + margin
+                and o[0] < fp[2] + margin
+                and fp[1] < o[3] + margin
+                and o[1] < fp[3] + margin
+            ):
                 return False
         return True
 
     def wall_free(self, slot: _WallSlot, margin: float = 0.1) -> bool:
         return all(
-            not (o.wall == slot.wall and slot.s0 < o.s1 + margin and o.s0 < slot.s1 + margin
-                 and slot.z0 < o.z1 and o.z0 < slot.z1)
+            not (
+                o.wall == slot.wall
+                and slot.s0 < o.s1 + margin
+                and o.s0 < slot.s1 + margin
+                and slot.z0 < o.z1
+                and o.z0 < slot.z1
+            )
             for o in self.wall_slots
         )
 
@@ -232,8 +242,11 @@ class _Builder:
         lx, ly, _ = self.size
         for _ in range(tries):
             yaw = float(self.rng.uniform(-yaw_range, yaw_range))
-            pos = [self.rng.uniform(-lx / 2 + 0.5, lx / 2 - 0.5),
-                   self.rng.uniform(-ly / 2 + 0.5, ly / 2 - 0.5), 0.0]
+            pos = [
+                self.rng.uniform(-lx / 2 + 0.5, lx / 2 - 0.5),
+                self.rng.uniform(-ly / 2 + 0.5, ly / 2 - 0.5),
+                0.0,
+            ]
             frame = _frame(yaw, pos)
             fp = _footprint(frame, half_x, half_y)
             if self.fits(fp, 0.3):
@@ -264,8 +277,11 @@ def _room(b: _Builder) -> None:
         "wall_3": [[x0, y1, 0], [x0, y1, lz], [x0, y0, lz], [x0, y0, 0]],
     }
     faces = np.array([[0, 1, 2], [0, 2, 3]])
-    floor_mat = (b.material("planks", _hue(b.rng, 0.25, 0.9), 1.2) if b.rng.random() < 0.6
-                 else b.material("tiles", _pale(b.rng), 1.5))
+    floor_mat = (
+        b.material("planks", _hue(b.rng, 0.25, 0.9), 1.2)
+        if b.rng.random() < 0.6
+        else b.material("tiles", _pale(b.rng), 1.5)
+    )
     ceil_mat = b.material("plaster", (0.97, 0.97, 0.95), 2.5)
     wall_tint = _pale(b.rng)
     for name, q in quads.items():
@@ -296,10 +312,24 @@ def _door(b: _Builder) -> None:
     metal = b.material("metal", (0.8, 0.8, 0.82), 0.3)
     pieces = [
         ("leaf", _box([0, t / 2 - EMBED, (h - EMBED) / 2], [w, t, h + EMBED]), wood, None),
-        ("frame_l", _box([-w / 2 - 0.04, 0.025 - EMBED, (h + 0.08 - EMBED) / 2], [0.08, 0.05, h + 0.08 + EMBED]),
-         wood, None),
-        ("frame_r", _box([w / 2 + 0.04, 0.025 - EMBED, (h + 0.08 - EMBED) / 2], [0.08, 0.05, h + 0.08 + EMBED]),
-         wood, None),
+        (
+            "frame_l",
+            _box(
+                [-w / 2 - 0.04, 0.025 - EMBED, (h + 0.08 - EMBED) / 2],
+                [0.08, 0.05, h + 0.08 + EMBED],
+            ),
+            wood,
+            None,
+        ),
+        (
+            "frame_r",
+            _box(
+                [w / 2 + 0.04, 0.025 - EMBED, (h + 0.08 - EMBED) / 2],
+                [0.08, 0.05, h + 0.08 + EMBED],
+            ),
+            wood,
+            None,
+        ),
         ("frame_t", _box([0, 0.025 - EMBED, h + 0.04], [w, 0.05, 0.08]), wood, None),
         ("handle", _box([w / 2 - 0.1, t + 0.03, 1.0], [0.12, 0.04, 0.03]), metal, None),
     ]
@@ -320,15 +350,31 @@ def _sofa(b: _Builder, index: int) -> np.ndarray | None:
     pieces = [
         ("base", _box([0, 0, base_h / 2 - EMBED], [W, D, base_h]), fabric, None),
         ("back", _box([0, -D / 2 + back_d / 2, base_h + 0.22], [W, back_d, 0.44]), fabric, None),
-        ("arm_l", _box([-W / 2 + arm / 2, back_d / 2, base_h + 0.1], [arm, D - back_d, 0.2]), fabric, None),
-        ("arm_r", _box([W / 2 - arm / 2, back_d / 2, base_h + 0.1], [arm, D - back_d, 0.2]), fabric, None),
+        (
+            "arm_l",
+            _box([-W / 2 + arm / 2, back_d / 2, base_h + 0.1], [arm, D - back_d, 0.2]),
+            fabric,
+            None,
+        ),
+        (
+            "arm_r",
+            _box([W / 2 - arm / 2, back_d / 2, base_h + 0.1], [arm, D - back_d, 0.2]),
+            fabric,
+            None,
+        ),
     ]
     n_c = 2 if W < 2.0 else 3
     cw = (W - 2 * arm) / n_c
     for k in range(n_c):
         x = -W / 2 + arm + cw * (k + 0.5)
-        pieces.append((f"cushion_{k}", _box([x, back_d / 2 + 0.01, base_h + 0.05],
-                                            [cw - 0.02, D - back_d - 0.04, 0.1]), cushion, None))
+        pieces.append(
+            (
+                f"cushion_{k}",
+                _box([x, back_d / 2 + 0.01, base_h + 0.05], [cw - 0.02, D - back_d - 0.04, 0.1]),
+                cushion,
+                None,
+            )
+        )
     b.add_object("sofa", f"sofa_{index}", frame, pieces)
     b.interest.append(frame[:3, 3] + np.array([0, 0, 0.6]))
     return frame
@@ -376,7 +422,10 @@ def _dining_group(b: _Builder, n_chairs: list[int]) -> None:
     if frame is None:
         return
     _table(b, frame, W, D, H, sum(1 for i in b.instances if i[1] == CLASS_IDS["table"]), round_top)
-    mats = (b.material("wood", _hue(b.rng, 0.3, 0.8), 1.0), b.material("metal", (0.35, 0.35, 0.38), 0.5))
+    mats = (
+        b.material("wood", _hue(b.rng, 0.3, 0.8), 1.0),
+        b.material("metal", (0.35, 0.35, 0.38), 0.5),
+    )
     per_side = 2 if W >= 1.3 and not round_top else 1
     for side in (-1, 1):
         for k in range(per_side):
@@ -397,8 +446,11 @@ def _cabinet(b: _Builder, index: int) -> None:
     frame = b.place_against_wall(W, D, H)
     if frame is None:
         return
-    body = (b.material("wood", _hue(b.rng, 0.3, b.rng.uniform(0.55, 0.95)), 1.0) if b.rng.random() < 0.6
-            else b.material("plaster", _hue(b.rng, 0.25, 0.9), 1.0))
+    body = (
+        b.material("wood", _hue(b.rng, 0.3, b.rng.uniform(0.55, 0.95)), 1.0)
+        if b.rng.random() < 0.6
+        else b.material("plaster", _hue(b.rng, 0.25, 0.9), 1.0)
+    )
     name = f"cabinet_{index}"
     t = 0.02
     if shelf:
@@ -406,14 +458,28 @@ def _cabinet(b: _Builder, index: int) -> None:
         pieces = [
             ("side_l", _box([-W / 2 + t / 2, 0, H / 2 - EMBED / 2], [t, D, H + EMBED]), body, None),
             ("side_r", _box([W / 2 - t / 2, 0, H / 2 - EMBED / 2], [t, D, H + EMBED]), body, None),
-            ("back", _box([0, -D / 2 + t / 2, H / 2 - EMBED / 2], [W - 2 * t, t, H + EMBED]), body, None),
+            (
+                "back",
+                _box([0, -D / 2 + t / 2, H / 2 - EMBED / 2], [W - 2 * t, t, H + EMBED]),
+                body,
+                None,
+            ),
             ("top", _box([0, t / 2, H - t / 2], [W - 2 * t, D - t, t]), body, None),
         ]
         levels = np.linspace(0.0, H - t, n_sh + 1)[:-1]
         books = b.material("books", (1.0, 1.0, 1.0), 0.6, unique=True)
         for k, z in enumerate(levels):
-            pieces.append((f"shelf_{k}", _box([0, t / 2, z + t / 2 - (EMBED if k == 0 else 0)],
-                                              [W - 2 * t, D - t, t + (EMBED if k == 0 else 0)]), body, None))
+            pieces.append(
+                (
+                    f"shelf_{k}",
+                    _box(
+                        [0, t / 2, z + t / 2 - (EMBED if k == 0 else 0)],
+                        [W - 2 * t, D - t, t + (EMBED if k == 0 else 0)],
+                    ),
+                    body,
+                    None,
+                )
+            )
             gap = (levels[1] - levels[0]) if n_sh > 1 else H
             # a row of books on the shelf, with gaps
             x = -W / 2 + t + 0.01
@@ -422,9 +488,14 @@ def _cabinet(b: _Builder, index: int) -> None:
                 if b.rng.random() < 0.8 and x + bw < W / 2 - t:
                     bh = float(b.rng.uniform(0.5, 0.85) * (gap - t))
                     bd = float(b.rng.uniform(0.6, 0.9) * (D - t))
-                    pieces.append((f"book_{k}_{len(pieces)}",
-                                   _box([x + bw / 2, -D / 2 + t + bd / 2, z + t + bh / 2], [bw, bd, bh]),
-                                   books, "box"))
+                    pieces.append(
+                        (
+                            f"book_{k}_{len(pieces)}",
+                            _box([x + bw / 2, -D / 2 + t + bd / 2, z + t + bh / 2], [bw, bd, bh]),
+                            books,
+                            "box",
+                        )
+                    )
                 x += bw + (0.0 if b.rng.random() < 0.85 else float(b.rng.uniform(0.05, 0.2)))
     else:
         metal = b.material("metal", (0.75, 0.75, 0.78), 0.3)
@@ -433,10 +504,18 @@ def _cabinet(b: _Builder, index: int) -> None:
         dw = W / n_doors
         for k in range(n_doors):
             x = -W / 2 + dw * (k + 0.5)
-            pieces.append((f"door_{k}", _box([x, D / 2 + 0.005, H / 2 + 0.02], [dw - 0.02, 0.012, H - 0.08]),
-                           body, None))
+            pieces.append(
+                (
+                    f"door_{k}",
+                    _box([x, D / 2 + 0.005, H / 2 + 0.02], [dw - 0.02, 0.012, H - 0.08]),
+                    body,
+                    None,
+                )
+            )
             hx = x + (dw / 2 - 0.06) * (1 if k == 0 and n_doors == 2 else -1)
-            pieces.append((f"handle_{k}", _box([hx, D / 2 + 0.025, H * 0.6], [0.02, 0.02, 0.15]), metal, None))
+            pieces.append(
+                (f"handle_{k}", _box([hx, D / 2 + 0.025, H * 0.6], [0.02, 0.02, 0.15]), metal, None)
+            )
     b.add_object("cabinet", name, frame, pieces)
     b.add_surface(frame, W / 2 - 0.08, D / 2 - 0.08, H)
     b.interest.append(frame[:3, 3] + np.array([0, 0, H / 2]))
@@ -452,7 +531,12 @@ def _floor_lamp(b: _Builder, index: int) -> None:
     pieces = [
         ("base", _cylinder([0, 0, -EMBED], 0.16, 0.03 + EMBED), metal, None),
         ("pole", _cylinder([0, 0, 0.03], 0.012, pole_h, sections=12), metal, None),
-        ("shade", _cylinder([0, 0, 0.03 + pole_h - 0.1], 0.22, 0.3, top_radius=0.14, sections=32), shade, None),
+        (
+            "shade",
+            _cylinder([0, 0, 0.03 + pole_h - 0.1], 0.22, 0.3, top_radius=0.14, sections=32),
+            shade,
+            None,
+        ),
     ]
     b.add_object("lamp", f"lamp_{index}", frame, pieces)
     b.interest.append(frame[:3, 3] + np.array([0, 0, pole_h]))
@@ -471,14 +555,26 @@ def _boxes_on_floor(b: _Builder, count: int, index: list[int]) -> None:
     cardboard = b.material("cardboard", _hue(b.rng, 0.3, 0.85), 0.6)
     for _ in range(count):
         w, d, h = b.rng.uniform(0.25, 0.6, 3)
-        frame = b.place_against_wall(w, d, h) if b.rng.random() < 0.6 else b.place_free(w / 2, d / 2, math.pi)
+        frame = (
+            b.place_against_wall(w, d, h)
+            if b.rng.random() < 0.6
+            else b.place_free(w / 2, d / 2, math.pi)
+        )
         if frame is None:
             continue
-        mat = Material(cardboard.texture, _hue(b.rng, 0.3, 0.85), 0.6, tuple(float(x) for x in b.rng.random(2)))
+        mat = Material(
+            cardboard.texture, _hue(b.rng, 0.3, 0.85), 0.6, tuple(float(x) for x in b.rng.random(2))
+        )
         pieces = [("box", _box([0, 0, h / 2 - EMBED / 2], [w, d, h + EMBED]), mat, None)]
         if b.rng.random() < 0.4:  # a smaller box stacked on top
-            w2, d2, h2 = w * b.rng.uniform(0.5, 0.9), d * b.rng.uniform(0.5, 0.9), b.rng.uniform(0.1, 0.3)
-            pieces.append(("top_box", _box([0, 0, h + h2 / 2 - EMBED / 2], [w2, d2, h2 + EMBED]), mat, None))
+            w2, d2, h2 = (
+                w * b.rng.uniform(0.5, 0.9),
+                d * b.rng.uniform(0.5, 0.9),
+                b.rng.uniform(0.1, 0.3),
+            )
+            pieces.append(
+                ("top_box", _box([0, 0, h + h2 / 2 - EMBED / 2], [w2, d2, h2 + EMBED]), mat, None)
+            )
         b.add_object("box", f"box_{index[0]}", frame, pieces)
         b.interest.append(frame[:3, 3] + np.array([0, 0, h]))
         index[0] += 1
@@ -496,8 +592,13 @@ def _objects_on_surfaces(b: _Builder, index: list[int]) -> None:
                 x = b.rng.uniform(-hx + w / 2, hx - w / 2) if hx > w / 2 else 0.0
                 y = b.rng.uniform(-hy + d / 2, hy - d / 2) if hy > d / 2 else 0.0
                 r = np.array([x - w / 2, y - d / 2, x + w / 2, y + d / 2])
-                if all(r[0] > o[2] + 0.03 or o[0] > r[2] + 0.03 or r[1] > o[3] + 0.03 or o[1] > r[3] + 0.03
-                       for o in placed):
+                if all(
+                    r[0] > o[2] + 0.03
+                    or o[0] > r[2] + 0.03
+                    or r[1] > o[3] + 0.03
+                    or o[1] > r[3] + 0.03
+                    for o in placed
+                ):
                     break
             else:
                 continue
@@ -562,7 +663,6 @@ def build_scene(
     area = lx * ly
     n_sofa = 1 if area < 30 else 2
     sofa_frames = [f for f in (_sofa(b, i) for i in range(n_sofa)) if f is not None]
-    n_tables = [0]
     for f in sofa_frames:  # a coffee table in front of each sofa
         W, D, H = b.rng.uniform(0.8, 1.2), b.rng.uniform(0.45, 0.6), b.rng.uniform(0.38, 0.45)
         local = _frame(0.0, [0.0, 0.45 + D / 2 + 0.45, 0.0])

@@ -83,10 +83,15 @@ class Renderer:
         t = np.stack([p.frame[:3, 3] for p in parts])[owner]
         axis = np.argmax(np.abs(np.einsum("fji,fj->fi", R, self.face_normal)), axis=1)
         cols = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # (F, 2) object axes for (u, v)
-        A = np.take_along_axis(R, cols[:, None, :], axis=2).transpose(0, 2, 1) / period[:, None, None]
+        A = (
+            np.take_along_axis(R, cols[:, None, :], axis=2).transpose(0, 2, 1)
+            / period[:, None, None]
+        )
         offset = np.array([p.material.offset for p in parts])[owner]
         b = np.mod(offset - np.einsum("fij,fj->fi", A, t), 1.0)  # whole tiles dropped
-        self._uv_coef = [np.ascontiguousarray(A[:, r, c], dtype=np.float32) for r in range(2) for c in range(3)]
+        self._uv_coef = [
+            np.ascontiguousarray(A[:, r, c], dtype=np.float32) for r in range(2) for c in range(3)
+        ]
         self._uv_off = [np.ascontiguousarray(b[:, r], dtype=np.float32) for r in range(2)]
         dirs = ray_directions_grid(intrinsics).reshape(-1, 3)
         self._dcx, self._dcy = dirs[:, 0].copy(), dirs[:, 1].copy()
@@ -140,14 +145,9 @@ class Renderer:
         rgb *= self._shading(p, n)[:, None]
         return np.clip(rgb, 0.0, 1.0, out=rgb)
 
-    def shading(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """View-independent Lambertian shading factor (N,) float32 at ``points`` (N, 3) with
-        unit ``normals`` (N, 3)."""
-        p = [np.asarray(points[:, i], np.float32) for i in range(3)]
-        n = [np.asarray(normals[:, i], np.float32) for i in range(3)]
-        return self._shading(p, n)
-
     def _shading(self, p, n) -> np.ndarray:
+        """View-independent Lambertian shading factor (N,) float32 at points ``p`` with unit
+        normals ``n`` (3 arrays (N,) each)."""
         total = np.zeros(len(p[0]), np.float32)
         for light in self.scene.lights.astype(np.float32):
             d = [light[i] - p[i] for i in range(3)]
@@ -195,6 +195,9 @@ class Renderer:
         cos_img = np.zeros(size)
         cos_img[idx] = cos_abs
         return RenderedView(
-            color.reshape(*shape, 3), depth.reshape(shape), labels.reshape(shape),
-            face.reshape(shape), cos_img.reshape(shape),
+            color.reshape(*shape, 3),
+            depth.reshape(shape),
+            labels.reshape(shape),
+            face.reshape(shape),
+            cos_img.reshape(shape),
         )

@@ -106,7 +106,11 @@ def _fabric(rng, s):
 
 
 def _metal(rng, s):
-    g = 0.70 + 0.10 * fourier_noise(rng, s, 3, beta=1.0, aniso=30.0) + 0.05 * fourier_noise(rng, s, 60)
+    g = (
+        0.70
+        + 0.10 * fourier_noise(rng, s, 3, beta=1.0, aniso=30.0)
+        + 0.05 * fourier_noise(rng, s, 60)
+    )
     return _grey(g)
 
 

@@ -58,7 +58,9 @@ def clearance(points: np.ndarray, scene: Scene, aabbs: np.ndarray | None = None)
     return out
 
 
-def _smooth_noise(rng: np.random.Generator, t: np.ndarray, dims: int, freqs=(0.5, 4.0)) -> np.ndarray:
+def _smooth_noise(
+    rng: np.random.Generator, t: np.ndarray, dims: int, freqs=(0.5, 4.0)
+) -> np.ndarray:
     """Sum of sinusoids with random frequencies/phases, (len(t), dims), unit-ish amplitude."""
     out = np.zeros((len(t), dims))
     for _ in range(4):
@@ -82,8 +84,13 @@ def _waypoints(rng, scene: Scene, params: TrajectoryParams, count: int, aabbs) -
             p = pts[-1] + np.array([step * np.cos(ang), step * np.sin(ang), 0.0])
             p[2] = rng.uniform(*params.height_range)
         else:
-            p = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]),
-                          rng.uniform(*params.height_range)])
+            p = np.array(
+                [
+                    rng.uniform(lo[0], hi[0]),
+                    rng.uniform(lo[1], hi[1]),
+                    rng.uniform(*params.height_range),
+                ]
+            )
         if clearance(p[None], scene, aabbs)[0] < CLEARANCE + 0.15:
             continue
         if pts:  # the straight segment must be free as well

@@ -71,5 +71,7 @@ def dsutil():
     from types import SimpleNamespace
 
     return SimpleNamespace(
-        write_color=write_color, write_depth=write_depth, reprojection_residual=reprojection_residual
+        write_color=write_color,
+        write_depth=write_depth,
+        reprojection_residual=reprojection_residual,
     )

@@ -25,7 +25,11 @@ def test_fr2_desk_intrinsics_scale_and_pose_association(fr2_desk: Path):
     assert len(seq) == 50 and seq.freiburg == 2 and seq.dropped_frames == 0
     assert seq.intrinsics == FREIBURG_INTRINSICS[2]
     assert (seq.intrinsics.fx, seq.intrinsics.fy, seq.intrinsics.cx, seq.intrinsics.cy) == (
-        520.9, 521.0, 325.1, 249.7)
+        520.9,
+        521.0,
+        325.1,
+        249.7,
+    )
     assert seq.depth_scale == 5000.0
     assert seq.timestamps[0] == pytest.approx(1311868164.363181)
     assert np.all(np.diff(seq.timestamps) > 0)
@@ -37,8 +41,10 @@ def test_fr2_desk_intrinsics_scale_and_pose_association(fr2_desk: Path):
         np.testing.assert_allclose(seq.poses_gt[i], gt_T[k])
     # first groundtruth row; pose_to_tum returns the qw >= 0 sign of the same rotation
     np.testing.assert_allclose(
-        g.pose_to_tum(seq.poses_gt[0]), [-0.1546, -1.4445, 1.4773, -0.6529, 0.5483, -0.3248, 0.4095],
-        atol=2e-4)
+        g.pose_to_tum(seq.poses_gt[0]),
+        [-0.1546, -1.4445, 1.4773, -0.6529, 0.5483, -0.3248, 0.4095],
+        atol=2e-4,
+    )
     f = seq[3]
     assert f.index == 3 and f.color.shape == (480, 640, 3) and f.color.dtype == np.uint8
     assert f.depth.shape == (480, 640) and f.depth.dtype == np.float32

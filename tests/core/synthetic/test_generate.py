@@ -47,7 +47,9 @@ def test_deterministic_per_seed(tmp_path: Path):
     a = generate_scene(tmp_path / "a", seed=11, **kw).path
     b = generate_scene(tmp_path / "b", seed=11, **kw).path
     c = generate_scene(tmp_path / "c", seed=12, **kw).path
-    files = [p.relative_to(a) for p in sorted(a.rglob("*")) if p.is_file() and p.name != "README.md"]
+    files = [
+        p.relative_to(a) for p in sorted(a.rglob("*")) if p.is_file() and p.name != "README.md"
+    ]
     assert len(files) == 3 * 4 + 4
     for rel in files:
         if rel.name == "scene.yaml":  # holds the folder name
@@ -67,9 +69,11 @@ def point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     inside = np.ones(len(p), bool)
     for u, v in ((a, b), (b, c), (c, a)):
         inside &= np.einsum("ij,ij->i", np.cross(v - u, q - u), n) >= 0
+
     def seg(u, v):
         t = np.clip(np.einsum("ij,ij->i", p - u, v - u) / np.einsum("ij,ij->i", v - u, v - u), 0, 1)
         return np.linalg.norm(p - (u + t[:, None] * (v - u)), axis=1)
+
     edge = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
     return np.where(inside, np.abs(plane), edge)
 
@@ -129,7 +133,10 @@ def test_colour_is_view_consistent(small_scene):
     ok[ok] &= np.abs(f1.depth[vi[ok], ui[ok]] - z[ok]) < 0.005  # visible in both
     # compare at pixels that land near pixel centres, away from label edges
     near = np.hypot(uv[:, 0] - ui, uv[:, 1] - vi) < 0.2
-    same = f0.labels_gt.reshape(-1) == f1.labels_gt[np.clip(vi, 0, K.height - 1), np.clip(ui, 0, K.width - 1)]
+    same = (
+        f0.labels_gt.reshape(-1)
+        == f1.labels_gt[np.clip(vi, 0, K.height - 1), np.clip(ui, 0, K.width - 1)]
+    )
     sel = ok & near & same
     assert sel.sum() > 200
     diff = np.abs(f0.color.reshape(-1, 3)[sel].astype(int) - f1.color[vi[sel], ui[sel]].astype(int))

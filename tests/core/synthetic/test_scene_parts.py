@@ -42,6 +42,14 @@ def test_render_depth_is_exact_against_the_floor_plane():
         np.testing.assert_allclose(view.depth[floor], 1.4, atol=1e-9)
         assert np.all(view.depth[~floor] < 1.4)  # everything else stands on the floor
         assert np.all(view.face >= 0) and view.color.dtype == np.uint8
+    # cast() gives the same hits and distances for arbitrary rays
+    T = g.make_pose(R, [0.5, 0.5, 1.4])
+    view = r.render(T)
+    v, u = np.mgrid[0:60:7, 0:80:9]
+    o, d = g.camera_rays_world(T, g.ray_directions(K, u.ravel(), v.ravel()))
+    t, face = r.cast(o, d)
+    np.testing.assert_array_equal(face, view.face[v.ravel(), u.ravel()])
+    np.testing.assert_allclose(t, view.depth[v.ravel(), u.ravel()], atol=1e-9)
 
 
 def test_textures_tile_and_sample_consistently():
