@@ -37,7 +37,7 @@ import math
 import torch
 from torch import nn
 
-from nis_slam_core.encoding._build import kernel_applies, load_extension, resolve_backend
+from nis_slam_core.encoding._kernels import kernel_applies, load_extension, resolve_backend
 
 _MAX_LOG2_TABLE = 24
 _P1 = 2654435761
@@ -212,7 +212,7 @@ class PermutohedralEncoding(nn.Module):
         self.n_levels = n_levels
         self.n_features = n_features
         self.out_dim = n_levels * n_features
-        self.backend = "reference" if resolve_backend(backend) is None else "compiled"
+        self.backend = resolve_backend(backend)
         gen = torch.Generator().manual_seed(seed)
         table = (torch.rand(n_levels, 1 << log2_hashmap_size, n_features, generator=gen) * 2 - 1)
         self.table = nn.Parameter(table * 1e-4)

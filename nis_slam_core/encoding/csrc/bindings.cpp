@@ -12,7 +12,7 @@
 namespace {
 
 // The marker lets the loader check, without importing, that this binary was built from the
-// current sources (see _build.py).
+// current sources (see _kernels.py).
 const char kBuildId[] = "NIS_ENC_BUILD_ID=" NIS_ENC_STR(NIS_ENC_BUILD_ID) ";";
 
 void check_f32_cpu(const at::Tensor& t, const char* name) {
