@@ -34,11 +34,15 @@ VOID = 255
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings; training stops at ``steps`` or ``time_budget_s``, whichever first
-    (the learning-rate schedule follows whichever is further along)."""
+    """Optimisation settings. Training stops at ``steps``, at ``cpu_budget_s`` seconds of this
+    process's CPU time (all threads together: 1680 = 14 min on 2 threads) or at
+    ``wall_budget_s``, whichever comes first; the cosine learning-rate schedule follows
+    whichever is furthest along. CPU time, unlike wall time, does not stretch when other
+    processes share the cores."""
 
     steps: int = 4000
-    time_budget_s: float = 840.0
+    cpu_budget_s: float = 1680.0
+    wall_budget_s: float = 2400.0
     batch_size: int = 8
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -50,26 +54,33 @@ class TrainConfig:
     dice_weight: float = 5.0
     semantic_weight: float = 1.0
     no_object_weight: float = 0.1
-    zoom_max: float = 1.6  # random zoom-in crop factor in [1, zoom_max]
+    crop: tuple[int, int] = (192, 256)  # (h, w) of the training crops
+    scale_range: tuple[float, float] = (0.8, 1.6)  # random rescale of the frame before cropping
     log_every: int = 50
 
 
 # --- data ------------------------------------------------------------------------------
 def augment(
-    image: np.ndarray, labels: np.ndarray, rng: np.random.Generator, zoom_max: float = 1.6
+    image: np.ndarray,
+    labels: np.ndarray,
+    rng: np.random.Generator,
+    crop: tuple[int, int],
+    scale_range: tuple[float, float] = (0.8, 1.6),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Random flip, zoom-in crop (resized back to the frame size) and colour jitter.
+    """Random flip, rescale + crop to ``crop`` (h, w) and colour jitter.
 
-    image [H, W, 3] uint8, labels [H, W] uint8 -> same shapes and dtypes.
+    image [H, W, 3] uint8, labels [H, W] uint8 -> [h, w, 3] uint8, [h, w] uint8. The source
+    window is ``crop / scale`` (clamped to the frame), resized to ``crop``.
     """
     h, w = labels.shape
     if rng.random() < 0.5:
         image, labels = image[:, ::-1], labels[:, ::-1]
-    s = rng.uniform(1.0, zoom_max)
-    ch, cw = int(round(h / s)), int(round(w / s))
+    s = rng.uniform(*scale_range)
+    ch, cw = min(h, int(round(crop[0] / s))), min(w, int(round(crop[1] / s)))
     y0, x0 = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
-    image = cv2.resize(np.ascontiguousarray(image[y0 : y0 + ch, x0 : x0 + cw]), (w, h), interpolation=cv2.INTER_LINEAR)
-    labels = cv2.resize(np.ascontiguousarray(labels[y0 : y0 + ch, x0 : x0 + cw]), (w, h), interpolation=cv2.INTER_NEAREST)
+    size = (crop[1], crop[0])
+    image = cv2.resize(np.ascontiguousarray(image[y0 : y0 + ch, x0 : x0 + cw]), size, interpolation=cv2.INTER_LINEAR)
+    labels = cv2.resize(np.ascontiguousarray(labels[y0 : y0 + ch, x0 : x0 + cw]), size, interpolation=cv2.INTER_NEAREST)
     x = image.astype(np.float32)
     gain = rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, size=3)
     mean = x.mean()
@@ -104,15 +115,15 @@ def semantic_probabilities(class_logits: torch.Tensor, mask_logits: torch.Tensor
     return scores / scores.sum(1, keepdim=True).clamp_min(1e-12)
 
 
-def _pairwise_costs(logits: torch.Tensor, targets: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """logits [Q, N], soft targets [T, N], pixel weights [N] -> BCE and dice costs [Q, T]."""
-    wsum = weight.sum().clamp_min(1e-6)
-    pos = F.softplus(-logits) * weight
-    neg = F.softplus(logits) * weight
-    bce = (pos @ targets.T + neg @ (1 - targets).T) / wsum
-    p = logits.sigmoid() * weight
-    tw = targets * weight
-    dice = 1 - (2 * p @ targets.T + 1) / (p.sum(-1)[:, None] + tw.sum(-1)[None] + 1)
+def _match_costs(logits: torch.Tensor, targets: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairwise costs of mask logits [B, Q, N] against soft targets [B, C, N] with pixel
+    weights [B, N]: weighted BCE and dice, each [B, Q, C]."""
+    w = weight[:, None]
+    wsum = weight.sum(-1).clamp_min(1e-6)[:, None, None]
+    t_t = targets.transpose(1, 2)
+    bce = ((F.softplus(-logits) * w) @ t_t + (F.softplus(logits) * w) @ (1 - t_t)) / wsum
+    p = logits.sigmoid() * w
+    dice = 1 - (2 * p @ t_t + 1) / (p.sum(-1)[..., None] + (targets * w).sum(-1)[:, None] + 1)
     return bce, dice
 
 
@@ -127,31 +138,37 @@ def set_loss(
     class-area fractions [B, C, h, w] with valid fractions [B, h, w]."""
     b, q, c1 = class_logits.shape
     n_classes = c1 - 1
-    cls_target = torch.full((b, q), n_classes, dtype=torch.long)
-    bce_terms, dice_terms = [], []
+    logits = mask_logits.flatten(2)  # [B, Q, N]
+    w = vfrac.flatten(1)  # [B, N]
+    area = frac.flatten(2)
+    tgt = area / w.clamp_min(1e-6)[:, None]  # class share of the valid pixels, [B, C, N]
+    present = area.sum(-1) > 0  # [B, C]
+    with torch.no_grad():
+        bce, dice = _match_costs(logits, tgt, w)
+        prob = class_logits.softmax(-1)[..., :n_classes]
+        cost = -cfg.class_weight * prob + cfg.mask_weight * bce + cfg.dice_weight * dice
+    bi, qi, ti = [], [], []
     for i in range(b):
-        present = torch.nonzero(frac[i].flatten(1).sum(1) > 0).flatten()
-        if present.numel() == 0:
+        cols = torch.nonzero(present[i]).flatten()
+        if cols.numel() == 0:
             continue
-        logits = mask_logits[i].flatten(1)
-        tgt = frac[i, present].flatten(1) / vfrac[i].flatten().clamp_min(1e-6)[None]
-        w = vfrac[i].flatten()
-        with torch.no_grad():
-            bce, dice = _pairwise_costs(logits, tgt, w)
-            prob = class_logits[i].softmax(-1)[:, present]
-            cost = cfg.class_weight * -prob + cfg.mask_weight * bce + cfg.dice_weight * dice
-            rows, cols = linear_sum_assignment(cost.numpy())
-        rows_t, cols_t = torch.from_numpy(rows), torch.from_numpy(cols)
-        cls_target[i, rows_t] = present[cols_t]
-        bce_m, dice_m = _pairwise_costs(logits[rows_t], tgt[cols_t], w)
-        bce_terms.append(torch.diagonal(bce_m))
-        dice_terms.append(torch.diagonal(dice_m))
+        rows, picked = linear_sum_assignment(cost[i][:, cols].numpy())
+        bi.append(torch.full((len(rows),), i, dtype=torch.long))
+        qi.append(torch.from_numpy(rows).long())
+        ti.append(cols[torch.from_numpy(picked).long()])
+    cls_target = torch.full((b, q), n_classes, dtype=torch.long)
     weights = torch.ones(c1)
     weights[-1] = cfg.no_object_weight
+    if not bi:
+        return cfg.class_weight * F.cross_entropy(class_logits.reshape(-1, c1), cls_target.reshape(-1), weight=weights)
+    bi_t, qi_t, ti_t = torch.cat(bi), torch.cat(qi), torch.cat(ti)
+    cls_target[bi_t, qi_t] = ti_t
     loss = cfg.class_weight * F.cross_entropy(class_logits.reshape(-1, c1), cls_target.reshape(-1), weight=weights)
-    if bce_terms:
-        loss = loss + cfg.mask_weight * torch.cat(bce_terms).mean() + cfg.dice_weight * torch.cat(dice_terms).mean()
-    return loss
+    lm, tm, wm = logits[bi_t, qi_t], tgt[bi_t, ti_t], w[bi_t]  # matched pairs, [M, N]
+    bce_m = (F.binary_cross_entropy_with_logits(lm, tm, reduction="none") * wm).sum(-1) / wm.sum(-1).clamp_min(1e-6)
+    pm = lm.sigmoid() * wm
+    dice_m = 1 - (2 * (pm * tm).sum(-1) + 1) / (pm.sum(-1) + (tm * wm).sum(-1) + 1)
+    return loss + cfg.mask_weight * bce_m.mean() + cfg.dice_weight * dice_m.mean()
 
 
 def total_loss(model: TinyMask2Former, x: torch.Tensor, labels: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
@@ -169,16 +186,19 @@ def total_loss(model: TinyMask2Former, x: torch.Tensor, labels: torch.Tensor, cf
 
 
 # --- loop -------------------------------------------------------------------------------
-def train(
-    model: TinyMask2Former,
-    images: np.ndarray,
-    labels: np.ndarray,
-    cfg: TrainConfig,
-) -> list[tuple[int, float, float]]:
-    """Train in place on frames images [N, H, W, 3] uint8, labels [N, H, W] uint8 (VOID = 255).
+@dataclass(frozen=True)
+class TrainResult:
+    """steps: optimiser steps done; seconds: wall time; cpu_seconds: process CPU time;
+    history: (step, wall seconds, smoothed loss) every ``log_every`` steps and at the end."""
 
-    Returns (step, seconds, loss) every ``log_every`` steps.
-    """
+    steps: int
+    seconds: float
+    cpu_seconds: float
+    history: list[tuple[int, float, float]]
+
+
+def train(model: TinyMask2Former, images: np.ndarray, labels: np.ndarray, cfg: TrainConfig) -> TrainResult:
+    """Train in place on frames images [N, H, W, 3] uint8, labels [N, H, W] uint8 (VOID = 255)."""
     if images.ndim != 4 or images.shape[:3] != labels.shape or images.shape[-1] != 3:
         raise ValueError(f"images {images.shape} and labels {labels.shape} do not pair up as [N,H,W,3]/[N,H,W]")
     rng = np.random.default_rng(cfg.seed)
@@ -186,18 +206,19 @@ def train(
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     model.train()
     history: list[tuple[int, float, float]] = []
-    start = time.monotonic()
+    start, cpu_start = time.monotonic(), time.process_time()
     running = None
+    step = 0
     for step in range(cfg.steps):
-        elapsed = time.monotonic() - start
-        progress = max(step / cfg.steps, elapsed / cfg.time_budget_s)
+        wall, cpu = time.monotonic() - start, time.process_time() - cpu_start
+        progress = max(step / cfg.steps, cpu / cfg.cpu_budget_s, wall / cfg.wall_budget_s)
         if progress >= 1.0:
             break
         lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * progress))
         for group in opt.param_groups:
             group["lr"] = lr
         idx = rng.integers(0, len(images), cfg.batch_size)
-        batch = [augment(images[i], labels[i], rng, cfg.zoom_max) for i in idx]
+        batch = [augment(images[i], labels[i], rng, cfg.crop, cfg.scale_range) for i in idx]
         x = to_tensor(np.stack([b[0] for b in batch]))
         y = torch.from_numpy(np.stack([b[1] for b in batch]))
         loss = total_loss(model, x, y, cfg)
@@ -209,8 +230,13 @@ def train(
         if step % cfg.log_every == 0:
             history.append((step, round(time.monotonic() - start, 1), round(running, 4)))
             log.info("step %d  %.0fs  loss %.4f  lr %.2e", step, time.monotonic() - start, running, lr)
+    else:
+        step = cfg.steps
+    seconds, cpu = time.monotonic() - start, time.process_time() - cpu_start
+    if running is not None:
+        history.append((step, round(seconds, 1), round(running, 4)))
     model.eval()
-    return history
+    return TrainResult(steps=step, seconds=seconds, cpu_seconds=cpu, history=history)
 
 
 def export_tiny_mask2former(

@@ -72,8 +72,8 @@ def test_matched_loss_prefers_the_right_answer():
 
 def test_augment_keeps_shapes_and_labels():
     images, labels = toy_frames(1)
-    img, lab = augment(images[0], labels[0], np.random.default_rng(0))
-    assert img.shape == images[0].shape and img.dtype == np.uint8 and lab.dtype == np.uint8
+    img, lab = augment(images[0], labels[0], np.random.default_rng(0), (32, 48))
+    assert img.shape == (32, 48, 3) and img.dtype == np.uint8 and lab.shape == (32, 48) and lab.dtype == np.uint8
     assert set(np.unique(lab)) <= {0, 1, 2, 255}
 
 
@@ -82,8 +82,9 @@ def test_few_steps_lower_the_loss_and_export_runs(tmp_path):
     torch.manual_seed(0)
     images, labels = toy_frames()
     m = TinyMask2Former(SMALL)
-    hist = train(m, images, labels, TrainConfig(steps=40, batch_size=4, lr=5e-3, warmup_steps=5, log_every=10, time_budget_s=120))
-    assert hist[-1][2] < hist[0][2]
+    res = train(m, images, labels, TrainConfig(steps=30, batch_size=4, lr=5e-3, warmup_steps=5, log_every=10, crop=(48, 48)))
+    assert res.steps == 30 and res.history[-1][0] == 30
+    assert res.history[-1][2] < res.history[0][2]
     path = export_tiny_mask2former(m, tmp_path / "tiny.onnx", ("a", "b", "c"), (64, 64))
     seg = OnnxSegmenter(path, config=SegmenterConfig(num_threads=1))
     assert seg.label_map.names == ("a", "b", "c") and seg.input_size((480, 640)) == (64, 64)
