@@ -30,6 +30,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker
 
+from nis_slam_core.datasets.base import POSE_RIGID_ATOL
 from nis_slam_core.geometry import Intrinsics, is_rigid_transform, quat_to_rotmat, rotmat_to_quat
 from nis_slam_msgs.msg import Keyframe as KeyframeMsg
 from nis_slam_msgs.msg import MapUpdate as MapUpdateMsg
@@ -61,9 +62,6 @@ DEPTH_ENCODINGS: dict[str, tuple[np.dtype, float]] = {
 #: Label value a SemanticMesh message uses for an unlabelled vertex (core ``UNKNOWN_LABEL``).
 MSG_UNKNOWN_LABEL = 0xFFFF
 
-#: Tolerance of the rigid-transform check of :func:`matrix_to_pose` (rotation orthonormality,
-#: determinant, last row).
-_POSE_RIGID_ATOL = 1e-4
 
 
 class ConversionError(ValueError):
@@ -297,9 +295,11 @@ def pose_to_matrix(pose: Pose) -> np.ndarray:
 
 
 def matrix_to_pose(T: np.ndarray) -> Pose:
-    """4x4 rigid transform -> geometry_msgs/Pose (unit quaternion, w >= 0)."""
+    """4x4 rigid transform -> geometry_msgs/Pose (unit quaternion, w >= 0). Rotations need
+    only be as orthonormal as the dataset readers accept (``POSE_RIGID_ATOL``: pose files
+    hold few decimals); the quaternion is always unit."""
     T = np.asarray(T, dtype=np.float64)
-    if not is_rigid_transform(T, atol=_POSE_RIGID_ATOL):
+    if not is_rigid_transform(T, atol=POSE_RIGID_ATOL):
         raise ConversionError("pose must be a finite 4x4 rigid transform")
     x, y, z, w = rotmat_to_quat(T[:3, :3])
     return Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),

@@ -182,6 +182,27 @@ def test_convert_options(tmp_path, frames):
     np.testing.assert_allclose(metres, frames[0].depth * 2.0, rtol=1e-6)  # 5000 -> 2500 /m
 
 
+SEVEN_SCENES = REPO.parent / "shared" / "data" / "7scenes_redkitchen_150-199_png"
+
+
+@pytest.mark.skipif(not SEVEN_SCENES.is_dir(), reason=f"7-Scenes data absent: {SEVEN_SCENES}")
+def test_convert_7scenes_with_four_decimal_poses(tmp_path):
+    """7-Scenes poses are rigid only to ~2e-4 (few decimals in the files): they still become
+    unit-quaternion ground-truth poses."""
+    from nis_slam_core.datasets import open_sequence
+    from nis_slam_core.geometry import quat_to_rotmat
+
+    report = bag.convert_sequence(SEVEN_SCENES, tmp_path / "7s", storage="mcap", max_frames=2,
+                                  progress=False)
+    assert report.messages == dict.fromkeys(TOPICS, 2)
+    pose = open_sequence(SEVEN_SCENES).poses_gt[1]
+    msg = bag.typestore().deserialize_cdr(_read_bag(tmp_path / "7s")[bag.GROUND_TRUTH_TOPIC][1][1],
+                                          "geometry_msgs/msg/PoseStamped")
+    q = msg.pose.orientation
+    np.testing.assert_allclose(quat_to_rotmat(np.array([q.x, q.y, q.z, q.w])), pose[:3, :3],
+                               atol=1e-3)
+
+
 def test_convert_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         bag.convert_sequence(tmp_path / "nothing", tmp_path / "out", progress=False)

@@ -234,6 +234,11 @@ def test_pose_normalises_and_rejects_bad_quaternions():
                                                           w=bad[3])))
     with pytest.raises(ConversionError, match="rigid"):
         cv.matrix_to_pose(np.diag([2.0, 1.0, 1.0, 1.0]))
+    # A rotation stored with 4 decimals (as pose files hold) converts to a unit quaternion.
+    T = np.round(make_pose(so3_exp(np.array([0.3, -1.2, 0.7])), np.ones(3)), 4)
+    q = cv.matrix_to_pose(T).orientation
+    assert math.isclose(q.x**2 + q.y**2 + q.z**2 + q.w**2, 1.0)
+    np.testing.assert_allclose(cv.pose_to_matrix(cv.matrix_to_pose(T)), T, atol=1e-4)
     with pytest.raises(ConversionError, match="rigid"):
         cv.matrix_to_pose(np.full((4, 4), np.nan))
     with pytest.raises(ConversionError, match=">= 0"):
@@ -501,3 +506,36 @@ def test_big_arrays_convert_without_python_loops(rng):
     np.testing.assert_array_equal(back.probabilities, probs)
     np.testing.assert_array_equal(snap_back.data, snap.data)
     assert elapsed < 1.0, elapsed
+
+
+def test_every_built_message_survives_rclpy_serialization(rng):
+    """What the converters build is valid for the ROS type support (field types, fixed array
+    sizes): rclpy's CDR serialiser takes it and the round trip decodes to the same content."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    labels, conf, probs = _semantics(rng, 3, 4, 3)
+    kf = KeyframeData(3, T_NS, rng.integers(0, 256, (12, 16, 3), dtype=np.uint8),
+                      rng.uniform(0.3, 4, (12, 16)).astype(np.float32), np.eye(4),
+                      Intrinsics(20.0, 21.0, 7.5, 5.5, 16, 12), True, 3, labels, conf, probs)
+    mesh = _mesh(rng)
+    built = [
+        (cv.rgb_to_image(rng.integers(0, 256, (4, 5, 3), dtype=np.uint8), T_NS, "c"),
+         cv.image_to_rgb),
+        (cv.depth_to_image(rng.uniform(0.5, 2, (4, 5)), T_NS, "c", "16UC1"), cv.image_to_depth),
+        (cv.intrinsics_to_camera_info(Intrinsics(500.0, 500.0, 2.0, 1.5, 5, 4)),
+         cv.camera_info_to_intrinsics),
+        (cv.matrix_to_pose_stamped(_random_pose(rng), T_NS), cv.pose_stamped_to_matrix),
+        (cv.snapshot_to_map_update(_hand_snapshot(rng), "permutohedral", T_NS),
+         lambda m: cv.map_update_to_snapshot(m).data),
+        (cv.semantic_mesh_to_msg(mesh, 2, T_NS), lambda m: cv.msg_to_semantic_mesh(m).labels),
+        (cv.semantic_mesh_to_marker(mesh), lambda m: [(p.x, p.y, p.z) for p in m.points]),
+        (cv.segmentation_to_msg(SegmentationResult(labels, conf, probs), "abc", T_NS),
+         lambda m: cv.msg_to_segmentation(m)[0].probabilities),
+        (cv.keyframe_to_msg(kf), lambda m: cv.msg_to_keyframe(m).probabilities),
+    ]
+    for msg, decode in built:
+        back = deserialize_message(serialize_message(msg), type(msg))
+        assert back == msg, type(msg).__name__
+        a, b = decode(msg), decode(back)
+        np.testing.assert_array_equal(np.asarray(a if not isinstance(a, Intrinsics) else a.K),
+                                      np.asarray(b if not isinstance(b, Intrinsics) else b.K))
