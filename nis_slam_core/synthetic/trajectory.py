@@ -30,8 +30,8 @@ class TrajectoryParams:
     """speed_range: m/s; max_turn_rate: rad/s; height_range: camera height (m);
     jitter_pos: position jitter amplitude (m); jitter_rot: rotation jitter amplitude (rad)."""
 
-    speed_range: tuple[float, float] = (0.3, 0.6)
-    max_turn_rate: float = math.radians(30.0)
+    speed_range: tuple[float, float] = (0.35, 0.65)
+    max_turn_rate: float = math.radians(35.0)
     height_range: tuple[float, float] = (1.1, 1.7)
     jitter_pos: float = 0.002
     jitter_rot: float = math.radians(0.25)
