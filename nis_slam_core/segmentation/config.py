@@ -25,6 +25,8 @@ class SegmenterConfig:
     output_format: Literal["auto", "mask2former", "logits"] | None = None  # None = "auto"
     size_divisor: int = 32  # models with dynamic H/W: image size rounded up to a multiple
     num_threads: int = 2  # onnxruntime intra-op threads
+    allow_spinning: bool = False  # busy-wait between ops: lower latency on idle cores, but
+    # steals CPU from the tracking/mapping processes on a shared machine
     providers: tuple[str, ...] = ("CPUExecutionProvider",)  # e.g. ("CUDAExecutionProvider", "CPUExecutionProvider")
     return_probabilities: bool = True
     probabilities_downsample: int = 1  # probabilities at (H // d, W // d); labels stay HxW

@@ -64,6 +64,7 @@ class OnnxSegmenter:
         if label_map is None and meta.class_names is not None:
             label_map = label_map_from_names(meta.class_names)
         self.label_map = label_map
+        self._matrix = None if label_map is None else label_map.mapping_matrix()
         self.n_model_classes = model_classes
         if model_classes is not None:
             self._check_class_count(model_classes)
@@ -83,6 +84,7 @@ class OnnxSegmenter:
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if cfg.allow_spinning else "0")
         try:
             return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
         except Exception as exc:  # onnxruntime raises its own pybind exception types
@@ -186,8 +188,7 @@ class OnnxSegmenter:
             probs = logits_probabilities(logits[0])
         if not np.isfinite(probs).all():
             raise ModelOutputError(f"{self.model_path}: model produced non-finite values")
-        matrix = None if self.label_map is None else self.label_map.mapping_matrix()
-        return probs if matrix is None else map_classes(probs, matrix)
+        return probs if self._matrix is None else map_classes(probs, self._matrix)
 
     def segment(self, image: np.ndarray) -> SegmentationResult:
         """[H, W, 3] uint8 RGB -> :class:`SegmentationResult` at the image's resolution."""

@@ -35,13 +35,12 @@ VOID = 255
 @dataclass
 class TrainConfig:
     """Optimisation settings. Training stops at ``steps``, at ``cpu_budget_s`` seconds of this
-    process's CPU time (all threads together: 1680 = 14 min on 2 threads) or at
-    ``wall_budget_s``, whichever comes first; the cosine learning-rate schedule follows
-    whichever is furthest along. CPU time, unlike wall time, does not stretch when other
-    processes share the cores."""
+    process's CPU time (all threads together) or at ``wall_budget_s``, whichever comes first;
+    the cosine learning-rate schedule follows whichever is furthest along. CPU time, unlike
+    wall time, does not stretch when other processes share the cores."""
 
     steps: int = 4000
-    cpu_budget_s: float = 1680.0
+    cpu_budget_s: float = 840.0
     wall_budget_s: float = 2400.0
     batch_size: int = 8
     lr: float = 2e-3

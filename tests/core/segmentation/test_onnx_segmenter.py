@@ -115,5 +115,7 @@ def test_metadata_input_size_for_dynamic_model(logits_path, tmp_path):
 
 def test_threads_and_provider_fallback(logits_path):
     seg = OnnxSegmenter(logits_path, config=SegmenterConfig(num_threads=1, providers=("CUDAExecutionProvider", "CPUExecutionProvider")))
-    assert seg.session.get_session_options().intra_op_num_threads == 1
+    opts = seg.session.get_session_options()
+    assert opts.intra_op_num_threads == 1
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert "CPUExecutionProvider" in seg.providers
