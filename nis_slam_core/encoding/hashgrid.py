@@ -71,7 +71,7 @@ class _HashGridFunction(torch.autograd.Function):
         x, table, scale, shift = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gx, gt = load_extension().hashgrid_backward(
-            grad_out.contiguous(), x, table, scale, shift, need_x, need_table
+            grad_out, x, table, scale, shift, need_x, need_table
         )
         return gx, gt, None, None
 

@@ -157,7 +157,7 @@ class _PermutohedralFunction(torch.autograd.Function):
         x, table, scale, shift = ctx.saved_tensors
         need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gx, gt = load_extension().permutohedral_backward(
-            grad_out.contiguous(), x, table, scale, shift, need_x, need_table
+            grad_out, x, table, scale, shift, need_x, need_table
         )
         return gx, gt, None, None
 

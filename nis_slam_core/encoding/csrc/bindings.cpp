@@ -48,7 +48,7 @@ nis_enc::Problem make_problem(const at::Tensor& x, const at::Tensor& table,
 }
 
 using ForwardFn = void (*)(const nis_enc::Problem&, float*);
-using BackwardFn = void (*)(const nis_enc::Problem&, const float*, float*, float*);
+using BackwardFn = void (*)(const nis_enc::Problem&, const float*, int64_t, float*, float*);
 
 at::Tensor forward(ForwardFn fn, const at::Tensor& x, const at::Tensor& table,
                    const at::Tensor& scale, const at::Tensor& shift) {
@@ -65,15 +65,20 @@ std::vector<at::Tensor> backward(BackwardFn fn, const at::Tensor& grad_out, cons
                                  const at::Tensor& table, const at::Tensor& scale,
                                  const at::Tensor& shift, bool need_x, bool need_table) {
   const nis_enc::Problem p = make_problem(x, table, scale, shift);
-  check_f32_cpu(grad_out, "grad_out");
+  TORCH_CHECK(grad_out.device().is_cpu() && grad_out.scalar_type() == at::kFloat,
+              "grad_out must be a float32 CPU tensor");
   TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
                   grad_out.size(1) == table.size(0) * table.size(2),
               "grad_out must be [N, L*F]");
+  // Rows may be strided (a column slice of a larger gradient); elements within a row not.
+  const at::Tensor g = (grad_out.stride(1) == 1 && grad_out.stride(0) >= grad_out.size(1))
+                           ? grad_out
+                           : grad_out.contiguous();
   at::Tensor gx = need_x ? at::empty_like(x) : at::Tensor();
   at::Tensor gt = need_table ? at::zeros_like(table) : at::Tensor();
   {
     pybind11::gil_scoped_release no_gil;
-    fn(p, grad_out.data_ptr<float>(), need_table ? gt.data_ptr<float>() : nullptr,
+    fn(p, g.data_ptr<float>(), g.stride(0), need_table ? gt.data_ptr<float>() : nullptr,
        need_x ? gx.data_ptr<float>() : nullptr);
   }
   return {gx, gt};
@@ -95,7 +100,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
          const at::Tensor& shift, bool need_x, bool need_table) {
         return backward(nis_enc::permutohedral_backward, g, x, table, scale, shift, need_x, need_table);
       },
-      "grad_out [N, L*F], ... -> [grad_x [N,3] or undefined, grad_table [L,T,F] or undefined]");
+      "grad_out [N, L*F] (rows may be strided), ... -> [grad_x [N,3] or None, grad_table [L,T,F] or None]");
   m.def(
       "hashgrid_forward",
       [](const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
@@ -107,5 +112,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
          const at::Tensor& shift, bool need_x, bool need_table) {
         return backward(nis_enc::hashgrid_backward, g, x, table, scale, shift, need_x, need_table);
       },
-      "grad_out [N, L*F], ... -> [grad_x [N,3] or undefined, grad_table [L,T,F] or undefined]");
+      "grad_out [N, L*F] (rows may be strided), ... -> [grad_x [N,3] or None, grad_table [L,T,F] or None]");
 }

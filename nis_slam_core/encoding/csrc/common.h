@@ -175,15 +175,16 @@ inline void chunk_vertex_grads(const typename Cell::Chunk& cell, int n, const fl
   }
 }
 
-// Backward. grad_table (zeroed [L,T,F]) and grad_x ([N,3]) are each optional (nullptr).
+// Backward. grad_out: [N, L*F] with row stride gs >= L*F (e.g. a column slice of the gradient
+// of a concatenation). grad_table (zeroed [L,T,F]) and grad_x ([N,3]) are each optional.
 // With grad_table: levels are split across threads, so every table row is written by one
 // thread only (no atomics, deterministic). Without grad_table: parallel over points.
 template <class Cell, int FT>
-void backward_impl(const Problem& p, const float* grad_out, float* grad_table, float* grad_x) {
+void backward_impl(const Problem& p, const float* grad_out, int64_t gs, float* grad_table,
+                   float* grad_x) {
   constexpr int K = Cell::K;
   const int L = p.n_levels;
   const int F = FT > 0 ? FT : p.n_features;
-  const int64_t LF = (int64_t)L * F;
   const uint32_t mask = (uint32_t)(p.table_size - 1);
   const bool need_x = grad_x != nullptr;
   if (grad_table == nullptr && !need_x) return;
@@ -208,8 +209,8 @@ void backward_impl(const Problem& p, const float* grad_out, float* grad_table, f
           for (int c = 0; c < n_chunks; ++c) {
             const int64_t n0 = g0 + (int64_t)c * kChunk;
             Cell::locate(pts[c], p.scale + 3 * l, p.shift + 3 * l, mask, cell);
-            chunk_vertex_grads<Cell, FT>(cell, cell.n, tl, nullptr, grad_out + n0 * LF + l * F,
-                                         LF, F, G, true);
+            chunk_vertex_grads<Cell, FT>(cell, cell.n, tl, nullptr, grad_out + n0 * gs + l * F,
+                                         gs, F, G, true);
             float* q = gx.data() + (size_t)c * 3 * kChunk;
             Cell::grad_x(cell, G, p.scale + 3 * l, q, q + kChunk, q + 2 * kChunk);
           }
@@ -228,36 +229,47 @@ void backward_impl(const Problem& p, const float* grad_out, float* grad_table, f
     return;
   }
 
-  // Level-parallel: blocks of kBlock points. Per block: grad_out is transposed to
-  // [L][points][F] (each level then streams its slice), thread t handles levels t, t + nt, ...
-  // (a fixed assignment: deterministic sums) and accumulates its position gradients in a
-  // private [3][kBlock] buffer; the buffers are summed in thread order at the end.
+  // Level-owned: thread t handles levels t, t + nt, ... (a fixed assignment, so every table
+  // row is written by one thread, in point order: deterministic, no atomics). Per block of
+  // points, each thread first copies its levels' gradient columns out of grad_out into a
+  // contiguous [level][point][F] buffer, then runs level by level over the whole block (the
+  // level's table rows stay in cache). Position gradients go to a [3][block] buffer per
+  // thread, summed in thread order after a barrier. Scratch buffers are thread_local and
+  // reused across calls (no page faults per call).
   const int nt = std::max(1, std::min(p.n_threads, L));
   const int64_t bsize = std::min<int64_t>(kBlock, p.n_points);
-  std::vector<float> gT((size_t)L * bsize * F);
-  std::vector<float> acc(need_x ? (size_t)nt * 3 * bsize : 0);
+  std::vector<float*> accs(nt, nullptr);
   for (int64_t b0 = 0; b0 < p.n_points; b0 += bsize) {
     const int64_t nb = std::min(bsize, p.n_points - b0);
 #pragma omp parallel num_threads(nt)
     {
+      const int tid = omp_get_thread_num();
+      const int n_own = (L - tid + nt - 1) / nt;
+      thread_local std::vector<float> gbuf, abuf;
+      if (gbuf.size() < (size_t)n_own * bsize * F) gbuf.resize((size_t)n_own * bsize * F);
+      for (int64_t i = 0; i < nb; ++i) {
+        const float* row = grad_out + (b0 + i) * gs;
+        for (int j = 0; j < n_own; ++j) {
+          const float* src = row + (int64_t)(tid + j * nt) * F;
+          float* dst = gbuf.data() + ((size_t)j * bsize + i) * F;
+          for (int f = 0; f < F; ++f) dst[f] = src[f];
+        }
+      }
+      float* a = nullptr;
+      if (need_x) {
+        if (abuf.size() < (size_t)3 * bsize) abuf.resize((size_t)3 * bsize);
+        a = abuf.data();
+        std::fill(a, a + 3 * bsize, 0.0f);
+        accs[tid] = a;
+      }
       Points pts;
       typename Cell::Chunk cell;
       float G[K][kChunk];
-#pragma omp for schedule(static)
-      for (int64_t i = 0; i < nb; ++i) {
-        const float* src = grad_out + (b0 + i) * LF;
-        for (int l = 0; l < L; ++l) {
-          for (int f = 0; f < F; ++f) gT[((size_t)l * bsize + i) * F + f] = src[l * F + f];
-        }
-      }
-      const int tid = omp_get_thread_num();
-      float* a = need_x ? acc.data() + (size_t)tid * 3 * bsize : nullptr;
-      if (need_x) std::fill(a, a + 3 * bsize, 0.0f);
-#pragma omp for schedule(static, 1)
-      for (int l = 0; l < L; ++l) {
+      for (int j = 0; j < n_own; ++j) {
+        const int l = tid + j * nt;
         const float* tl = p.table + (int64_t)l * p.table_size * F;
         float* gt = grad_table + (int64_t)l * p.table_size * F;
-        const float* gl = gT.data() + (size_t)l * bsize * F;
+        const float* gl = gbuf.data() + (size_t)j * bsize * F;
         for (int64_t c0 = 0; c0 < nb; c0 += kChunk) {
           load_points(p, b0 + c0, pts);
           Cell::locate(pts, p.scale + 3 * l, p.shift + 3 * l, mask, cell);
@@ -268,14 +280,14 @@ void backward_impl(const Problem& p, const float* grad_out, float* grad_table, f
         }
       }
       if (need_x) {
+#pragma omp barrier
 #pragma omp for schedule(static)
         for (int64_t i = 0; i < nb; ++i) {
           float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f;
           for (int t = 0; t < nt; ++t) {
-            const float* q = acc.data() + (size_t)t * 3 * bsize;
-            s0 += q[i];
-            s1 += q[bsize + i];
-            s2 += q[2 * bsize + i];
+            s0 += accs[t][i];
+            s1 += accs[t][bsize + i];
+            s2 += accs[t][2 * bsize + i];
           }
           float* out = grad_x + 3 * (b0 + i);
           out[0] = s0;
@@ -300,21 +312,21 @@ void forward_dispatch(const Problem& p, float* out) {
 }
 
 template <class Cell>
-void backward_dispatch(const Problem& p, const float* g, float* gt, float* gx) {
+void backward_dispatch(const Problem& p, const float* g, int64_t gs, float* gt, float* gx) {
   switch (p.n_features) {
-    case 1: backward_impl<Cell, 1>(p, g, gt, gx); break;
-    case 2: backward_impl<Cell, 2>(p, g, gt, gx); break;
-    case 4: backward_impl<Cell, 4>(p, g, gt, gx); break;
-    case 8: backward_impl<Cell, 8>(p, g, gt, gx); break;
-    default: backward_impl<Cell, 0>(p, g, gt, gx); break;
+    case 1: backward_impl<Cell, 1>(p, g, gs, gt, gx); break;
+    case 2: backward_impl<Cell, 2>(p, g, gs, gt, gx); break;
+    case 4: backward_impl<Cell, 4>(p, g, gs, gt, gx); break;
+    case 8: backward_impl<Cell, 8>(p, g, gs, gt, gx); break;
+    default: backward_impl<Cell, 0>(p, g, gs, gt, gx); break;
   }
 }
 
 void permutohedral_forward(const Problem& p, float* out);
-void permutohedral_backward(const Problem& p, const float* grad_out, float* grad_table,
-                            float* grad_x);
+void permutohedral_backward(const Problem& p, const float* grad_out, int64_t grad_stride,
+                            float* grad_table, float* grad_x);
 void hashgrid_forward(const Problem& p, float* out);
-void hashgrid_backward(const Problem& p, const float* grad_out, float* grad_table,
-                       float* grad_x);
+void hashgrid_backward(const Problem& p, const float* grad_out, int64_t grad_stride,
+                       float* grad_table, float* grad_x);
 
 }  // namespace nis_enc

@@ -78,9 +78,9 @@ void CubeCell::grad_x(const Chunk& cell, const float (*G)[kChunk], const float* 
 
 void hashgrid_forward(const Problem& p, float* out) { forward_dispatch<CubeCell>(p, out); }
 
-void hashgrid_backward(const Problem& p, const float* grad_out, float* grad_table,
-                       float* grad_x) {
-  backward_dispatch<CubeCell>(p, grad_out, grad_table, grad_x);
+void hashgrid_backward(const Problem& p, const float* grad_out, int64_t grad_stride,
+                       float* grad_table, float* grad_x) {
+  backward_dispatch<CubeCell>(p, grad_out, grad_stride, grad_table, grad_x);
 }
 
 }  // namespace nis_enc

@@ -132,9 +132,9 @@ void permutohedral_forward(const Problem& p, float* out) {
   forward_dispatch<PermutoCell>(p, out);
 }
 
-void permutohedral_backward(const Problem& p, const float* grad_out, float* grad_table,
-                            float* grad_x) {
-  backward_dispatch<PermutoCell>(p, grad_out, grad_table, grad_x);
+void permutohedral_backward(const Problem& p, const float* grad_out, int64_t grad_stride,
+                            float* grad_table, float* grad_x) {
+  backward_dispatch<PermutoCell>(p, grad_out, grad_stride, grad_table, grad_x);
 }
 
 }  // namespace nis_enc

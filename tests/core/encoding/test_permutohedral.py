@@ -124,6 +124,7 @@ def test_compiled_matches_reference_values_and_gradients(compiled, zero_shift):
     x.requires_grad_(True)
     out = enc(x)
     ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    assert out.is_contiguous() and out.shape == (x.shape[0], 32)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
     g = torch.randn(out.shape, generator=gen)
     gx, gt = torch.autograd.grad(out, (x, enc.table), g)
@@ -135,6 +136,15 @@ def test_compiled_matches_reference_values_and_gradients(compiled, zero_shift):
     torch.testing.assert_close(gx_only, rx, rtol=1e-4, atol=1e-3 * rx.abs().max().item())
     (gt_only,) = torch.autograd.grad(enc(x.detach()), (enc.table,), g)
     torch.testing.assert_close(gt_only, rt, rtol=1e-5, atol=1e-5)
+    # Through a concatenation (as the decoders consume it): the kernel gets strided rows.
+    cat = torch.cat([torch.sin(x), enc(x)], -1)
+    cat_grads = torch.autograd.grad(cat.square().sum(), (x, enc.table))
+    ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    cat = torch.cat([torch.sin(x), ref], -1)
+    ref_grads = torch.autograd.grad(cat.square().sum(), (x, enc.table))
+    torch.testing.assert_close(cat_grads[1], ref_grads[1], rtol=1e-5, atol=1e-5)
+    scale = ref_grads[0].abs().max().item()
+    torch.testing.assert_close(cat_grads[0], ref_grads[0], rtol=1e-4, atol=1e-3 * scale)
 
 
 def test_compiled_is_deterministic_and_thread_count_independent(compiled):

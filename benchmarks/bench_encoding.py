@@ -1,0 +1,112 @@
+"""Encoding speed: pure-PyTorch reference vs compiled CPU kernels, forward + backward.
+
+    python benchmarks/bench_encoding.py [--points 65536] [--threads 2] [--repeats 7]
+
+Per encoding (permutohedral lattice, cube hash grid; paper defaults: 16 levels x 2 features,
+2^16 entries per level, 2 cm finest, 1 m coarsest) and backend: the median wall time of a
+forward pass and of forward + backward with gradients to the table and the positions, after
+warm-up, on uniform random points in a 4 m cube (the least cache-friendly case). Prints a
+table, then the figures as one JSON line (last line): ``points``, ``threads``,
+``reference_ms``, ``compiled_ms``, ``speedup`` (permutohedral forward + backward), the
+forward-only and position-only (tracking) figures, and the same for the hash grid under
+``hashgrid_*`` keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from nis_slam_core.encoding import HashGridEncoding, PermutohedralEncoding
+from nis_slam_core.encoding._kernels import BUILD_HINT, load_extension
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def measure(enc: torch.nn.Module, x: torch.Tensor, repeats: int, warmup: int) -> dict[str, float]:
+    """Median ms of forward, forward + backward (table and positions), forward + backward
+    (positions only, the frozen-map tracking case)."""
+    xg = x.clone().requires_grad_(True)
+    grad = torch.randn(x.shape[0], enc.out_dim, generator=torch.Generator().manual_seed(1))
+
+    def forward() -> None:
+        with torch.no_grad():
+            enc(x)
+
+    def both() -> None:
+        torch.autograd.grad(enc(xg), (xg, enc.table), grad)
+
+    def positions() -> None:
+        enc.table.requires_grad_(False)
+        try:
+            torch.autograd.grad(enc(xg), (xg,), grad)
+        finally:
+            enc.table.requires_grad_(True)
+
+    return {
+        "forward_ms": median_ms(forward, repeats, warmup),
+        "fwd_bwd_ms": median_ms(both, repeats, warmup),
+        "fwd_bwd_positions_ms": median_ms(positions, repeats, warmup),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=65536)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--warmup", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if load_extension() is None:
+        raise SystemExit(f"compiled kernels missing: run {BUILD_HINT}")
+    x = (torch.rand(args.points, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1) * 2.0
+
+    figures: dict[str, float | int] = {"points": args.points, "threads": args.threads}
+    print(f"{args.points} points, {args.threads} threads, load average {os.getloadavg()[0]:.2f}")
+    print(f"{'encoding':<15}{'backend':<11}{'forward':>10}{'fwd+bwd':>10}{'fwd+bwd(x)':>12}  ms")
+    for name, cls, prefix in (
+        ("permutohedral", PermutohedralEncoding, ""),
+        ("hashgrid", HashGridEncoding, "hashgrid_"),
+    ):
+        res = {}
+        for backend in ("reference", "compiled"):
+            enc = cls(backend=backend)
+            res[backend] = measure(enc, x, args.repeats, args.warmup)
+            r = res[backend]
+            print(
+                f"{name:<15}{backend:<11}{r['forward_ms']:>10.1f}{r['fwd_bwd_ms']:>10.1f}"
+                f"{r['fwd_bwd_positions_ms']:>12.1f}"
+            )
+        ref, comp = res["reference"], res["compiled"]
+        figures.update(
+            {
+                f"{prefix}reference_ms": round(ref["fwd_bwd_ms"], 2),
+                f"{prefix}compiled_ms": round(comp["fwd_bwd_ms"], 2),
+                f"{prefix}speedup": round(ref["fwd_bwd_ms"] / comp["fwd_bwd_ms"], 1),
+                f"{prefix}reference_forward_ms": round(ref["forward_ms"], 2),
+                f"{prefix}compiled_forward_ms": round(comp["forward_ms"], 2),
+                f"{prefix}compiled_fwd_bwd_positions_ms": round(comp["fwd_bwd_positions_ms"], 2),
+            }
+        )
+    figures["load_average"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
