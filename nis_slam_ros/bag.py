@@ -69,6 +69,15 @@ OFFERED_QOS = Qos(
 
 _NS = 1_000_000_000
 
+#: Seconds the player waits at the end for reliable subscribers' acknowledgements: a little
+#: more than Fast DDS's default heartbeat period (3 s), after which small samples are acked.
+ACK_TIMEOUT_S = 3.5
+
+#: Seconds the player waits after its publishers matched the subscribers it waits for: the
+#: subscriber side of discovery completes a little later, and a volatile reader drops what a
+#: writer sent before the reader matched it.
+SUBSCRIBER_SETTLE_S = 0.5
+
 
 class BagError(RuntimeError):
     """A bag cannot be written, read, played or recorded as asked."""
@@ -270,7 +279,8 @@ class PlayReport:
 def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float = 0.0,
              loop: bool = False, topics: Sequence[str] | None = None,
              wait_for_subscribers: int = 0, wait_timeout: float = 10.0, delay: float = 0.0,
-             stop: threading.Event | None = None, domain_id: int | None = None,
+             ack_timeout: float = ACK_TIMEOUT_S, stop: threading.Event | None = None,
+             domain_id: int | None = None,
              node_name: str = "nis_slam_bag_player") -> PlayReport:
     """Publish the bag's messages (raw CDR bytes, unchanged) on their recorded schedule.
 
@@ -279,7 +289,8 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
     every topic has that many subscribers (BagError after ``wait_timeout`` s), then
     ``SUBSCRIBER_SETTLE_S``; ``delay``: seconds to sleep before the first message. Each topic is
     published with the QoS recorded for it. Returns when the bag (or, with ``loop``, ``stop``)
-    ends, after waiting up to 2 s for reliable subscribers to acknowledge everything.
+    ends, after waiting up to ``ack_timeout`` s for reliable subscribers to acknowledge
+    everything (not when stopped).
     """
     if not rate > 0 or not math.isfinite(rate):
         raise BagError(f"rate must be a positive number, got {rate}")
@@ -294,16 +305,18 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
         node = rclpy.create_node(node_name)
         try:
             pubs = {}
-            for c in conns:
-                offered = c.ext.offered_qos_profiles
-                pubs[c.topic] = node.create_publisher(classes[c.topic], c.topic,
-                                                      _rclpy_qos(offered[0] if offered else None))
+            for c in conns:  # a topic recorded from several connections: one publisher
+                if c.topic not in pubs:
+                    offered = c.ext.offered_qos_profiles
+                    pubs[c.topic] = node.create_publisher(
+                        classes[c.topic], c.topic, _rclpy_qos(offered[0] if offered else None))
             waited = _wait_for_subscribers(pubs, wait_for_subscribers, wait_timeout, stop)
             if _wait(stop, delay):
                 return PlayReport(dict.fromkeys(pubs, 0), 0, 0.0, True, 0.0, 0.0, waited)
             report = _publish_loop(reader, conns, pubs, start, rate, loop, stop)
             report.subscribers_waited_s = waited
-            _wait_for_acks(node, pubs.values(), 2.0)
+            if not report.stopped:
+                _wait_for_acks(pubs.values(), ack_timeout)
             return report
         finally:
             node.destroy_node()
@@ -317,12 +330,6 @@ def _select(connections: list[Connection], topics: Sequence[str] | None) -> list
     if missing:
         raise BagError(f"topics not in the bag: {missing}")
     return [c for c in connections if c.topic in set(topics)]
-
-
-#: Seconds the player waits after its publishers matched the subscribers it waits for: the
-#: subscriber side of discovery completes a little later, and a volatile reader drops what a
-#: writer sent before the reader matched it.
-SUBSCRIBER_SETTLE_S = 0.5
 
 
 def _wait_for_subscribers(pubs: dict, count: int, timeout: float,
@@ -359,7 +366,7 @@ def _stamp_groups(messages, limit: int = 64):
 
 def _publish_loop(reader: Reader, conns: list[Connection], pubs: dict, start: int,
                   rate: float, loop: bool, stop: threading.Event) -> PlayReport:
-    published = {c.topic: 0 for c in conns}
+    published = dict.fromkeys(pubs, 0)
     late_sum, late_max, late_n, loops = 0.0, 0.0, 0, 0
     t_begin = time.monotonic()
     stopped = False
@@ -388,14 +395,19 @@ def _publish_loop(reader: Reader, conns: list[Connection], pubs: dict, start: in
                       1e3 * late_sum / late_n if late_n else 0.0, 1e3 * late_max)
 
 
-def _wait_for_acks(node, pubs, timeout: float) -> None:
+def _wait_for_acks(pubs, timeout: float) -> None:
+    """Keep the writers alive until reliable readers acknowledged everything (a reader that
+    missed a sample asks for it again after the writer's next heartbeat), at most ``timeout``."""
     from rclpy.duration import Duration
 
+    if timeout <= 0:
+        return
     deadline = time.monotonic() + timeout
     for pub in pubs:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9))):
-            log.warning("%s: not every subscriber acknowledged every message", pub.topic_name)
+        remaining = max(deadline - time.monotonic(), 0.0)
+        if not pub.wait_for_all_acked(Duration(nanoseconds=int(remaining * 1e9))):
+            log.warning("%s: not every subscriber acknowledged every message within %.1f s",
+                        pub.topic_name, timeout)
 
 
 # --------------------------------------------------------------------------- record
@@ -465,7 +477,9 @@ def _subscription_qos(offered: list[Qos]):
 
 @dataclass
 class RecordReport:
-    """What :func:`record_bag` wrote: messages per topic, topics never seen, wall time (s)."""
+    """What :func:`record_bag` wrote: messages and type per topic, topics never seen, topics
+    seen but not recordable (several types, unknown definition), wall time (s), what stopped
+    it ("duration", "max_messages" or "signal")."""
 
     bag: str
     messages: dict[str, int]
@@ -473,6 +487,7 @@ class RecordReport:
     seconds: float
     stopped_by: str = ""
     types: dict[str, str] = field(default_factory=dict)
+    skipped_topics: list[str] = field(default_factory=list)
 
 
 def record_bag(bag: str | os.PathLike, topics: Sequence[str], *, duration: float | None = None,
@@ -512,15 +527,24 @@ def record_bag(bag: str | os.PathLike, topics: Sequence[str], *, duration: float
     t0 = time.monotonic()
     stopped_by = ""
 
+    skipped: set[str] = set()
+
     def subscribe_new() -> None:
         for topic, names in node.get_topic_names_and_types():
-            if topic not in topics or topic in counts:
+            if topic not in topics or topic in counts or topic in skipped:
                 continue
             if len(names) != 1:
-                log.warning("%s has several types %s; skipped", topic, names)
+                log.error("%s has several types %s; not recorded", topic, names)
+                skipped.add(topic)
                 continue
             msgtype = names[0]
-            _ensure_type(store, msgtype)
+            try:
+                _ensure_type(store, msgtype)
+                msg_class = message_class(msgtype)
+            except BagError as e:
+                log.error("%s not recorded: %s", topic, e)
+                skipped.add(topic)
+                continue
             offered = _offered_qos(node.get_publishers_info_by_topic(topic))
             conn = writer.add_connection(topic, msgtype, typestore=store,
                                          offered_qos_profiles=offered)
@@ -530,7 +554,7 @@ def record_bag(bag: str | os.PathLike, topics: Sequence[str], *, duration: float
                 writer.write(conn, int(info["received_timestamp"]), data)
                 counts[topic] += 1
 
-            subs.append(node.create_subscription(message_class(msgtype), topic, write,
+            subs.append(node.create_subscription(msg_class, topic, write,
                                                  _subscription_qos(offered), raw=True))
             log.info("recording %s [%s]", topic, msgtype)
 
@@ -561,10 +585,11 @@ def record_bag(bag: str | os.PathLike, topics: Sequence[str], *, duration: float
             executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
             rclpy.try_shutdown()
-    missing = [t for t in topics if t not in counts]
+    missing = [t for t in topics if t not in counts and t not in skipped]
     if missing:
         log.warning("never saw a publisher of %s", missing)
-    return RecordReport(str(bag), counts, missing, time.monotonic() - t0, stopped_by, types)
+    return RecordReport(str(bag), counts, missing, time.monotonic() - t0, stopped_by, types,
+                        sorted(skipped))
 
 
 def _drain(executor, counts: dict[str, int], limit: float) -> None:

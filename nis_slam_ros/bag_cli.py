@@ -5,6 +5,7 @@
                          [--dataset KIND]
     nis-slam-bag play BAG [--rate R] [--start-offset S] [--loop] [--topics T ...]
                           [--wait-for-subscribers N] [--wait-timeout S] [--delay S]
+                          [--ack-timeout S]
     nis-slam-bag record BAG --topics T1 T2 ... [--duration S] [--max-messages N]
                             [--storage sqlite3|mcap]
     nis-slam-bag info BAG
@@ -70,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="give up waiting for subscribers after S seconds (default 10)")
     p.add_argument("--delay", type=float, default=0.0, metavar="S",
                    help="sleep S seconds before the first message")
+    p.add_argument("--ack-timeout", type=float, default=bag.ACK_TIMEOUT_S, metavar="S",
+                   help="at the end, wait up to S seconds for reliable subscribers to "
+                        f"acknowledge everything (default {bag.ACK_TIMEOUT_S})")
 
     p = sub.add_parser("record", help="record topics (raw) into a new bag")
     p.add_argument("bag")
@@ -104,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                                   loop=args.loop, topics=args.topics,
                                   wait_for_subscribers=args.wait_for_subscribers,
                                   wait_timeout=args.wait_timeout, delay=args.delay,
-                                  stop=stop)
+                                  ack_timeout=args.ack_timeout, stop=stop)
             log.info("published %s in %.2f s (%d loop(s)); lateness mean %.2f ms, max %.2f ms",
                      report.published, report.seconds, report.loops, report.lateness_ms_mean,
                      report.lateness_ms_max)
