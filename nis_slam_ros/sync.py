@@ -7,11 +7,11 @@ The first of ``topics`` is the reference (the colour image). For the oldest queu
 message at stamp ``c``, every other topic contributes its queued message closest to ``c``
 within ``slop``; that choice is made once the topic has a message at or after ``c`` (no later
 one can be closer), so with equal stamps on all topics a set is emitted as soon as its last
-message arrives. Matching is reference-driven and greedy (oldest reference first, no look-ahead
+message arrives. A reference message that cannot be matched any more (another topic moved
+past ``c + slop``) and messages older than every reference still queued are dropped as
+``no_match``. Matching is reference-driven and greedy (oldest reference first, no look-ahead
 for a later reference that would be closer to the same partner): low latency, and optimal when
-the topics run at the same rate, as registered RGB-D streams do. A reference message that cannot be matched any more (another topic moved past
-``c + slop``) and messages older than every reference still queued are dropped as
-``no_match``.
+the topics run at the same rate, as registered RGB-D streams do.
 
 The camera info is not waited for per frame: a set takes the info closest to ``c`` within
 ``slop``, else the newest info received (intrinsics rarely change; drivers that publish

@@ -398,14 +398,18 @@ def test_play_delivers_every_frame_unchanged_on_schedule(tmp_path, tum_bag, fram
     stamps = np.array([m["stamp_ns"] for m in colour], dtype=np.float64) / 1e9
     recv = np.array([m["recv_ns"] for m in colour], dtype=np.float64) / 1e9
     error_ms = 1e3 * ((recv - recv[0]) - (stamps - stamps[0]) / rate)
+    # The very first sample takes ~10 ms longer to arrive (shared-memory set-up): judge the
+    # schedule by the jitter around the median offset, and the rate by the slope. Robust to
+    # one scheduling hiccup on a loaded 2-core machine, not to a wrong rate (which would be
+    # off by up to the bag's duration, 270 ms).
+    jitter_ms = error_ms - np.median(error_ms)
     slope = np.polyfit(stamps - stamps[0], recv - recv[0], 1)[0]
-    # Robust to one scheduling hiccup on a loaded 2-core machine, not to a wrong rate (which
-    # would be off by the bag's duration, 270 ms).
     assert abs(slope * rate - 1.0) < 0.15, (slope, error_ms)
-    assert np.median(np.abs(error_ms)) < 15.0, error_ms
+    assert np.median(np.abs(jitter_ms)) < 10.0, error_ms
     assert play["lateness_ms_mean"] < 15.0
-    print(json.dumps({"play_rate": rate, "recv_schedule_error_ms_max":
-                      round(float(np.abs(error_ms).max()), 2),
+    print(json.dumps({"play_rate": rate,
+                      "recv_jitter_ms_max": round(float(np.abs(jitter_ms).max()), 2),
+                      "recv_error_vs_first_ms_max": round(float(np.abs(error_ms).max()), 2),
                       "player_lateness_ms_mean": round(play["lateness_ms_mean"], 3),
                       "player_lateness_ms_max": round(play["lateness_ms_max"], 3)}))
 
