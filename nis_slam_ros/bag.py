@@ -117,12 +117,15 @@ def convert_sequence(src: str | os.PathLike, bag: str | os.PathLike, *,
                      storage: str = "sqlite3", intrinsics: Sequence[float] | None = None,
                      depth_scale: float | None = None, max_frames: int | None = None,
                      kind: str | None = None, depth_encoding: str = "16UC1",
-                     frame_id: str = CAMERA_FRAME, progress: bool = True) -> ConvertReport:
+                     undistort: bool = False, frame_id: str = CAMERA_FRAME,
+                     progress: bool = True) -> ConvertReport:
     """Write the dataset folder ``src`` as a rosbag2 at ``bag`` (a new folder).
 
-    ``intrinsics``: fx, fy, cx, cy (pixels) overriding the dataset's calibration (the image
-    size stays the dataset's); ``depth_scale``: raw depth units per metre, overriding the
-    dataset's; ``kind``: a ``nis_slam_core.datasets.READERS`` key, else inferred. Stamps are
+    ``intrinsics``: fx, fy, cx, cy (pixels) overriding the dataset's calibration, without
+    distortion (the image size stays the dataset's); ``depth_scale``: raw depth units per
+    metre, overriding the dataset's; ``kind``: a ``nis_slam_core.datasets.READERS`` key, else
+    inferred; ``undistort``: undistort the images (TUM: Freiburg images are published
+    distorted) and publish the distortion-free camera info. Stamps are
     the dataset's timestamps (header stamps and bag receive times alike). On any error the
     partial bag folder is removed.
     """
@@ -141,12 +144,18 @@ def convert_sequence(src: str | os.PathLike, bag: str | os.PathLike, *,
     if max_frames is not None and max_frames < 1:
         raise BagError(f"max_frames must be >= 1, got {max_frames}")
     seq = open_sequence(src, kind=kind, depth_scale=depth_scale)
-    if intrinsics is not None:
-        if len(intrinsics) != 4:
-            raise BagError(f"intrinsics must be fx,fy,cx,cy, got {list(intrinsics)}")
-        size = seq.intrinsics
-        camera = Intrinsics(*map(float, intrinsics), size.width, size.height)
-        seq = open_sequence(seq.root, kind=seq.kind, intrinsics=camera, depth_scale=depth_scale)
+    if undistort and seq.kind != "tum":
+        raise BagError(f"undistortion is supported for TUM folders only, not {seq.kind}")
+    if intrinsics is not None or undistort:
+        camera = None
+        if intrinsics is not None:
+            if len(intrinsics) != 4:
+                raise BagError(f"intrinsics must be fx,fy,cx,cy, got {list(intrinsics)}")
+            size = seq.intrinsics
+            camera = Intrinsics(*map(float, intrinsics), size.width, size.height)
+        options = {"undistort": True} if undistort else {}
+        seq = open_sequence(seq.root, kind=seq.kind, intrinsics=camera,
+                            depth_scale=depth_scale, **options)
     n = len(seq) if max_frames is None else min(len(seq), max_frames)
     has_gt = any(p is not None for p in seq.poses_gt[:n])
     bag = Path(bag)

@@ -2,7 +2,7 @@
 
     nis-slam-bag convert SRC BAG [--storage sqlite3|mcap] [--intrinsics fx,fy,cx,cy]
                          [--depth-scale S] [--depth-encoding 16UC1|32FC1] [--max-frames N]
-                         [--dataset KIND]
+                         [--dataset KIND] [--undistort] [--frame-id F]
     nis-slam-bag play BAG [--rate R] [--start-offset S] [--loop] [--topics T ...]
                           [--wait-for-subscribers N] [--wait-timeout S] [--delay S]
                           [--ack-timeout S]
@@ -50,7 +50,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("bag", help="output bag folder (must not exist)")
     p.add_argument("--storage", choices=sorted(bag.STORAGES), default="sqlite3")
     p.add_argument("--intrinsics", type=_floats, metavar="FX,FY,CX,CY",
-                   help="override the dataset's calibration (pixels)")
+                   help="override the dataset's calibration (pixels, no distortion)")
+    p.add_argument("--undistort", action="store_true",
+                   help="undistort the images (TUM only) and publish the pinhole camera info")
     p.add_argument("--depth-scale", type=float, help="raw depth units per metre (override)")
     p.add_argument("--depth-encoding", choices=["16UC1", "32FC1"], default="16UC1",
                    help="16UC1: millimetres (default), 32FC1: metres")
@@ -98,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             report = bag.convert_sequence(
                 args.src, args.bag, storage=args.storage, intrinsics=args.intrinsics,
                 depth_scale=args.depth_scale, max_frames=args.max_frames, kind=args.dataset,
-                depth_encoding=args.depth_encoding, frame_id=args.frame_id,
+                depth_encoding=args.depth_encoding, undistort=args.undistort,
+                frame_id=args.frame_id,
                 progress=not args.no_progress)
             log.info("wrote %d frames to %s in %.2f s (%.1f frames/s)", report.frames,
                      report.bag, report.seconds, report.frames_per_second)

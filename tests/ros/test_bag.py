@@ -232,6 +232,27 @@ def test_convert_7scenes_with_four_decimal_poses(tmp_path):
     q = msg.pose.orientation
     np.testing.assert_allclose(quat_to_rotmat(np.array([q.x, q.y, q.z, q.w])), pose[:3, :3],
                                atol=1e-3)
+    with pytest.raises(bag.BagError, match="TUM folders only"):
+        bag.convert_sequence(SEVEN_SCENES, tmp_path / "x", undistort=True, progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+@requires_tum
+def test_convert_undistorted_tum_through_the_cli(tmp_path, frames):
+    path = tmp_path / "undistorted"
+    result = subprocess.run(_cli("convert", str(TUM), str(path), "--undistort", "--max-frames",
+                                 "1", "--no-progress"), cwd=REPO, env=os.environ | {
+                                     "PYTHONPATH": str(REPO)},
+                            capture_output=True, text=True, timeout=CHILD_TIMEOUT_S)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1])["frames"] == 1
+    store = bag.typestore()
+    msgs = _read_bag(path)
+    info = store.deserialize_cdr(msgs[bag.CAMERA_INFO_TOPIC][0][1], "sensor_msgs/msg/CameraInfo")
+    assert not any(info.d) and info.k[0] == 517.3
+    color = store.deserialize_cdr(msgs[bag.COLOR_TOPIC][0][1], "sensor_msgs/msg/Image")
+    diff = np.abs(color.data.reshape(480, 640, 3).astype(int) - frames[0].color).mean()
+    assert diff > 1.0  # the raw image was remapped
 
 
 def test_convert_errors(tmp_path):
