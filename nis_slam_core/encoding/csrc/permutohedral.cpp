@@ -21,9 +21,9 @@ inline float blend(bool c, float a, float b) {
                                        (__builtin_bit_cast(uint32_t, b) & ~m));
 }
 
-// v[j] of the one j with key[j] == r (keys are a permutation of 0..3).
-inline float select4(int32_t r, const int32_t* key, const float* v) {
-  return blend(key[0] == r, v[0], blend(key[1] == r, v[1], blend(key[2] == r, v[2], v[3])));
+// v[r] for r in 0..3, as blends.
+inline float select4(int32_t r, const float* v) {
+  return blend(r == 0, v[0], blend(r == 1, v[1], blend(r == 2, v[2], v[3])));
 }
 
 struct PermutoCell {
@@ -76,11 +76,17 @@ void PermutoCell::locate(const Points& pts, const float* sc, const float* sh, ui
       rem[j] += wrap;
     }
 
-    // Barycentric weights: w_k = delta(rank 3-k) - delta(rank 4-k), w_0 wraps around.
+    // Barycentric weights: w_k = D(3-k) - D(4-k), w_0 wrapping around, where D(r) is the
+    // delta of the coordinate with rank r. The final ranks order the final residuals
+    // (descending), so D is the deltas sorted by a min/max network: no data-dependent
+    // indexing, and ties give equal values whichever coordinate they come from.
     float delta[4];
     for (int j = 0; j < 4; ++j) delta[j] = (el[j] - (float)rem[j]) * 0.25f;
-    const float dr0 = select4(0, rk, delta), dr1 = select4(1, rk, delta);
-    const float dr2 = select4(2, rk, delta), dr3 = select4(3, rk, delta);
+    const float a = std::max(delta[0], delta[1]), b = std::min(delta[0], delta[1]);
+    const float c = std::max(delta[2], delta[3]), e = std::min(delta[2], delta[3]);
+    const float t1 = std::min(a, c), t2 = std::max(b, e);
+    const float dr0 = std::max(a, c), dr3 = std::min(b, e);
+    const float dr1 = std::max(t1, t2), dr2 = std::min(t1, t2);
     out.w[0][i] = dr3 + (1.0f + (0.0f - dr0));
     out.w[1][i] = dr2 - dr3;
     out.w[2][i] = dr1 - dr2;
@@ -110,14 +116,12 @@ void PermutoCell::grad_x(const Chunk& cell, const float (*G)[kChunk], const floa
                     float* gx1, float* gx2) {
   const float s0 = sc[0], s1 = sc[1], s2 = sc[2];
   for (int i = 0; i < cell.n; ++i) {
-    const float g[4] = {G[0][i], G[1][i], G[2][i], G[3][i]};
-    const int32_t ks[4] = {0, 1, 2, 3};  // select4 over ks picks g[k]
+    // d w_k / d e_j = 0.25 ([k == 3 - r_j] - [k == (4 - r_j) mod 4]), so
+    // d loss / d e_j = 0.25 dg[r_j] with dg[r] = G[3 - r] - G[(4 - r) mod 4].
+    const float dg[4] = {G[3][i] - G[0][i], G[2][i] - G[3][i], G[1][i] - G[2][i],
+                         G[0][i] - G[1][i]};
     float ge[4];
-    for (int j = 0; j < 4; ++j) {
-      const int32_t r = cell.rank[j][i];
-      // d w_k / d e_j = 0.25 ([k == 3 - r] - [k == (4 - r) mod 4])
-      ge[j] = 0.25f * (select4(3 - r, ks, g) - select4((4 - r) & 3, ks, g));
-    }
+    for (int j = 0; j < 4; ++j) ge[j] = 0.25f * select4(cell.rank[j][i], dg);
     // Transpose of the elevation.
     const float g01 = ge[0] + ge[1];
     gx0[i] += (ge[0] - ge[1]) * s0;
