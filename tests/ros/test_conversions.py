@@ -398,6 +398,40 @@ def test_marker_triangle_list_has_a_coloured_point_per_corner(rng, color_by):
         cv.semantic_mesh_to_marker(mesh, color_by="depth")
 
 
+@pytest.mark.parametrize("color_by", ["rgb", "semantic"])
+def test_marker_cdr_equals_the_object_marker(rng, color_by):
+    from rclpy.serialization import deserialize_message
+
+    mesh = _mesh(rng)
+    for frame_id, ns in (("map", "nis_slam_mesh"), ("a_longer_frame", "n")):  # other offsets
+        raw = cv.semantic_mesh_to_marker_cdr(mesh, color_by, T_NS, frame_id, ns, 3)
+        expected = cv.semantic_mesh_to_marker(mesh, color_by, T_NS, frame_id, ns, 3)
+        assert deserialize_message(raw, Marker) == expected
+    empty = SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3)))
+    assert deserialize_message(cv.semantic_mesh_to_marker_cdr(empty), Marker) == \
+        cv.semantic_mesh_to_marker(empty)
+
+
+def test_marker_cdr_of_a_large_mesh_is_fast(rng):
+    import time
+
+    from rclpy.serialization import deserialize_message
+
+    n, m = 50_000, 100_000
+    mesh = SemanticMesh(rng.uniform(-1, 1, (n, 3)), rng.integers(0, n, (m, 3)),
+                        labels=rng.integers(0, 10, n))
+    t0 = time.perf_counter()
+    raw = cv.semantic_mesh_to_marker_cdr(mesh)
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 1.0, elapsed  # the object form takes several seconds here
+    assert len(raw) > 3 * m * (24 + 16)
+    small = SemanticMesh(mesh.vertices, mesh.faces[:100], labels=mesh.labels)
+    back = deserialize_message(cv.semantic_mesh_to_marker_cdr(small), Marker)
+    corners = small.faces.reshape(-1)
+    np.testing.assert_array_equal([[p.x, p.y, p.z] for p in back.points],
+                                  small.vertices[corners].astype(np.float64))
+
+
 # --------------------------------------------------------------------------- segmentation
 
 
