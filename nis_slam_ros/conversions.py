@@ -7,7 +7,8 @@ conventions: OpenCV camera axes, quaternions ``(qx, qy, qz, qw)``).
 
 Array fields are built with one buffer copy (``array.array`` from the numpy buffer: rclpy's
 fast path) and read with ``np.frombuffer`` (no per-element Python loop), except the Marker's
-``points`` / ``colors``, which ROS defines as lists of message objects.
+``points`` / ``colors``, which ROS defines as lists of message objects: for large meshes
+:func:`semantic_mesh_to_marker_cdr` writes the serialized Marker with numpy instead.
 
 Bad input raises :class:`ConversionError` naming the field. The core modules holding torch or
 onnxruntime (``model``, ``mesh``, ``segmentation``) are imported only by the functions that
