@@ -1,15 +1,20 @@
 """Encoding speed: pure-PyTorch reference vs compiled CPU kernels, forward + backward.
 
-    python benchmarks/bench_encoding.py [--points 65536] [--threads 2] [--repeats 7]
+    python benchmarks/bench_encoding.py [--points 65536] [--threads 2] [--repeats 9]
 
 Per encoding (permutohedral lattice, cube hash grid; paper defaults: 16 levels x 2 features,
 2^16 entries per level, 2 cm finest, 1 m coarsest) and backend: the median wall time of a
 forward pass and of forward + backward with gradients to the table and the positions, after
 warm-up, on uniform random points in a 4 m cube (the least cache-friendly case). Prints a
-table, then the figures as one JSON line (last line): ``points``, ``threads``,
-``reference_ms``, ``compiled_ms``, ``speedup`` (permutohedral forward + backward), the
-forward-only and position-only (tracking) figures, and the same for the hash grid under
-``hashgrid_*`` keys.
+table, then the figures as one JSON line (last line):
+
+- ``points``, ``threads``, ``reference_ms``, ``compiled_ms``, ``speedup``: permutohedral
+  forward + backward (grads to table and positions);
+- ``reference_forward_ms``, ``compiled_forward_ms``, ``compiled_fwd_bwd_positions_ms``
+  (frozen table, the tracking case), ``compiled_cpu_ms`` (process CPU time of the compiled
+  forward + backward, all threads: about threads x wall when nothing else competes);
+- the same under ``hashgrid_*`` keys, and ``load_average`` (the machine is shared: compare
+  runs at similar load).
 """
 
 from __future__ import annotations
@@ -27,20 +32,22 @@ from nis_slam_core.encoding import HashGridEncoding, PermutohedralEncoding
 from nis_slam_core.encoding._kernels import BUILD_HINT, load_extension
 
 
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> float:
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> tuple[float, float]:
+    """Median wall and process-CPU milliseconds of fn (CPU: all threads, this process only)."""
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
 def measure(enc: torch.nn.Module, x: torch.Tensor, repeats: int, warmup: int) -> dict[str, float]:
-    """Median ms of forward, forward + backward (table and positions), forward + backward
-    (positions only, the frozen-map tracking case)."""
+    """Median ms of forward, forward + backward (table and positions; also its CPU time),
+    forward + backward (positions only, the frozen-map tracking case)."""
     xg = x.clone().requires_grad_(True)
     grad = torch.randn(x.shape[0], enc.out_dim, generator=torch.Generator().manual_seed(1))
 
@@ -58,10 +65,12 @@ def measure(enc: torch.nn.Module, x: torch.Tensor, repeats: int, warmup: int) ->
         finally:
             enc.table.requires_grad_(True)
 
+    fwd_bwd, fwd_bwd_cpu = median_ms(both, repeats, warmup)
     return {
-        "forward_ms": median_ms(forward, repeats, warmup),
-        "fwd_bwd_ms": median_ms(both, repeats, warmup),
-        "fwd_bwd_positions_ms": median_ms(positions, repeats, warmup),
+        "forward_ms": median_ms(forward, repeats, warmup)[0],
+        "fwd_bwd_ms": fwd_bwd,
+        "fwd_bwd_cpu_ms": fwd_bwd_cpu,
+        "fwd_bwd_positions_ms": median_ms(positions, repeats, warmup)[0],
     }
 
 
@@ -69,8 +78,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=65536)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=9, help="timed runs (compiled)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed runs first (compiled)")
+    parser.add_argument("--reference-repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if load_extension() is None:
@@ -79,7 +89,7 @@ def main() -> None:
 
     figures: dict[str, float | int] = {"points": args.points, "threads": args.threads}
     print(f"{args.points} points, {args.threads} threads, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'encoding':<15}{'backend':<11}{'forward':>10}{'fwd+bwd':>10}{'fwd+bwd(x)':>12}  ms")
+    print(f"{'encoding':<15}{'backend':<11}{'forward':>9}{'fwd+bwd':>9}{'(cpu)':>9}{'fwd+bwd(x)':>12}  ms")
     for name, cls, prefix in (
         ("permutohedral", PermutohedralEncoding, ""),
         ("hashgrid", HashGridEncoding, "hashgrid_"),
@@ -87,11 +97,14 @@ def main() -> None:
         res = {}
         for backend in ("reference", "compiled"):
             enc = cls(backend=backend)
-            res[backend] = measure(enc, x, args.repeats, args.warmup)
+            if backend == "reference":
+                res[backend] = measure(enc, x, args.reference_repeats, 1)
+            else:
+                res[backend] = measure(enc, x, args.repeats, args.warmup)
             r = res[backend]
             print(
-                f"{name:<15}{backend:<11}{r['forward_ms']:>10.1f}{r['fwd_bwd_ms']:>10.1f}"
-                f"{r['fwd_bwd_positions_ms']:>12.1f}"
+                f"{name:<15}{backend:<11}{r['forward_ms']:>9.1f}{r['fwd_bwd_ms']:>9.1f}"
+                f"{r['fwd_bwd_cpu_ms']:>9.1f}{r['fwd_bwd_positions_ms']:>12.1f}"
             )
         ref, comp = res["reference"], res["compiled"]
         figures.update(
@@ -102,6 +115,7 @@ def main() -> None:
                 f"{prefix}reference_forward_ms": round(ref["forward_ms"], 2),
                 f"{prefix}compiled_forward_ms": round(comp["forward_ms"], 2),
                 f"{prefix}compiled_fwd_bwd_positions_ms": round(comp["fwd_bwd_positions_ms"], 2),
+                f"{prefix}compiled_cpu_ms": round(comp["fwd_bwd_cpu_ms"], 2),
             }
         )
     figures["load_average"] = round(os.getloadavg()[0], 2)

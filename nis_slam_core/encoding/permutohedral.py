@@ -7,16 +7,19 @@ the enclosing tetrahedron, looked up in a spatial hash table, are blended with t
 barycentric weights.
 
 Geometry of a level with scale ``s`` (metres). The point x is mapped to
-``c = x * sqrt(12) / s + shift`` and then isometrically onto the plane (orthonormal
-elevation of Adams et al. 2010, i.e. PermutoSDF's elevation with inverse std 1), where the
-lattice is {points of the plane whose coordinates are all congruent mod 4}. Its shortest
+``c_j = x_j sqrt(12) / (s sqrt((j+1)(j+2))) + shift_j`` and elevated by ``e = M c`` with
+``M = [[1,1,1], [-1,1,1], [0,-2,1], [0,0,-3]]`` (Adams et al. 2010). M's columns are
+orthogonal with norms sqrt(2), sqrt(6), sqrt(12), so x -> e is an isometry scaled by
+``sqrt(12) / s`` onto the plane sum(e) = 0 (PermutoSDF's elevation with inverse std 1). The
+lattice is {points of the plane whose coordinates are all congruent mod 4}; its shortest
 vectors have length sqrt(12), so in metres:
 
 - ``s`` is the nearest-neighbour vertex spacing. A*_3 is the body-centred cubic lattice with
   cube side ``2 s / sqrt(3) = 1.155 s`` and ``3 sqrt(3) / 4 / s^3 = 1.30 / s^3`` vertices per
   cubic metre.
 - Each tetrahedron (a tetragonal disphenoid) has 4 edges of length ``s`` and 2 opposite edges
-  of length ``2 s / sqrt(3) = 1.155 s``; its volume is ``s^3 / (6 sqrt(3)) = 0.096 s^3``.
+  of length ``2 s / sqrt(3) = 1.155 s`` and volume ``2 s^3 / (9 sqrt(3)) = 0.128 s^3``; a
+  point's feature thus depends only on vertices within 1.155 s of it.
 
 So the default finest scale 0.02 means neighbouring finest-level vertices 2.0 cm apart and
 tetrahedron edges of 2.0 cm and 2.31 cm. (In PermutoSDF's own convention, where the scaled
@@ -26,8 +29,13 @@ Levels are geometrically spaced from ``coarsest_scale`` (level 0) to ``finest_sc
 L-1). Every level hashes into a table of T = 2^log2_hashmap_size entries, all levels stored
 in one parameter ``table`` [L, T, F]; coarse levels with fewer vertices than T in a scene
 simply leave entries unused (the encoding is unbounded, so no dense indexing). Each level has
-a random offset ``shift`` [L, 3] (a seeded buffer, in the lattice units of c) so that lattice
-vertices of different levels do not coincide.
+a random offset ``shift`` [L, 3] (a seeded buffer, uniform in [-4, 4) in the units of c) so
+that lattice vertices of different levels do not coincide.
+
+Backends: the C++ kernels (``csrc/``, built ahead of time by ``python -m
+nis_slam_core.encoding._build``) run float32 CPU inputs; everything else (CUDA or other
+devices, float64) runs the pure-PyTorch reference, which is the specification: both make the
+same discrete choices and agree to float rounding.
 """
 
 from __future__ import annotations

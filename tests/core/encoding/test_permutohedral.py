@@ -76,6 +76,10 @@ def test_finest_level_vertex_spacing_is_the_finest_scale():
     torch.testing.assert_close(
         edges[:, 4:], torch.full_like(edges[:, 4:], 0.04 / math.sqrt(3.0)), rtol=1e-5, atol=0
     )
+    # Volume 2 s^3 / (9 sqrt 3); every point within the longest edge of its vertices.
+    volume = torch.linalg.det(world[:, 1:] - world[:, :1]).abs() / 6
+    torch.testing.assert_close(volume, torch.full_like(volume, 2 * 0.02**3 / (9 * math.sqrt(3))))
+    assert (world - x[:, None]).norm(dim=-1).max() <= 0.04 / math.sqrt(3) * (1 + 1e-9)
     assert enc.scales[-1] == pytest.approx(0.02) and enc.scales[0] == pytest.approx(1.0)
     ratios = torch.tensor(enc.scales[1:]) / torch.tensor(enc.scales[:-1])
     torch.testing.assert_close(ratios, torch.full_like(ratios, 0.02 ** (1 / 15)))
@@ -91,7 +95,7 @@ def test_points_5cm_apart_get_different_finest_vertices():
     fine_a, fine_b = keys_a[:, -1], keys_b[:, -1]  # [N, 4, 3]
     shared = (fine_a[:, :, None, :] == fine_b[:, None, :, :]).all(-1).any(-1).sum(-1)
     assert int(shared.max()) == 0  # no vertex in common at all
-    # (A shared vertex is within the circumradius 1.29 s of both points: impossible at 5 cm.)
+    # (A shared vertex would be within the longest edge, 2.31 cm, of both: impossible at 5 cm.)
     coarse_shared = (keys_a[:, 0][:, :, None] == keys_b[:, 0][:, None]).all(-1).any(-1).any(-1)
     assert coarse_shared.float().mean() > 0.95  # while the 1 m level keeps nearly all vertices
 
