@@ -32,6 +32,7 @@ setup(
     entry_points={
         "console_scripts": [
             "nis-slam = nis_slam_core.cli:main",
+            "nis-slam-bag = nis_slam_ros.bag_cli:main",
         ],
     },
 )
