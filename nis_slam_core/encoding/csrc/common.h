@@ -287,17 +287,20 @@ void backward_table_impl(const Problem& p, const float* grad_out, int64_t gs, fl
     {
       const int tid = omp_get_thread_num();
       const int n_own = (L - tid + nt - 1) / nt;
-      thread_local std::vector<float> gbuf, abuf;
+      thread_local std::vector<float> gbuf_tls, abuf_tls;
+      std::vector<float>& gbuf = gbuf_tls;  // resolve the thread-local address once
       if (gbuf.size() < (size_t)n_own * bsize * F) gbuf.resize((size_t)n_own * bsize * F);
+      float* const gdst = gbuf.data();
       for (int64_t i = 0; i < nb; ++i) {
         const float* row = grad_out + (b0 + i) * gs;
         for (int j = 0; j < n_own; ++j) {
-          std::memcpy(gbuf.data() + ((size_t)j * bsize + i) * F, row + (int64_t)(tid + j * nt) * F,
+          std::memcpy(gdst + ((size_t)j * bsize + i) * F, row + (int64_t)(tid + j * nt) * F,
                       F * sizeof(float));
         }
       }
       float* a = nullptr;
       if (need_x) {
+        std::vector<float>& abuf = abuf_tls;
         if (abuf.size() < (size_t)3 * bsize) abuf.resize((size_t)3 * bsize);
         a = abuf.data();
         std::fill(a, a + 3 * bsize, 0.0f);
@@ -310,7 +313,7 @@ void backward_table_impl(const Problem& p, const float* grad_out, int64_t gs, fl
         const int l = tid + j * nt;
         const float* tl = p.table + (int64_t)l * p.table_size * F;
         float* gt = grad_table + (int64_t)l * p.table_size * F;
-        const float* gl = gbuf.data() + (size_t)j * bsize * F;
+        const float* gl = gdst + (size_t)j * bsize * F;
         for (int64_t c0 = 0; c0 < nb; c0 += kChunk) {
           load_points(p, b0 + c0, pts);
           Cell::locate(pts, p.scale + 3 * l, p.shift + 3 * l, mask, cell);
