@@ -170,6 +170,25 @@ def test_compiled_is_deterministic_and_thread_count_independent(compiled):
     torch.testing.assert_close(results[0][1], results[1][1], rtol=1e-5, atol=1e-4)
 
 
+def test_compiled_backward_over_several_point_blocks(compiled):
+    """More points than one backward block (65536) and an empty batch."""
+    enc = PermutohedralEncoding(n_levels=3, log2_hashmap_size=10, backend=compiled)
+    random_table(enc)
+    gen = torch.Generator().manual_seed(12)
+    x = (torch.rand(65536 + 300, 3, generator=gen) * 2 - 1).requires_grad_()
+    g = torch.randn(x.shape[0], enc.out_dim, generator=gen)
+    gx, gt = torch.autograd.grad(enc(x), (x, enc.table), g)
+    ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    rx, rt = torch.autograd.grad(ref, (x, enc.table), g)
+    torch.testing.assert_close(gt, rt, rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(gx, rx, rtol=1e-4, atol=1e-3 * rx.abs().max().item())
+    empty = torch.zeros(0, 3, requires_grad=True)
+    out = enc(empty)
+    assert out.shape == (0, enc.out_dim)
+    ge, gte = torch.autograd.grad(out.sum(), (empty, enc.table))
+    assert ge.shape == (0, 3) and not gte.any()
+
+
 def test_gradcheck_float64_reference():
     enc = PermutohedralEncoding(n_levels=4, log2_hashmap_size=4, finest_scale=0.05)
     x = (torch.rand(6, 3, generator=torch.Generator().manual_seed(8), dtype=torch.float64) - 0.5)
