@@ -53,6 +53,8 @@ class TrainConfig:
     dice_weight: float = 5.0
     semantic_weight: float = 1.0
     no_object_weight: float = 0.1
+    class_balance: float = 0.5  # class weights (median frequency / frequency) ** this; 0 = none
+    rare_sampling: float = 0.5  # share of frames drawn with weight sum_c 1 / frames-with-c
     crop: tuple[int, int] = (192, 256)  # (h, w) of the training crops
     scale_range: tuple[float, float] = (0.8, 1.6)  # random rescale of the frame before cropping
     log_every: int = 50
@@ -132,9 +134,11 @@ def set_loss(
     frac: torch.Tensor,
     vfrac: torch.Tensor,
     cfg: TrainConfig,
+    class_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Matched Mask2Former loss of one decoder output: [B, Q, C+1], [B, Q, h, w] logits against
-    class-area fractions [B, C, h, w] with valid fractions [B, h, w]."""
+    class-area fractions [B, C, h, w] with valid fractions [B, h, w]. ``class_weights`` [C]
+    weight the class cross-entropy (default 1; the no-object class gets ``no_object_weight``)."""
     b, q, c1 = class_logits.shape
     n_classes = c1 - 1
     logits = mask_logits.flatten(2)  # [B, Q, N]
@@ -157,6 +161,8 @@ def set_loss(
         ti.append(cols[torch.from_numpy(picked).long()])
     cls_target = torch.full((b, q), n_classes, dtype=torch.long)
     weights = torch.ones(c1)
+    if class_weights is not None:
+        weights[:-1] = class_weights
     weights[-1] = cfg.no_object_weight
     if not bi:
         return cfg.class_weight * F.cross_entropy(class_logits.reshape(-1, c1), cls_target.reshape(-1), weight=weights)
@@ -170,16 +176,45 @@ def set_loss(
     return loss + cfg.mask_weight * bce_m.mean() + cfg.dice_weight * dice_m.mean()
 
 
-def total_loss(model: TinyMask2Former, x: torch.Tensor, labels: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
-    """Deeply supervised matched loss + semantic pixel NLL for a batch x [B, 3, H, W], labels [B, H, W]."""
+def class_weights(labels: np.ndarray, n_classes: int, power: float) -> torch.Tensor:
+    """[C] weights (median pixel frequency / frequency) ** power, from labels [N, H, W] (VOID
+    ignored); classes that never occur get the largest weight of those that do."""
+    counts = np.bincount(labels[labels != VOID].ravel(), minlength=n_classes)[:n_classes].astype(np.float64)
+    seen = counts > 0
+    w = np.ones(n_classes)
+    if seen.any() and power > 0:
+        w[seen] = (np.median(counts[seen]) / counts[seen]) ** power
+        w[~seen] = w[seen].max()
+    return torch.tensor(w, dtype=torch.float32)
+
+
+def frame_sampling_weights(labels: np.ndarray, n_classes: int, rare_share: float) -> np.ndarray:
+    """[N] probabilities: ``1 - rare_share`` uniform, ``rare_share`` proportional to the sum over
+    the classes in a frame of 1 / (number of frames showing that class)."""
+    present = np.stack([np.bincount(lab[lab != VOID].ravel(), minlength=n_classes)[:n_classes] > 0 for lab in labels])
+    per_class = 1.0 / np.maximum(present.sum(0), 1)
+    rare = (present * per_class).sum(1)
+    rare = rare / rare.sum() if rare.sum() > 0 else np.full(len(labels), 1 / len(labels))
+    return (1 - rare_share) / len(labels) + rare_share * rare
+
+
+def total_loss(
+    model: TinyMask2Former,
+    x: torch.Tensor,
+    labels: torch.Tensor,
+    cfg: TrainConfig,
+    weights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Deeply supervised matched loss + semantic pixel NLL for a batch x [B, 3, H, W], labels
+    [B, H, W]; ``weights`` [C] are per-class loss weights (None = all 1)."""
     preds = model.forward_all(x)
     n_classes = model.cfg.n_classes
     frac, vfrac = mask_targets(labels, n_classes, preds[-1][1].shape[-2:])
-    loss = sum(set_loss(c, m, frac, vfrac, cfg) for c, m in preds)
+    loss = sum(set_loss(c, m, frac, vfrac, cfg, weights) for c, m in preds)
     if cfg.semantic_weight > 0:
         p = semantic_probabilities(*preds[-1])
         p = F.interpolate(p, size=labels.shape[-2:], mode="bilinear", align_corners=False)
-        nll = F.nll_loss(torch.log(p.clamp_min(1e-6)), labels.long(), ignore_index=VOID)
+        nll = F.nll_loss(torch.log(p.clamp_min(1e-6)), labels.long(), weight=weights, ignore_index=VOID)
         loss = loss + cfg.semantic_weight * nll
     return loss
 
@@ -201,6 +236,9 @@ def train(model: TinyMask2Former, images: np.ndarray, labels: np.ndarray, cfg: T
     if images.ndim != 4 or images.shape[:3] != labels.shape or images.shape[-1] != 3:
         raise ValueError(f"images {images.shape} and labels {labels.shape} do not pair up as [N,H,W,3]/[N,H,W]")
     rng = np.random.default_rng(cfg.seed)
+    n_classes = model.cfg.n_classes
+    weights = class_weights(labels, n_classes, cfg.class_balance)
+    sampling = frame_sampling_weights(labels, n_classes, cfg.rare_sampling)
     torch.manual_seed(cfg.seed)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     model.train()
@@ -216,11 +254,11 @@ def train(model: TinyMask2Former, images: np.ndarray, labels: np.ndarray, cfg: T
         lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * progress))
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = rng.integers(0, len(images), cfg.batch_size)
+        idx = rng.choice(len(images), size=cfg.batch_size, p=sampling)
         batch = [augment(images[i], labels[i], rng, cfg.crop, cfg.scale_range) for i in idx]
         x = to_tensor(np.stack([b[0] for b in batch]))
         y = torch.from_numpy(np.stack([b[1] for b in batch]))
-        loss = total_loss(model, x, y, cfg)
+        loss = total_loss(model, x, y, cfg, weights)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -9,6 +9,8 @@ from nis_slam_core.segmentation.postprocess import mask2former_probabilities
 from nis_slam_core.segmentation.training import (
     TrainConfig,
     augment,
+    class_weights,
+    frame_sampling_weights,
     export_tiny_mask2former,
     mask_targets,
     semantic_probabilities,
@@ -68,6 +70,21 @@ def test_matched_loss_prefers_the_right_answer():
     good = set_loss(good_cls, masks, frac, valid, cfg)
     swapped = set_loss(good_cls, masks.flip(-1), frac, valid, cfg)  # masks on the wrong halves
     assert good < 0.05 < swapped
+
+
+def test_class_weights_and_rare_frame_sampling():
+    labels = np.zeros((3, 4, 4), np.uint8)
+    labels[:, :, 2:] = 1
+    labels[2, 0, 0] = 2  # class 2: 1 pixel in 1 frame
+    labels[1, 0, 0] = 255
+    w = class_weights(labels, 4, 1.0).numpy()
+    counts = np.array([22, 24, 1])  # 3 x 8 left-half pixels less one void and one class-2 pixel
+    np.testing.assert_allclose(w[:3], np.median(counts) / counts, rtol=1e-6)
+    assert w[3] == w.max()  # absent class
+    assert class_weights(labels, 4, 0.0).tolist() == [1.0] * 4
+    p = frame_sampling_weights(labels, 4, 0.5)
+    assert abs(p.sum() - 1) < 1e-12
+    assert p[2] > p[0] and p[0] == p[1]
 
 
 def test_augment_keeps_shapes_and_labels():
