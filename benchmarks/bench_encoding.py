@@ -89,7 +89,8 @@ def main() -> None:
 
     figures: dict[str, float | int] = {"points": args.points, "threads": args.threads}
     print(f"{args.points} points, {args.threads} threads, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'encoding':<15}{'backend':<11}{'forward':>9}{'fwd+bwd':>9}{'(cpu)':>9}{'fwd+bwd(x)':>12}  ms")
+    header = f"{'forward':>9}{'fwd+bwd':>9}{'(cpu)':>9}{'fwd+bwd(x)':>12}  ms"
+    print(f"{'encoding':<15}{'backend':<11}{header}")
     for name, cls, prefix in (
         ("permutohedral", PermutohedralEncoding, ""),
         ("hashgrid", HashGridEncoding, "hashgrid_"),

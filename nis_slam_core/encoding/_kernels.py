@@ -114,7 +114,8 @@ def resolve_backend(backend: str) -> str:
     if backend == "compiled":
         if load_extension() is None:
             raise RuntimeError(
-                f"backend='compiled' but the encoding kernels are not built or stale; run {BUILD_HINT}"
+                "backend='compiled' but the encoding kernels are not built or stale; "
+                f"run {BUILD_HINT}"
             )
         return "compiled"
     raise ValueError(f"backend must be 'auto', 'compiled' or 'reference', got {backend!r}")

@@ -1,4 +1,4 @@
-// Python bindings of the CPU encoding kernels (float32, contiguous CPU tensors).
+// Python bindings of the CPU encoding kernels (float32 CPU tensors).
 #include <torch/extension.h>
 
 #include "common.h"
@@ -84,33 +84,32 @@ std::vector<at::Tensor> backward(BackwardFn fn, const at::Tensor& grad_out, cons
   return {gx, gt};
 }
 
+// pybind11 wrappers binding a kernel pair to Python signatures.
+template <ForwardFn fn>
+at::Tensor forward_py(const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
+                      const at::Tensor& shift) {
+  return forward(fn, x, table, scale, shift);
+}
+
+template <BackwardFn fn>
+std::vector<at::Tensor> backward_py(const at::Tensor& grad_out, const at::Tensor& x,
+                                    const at::Tensor& table, const at::Tensor& scale,
+                                    const at::Tensor& shift, bool need_x, bool need_table) {
+  return backward(fn, grad_out, x, table, scale, shift, need_x, need_table);
+}
+
+constexpr const char* kForwardDoc = "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]";
+constexpr const char* kBackwardDoc =
+    "grad_out [N, L*F] (rows may be strided), x, table, scale, shift, need_x, need_table -> "
+    "[grad_x [N,3] or None, grad_table [L,T,F] or None]";
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "CPU kernels of the permutohedral-lattice and cube hash encodings";
   m.def("build_id", []() { return std::string(kBuildId); });
-  m.def(
-      "permutohedral_forward",
-      [](const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
-         const at::Tensor& shift) { return forward(nis_enc::permutohedral_forward, x, table, scale, shift); },
-      "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]");
-  m.def(
-      "permutohedral_backward",
-      [](const at::Tensor& g, const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
-         const at::Tensor& shift, bool need_x, bool need_table) {
-        return backward(nis_enc::permutohedral_backward, g, x, table, scale, shift, need_x, need_table);
-      },
-      "grad_out [N, L*F] (rows may be strided), ... -> [grad_x [N,3] or None, grad_table [L,T,F] or None]");
-  m.def(
-      "hashgrid_forward",
-      [](const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
-         const at::Tensor& shift) { return forward(nis_enc::hashgrid_forward, x, table, scale, shift); },
-      "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]");
-  m.def(
-      "hashgrid_backward",
-      [](const at::Tensor& g, const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
-         const at::Tensor& shift, bool need_x, bool need_table) {
-        return backward(nis_enc::hashgrid_backward, g, x, table, scale, shift, need_x, need_table);
-      },
-      "grad_out [N, L*F] (rows may be strided), ... -> [grad_x [N,3] or None, grad_table [L,T,F] or None]");
+  m.def("permutohedral_forward", &forward_py<nis_enc::permutohedral_forward>, kForwardDoc);
+  m.def("permutohedral_backward", &backward_py<nis_enc::permutohedral_backward>, kBackwardDoc);
+  m.def("hashgrid_forward", &forward_py<nis_enc::hashgrid_forward>, kForwardDoc);
+  m.def("hashgrid_backward", &backward_py<nis_enc::hashgrid_backward>, kBackwardDoc);
 }

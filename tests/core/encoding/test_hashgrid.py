@@ -25,7 +25,8 @@ def random_table(enc: HashGridEncoding, seed: int = 1) -> None:
 
 def test_cell_corners_and_trilinear_weights():
     enc = HashGridEncoding(finest_scale=0.02, backend="reference")
-    x = (torch.rand(300, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.5) * 6
+    gen = torch.Generator().manual_seed(0)
+    x = (torch.rand(300, 3, generator=gen, dtype=torch.float64) - 0.5) * 6
     scale, shift = enc.grid_scale.double(), enc.shift.double()
     keys, w = grid_cell(x, scale, shift)
     torch.testing.assert_close(w.sum(-1), torch.ones_like(w[..., 0]))
@@ -34,7 +35,8 @@ def test_cell_corners_and_trilinear_weights():
     torch.testing.assert_close((w[..., None] * keys.double()).sum(-2), u)  # reproduces u
     # Corner spacing in metres is the level's scale: 2 cm at the finest level.
     corners = (keys[:, -1].double() - shift[-1]) / scale[-1]
-    torch.testing.assert_close(corners[:, 1] - corners[:, 0], torch.tensor([0.02, 0, 0]).double().expand(300, 3))
+    step = torch.tensor([0.02, 0.0, 0.0], dtype=torch.float64).expand(300, 3)
+    torch.testing.assert_close(corners[:, 1] - corners[:, 0], step)
     assert enc.scales[-1] == pytest.approx(0.02) and enc.scales[0] == pytest.approx(1.0)
 
 

@@ -18,7 +18,8 @@ def test_paper_gamma_channel_order():
         for k in range(8):
             a = 2.0**k * math.pi * p[0, axis].item()
             expected += [math.sin(a), math.cos(a)]
-    torch.testing.assert_close(out, torch.tensor(expected, dtype=torch.float64), rtol=1e-6, atol=1e-6)
+    expected = torch.tensor(expected, dtype=torch.float64)
+    torch.testing.assert_close(out, expected, rtol=1e-6, atol=1e-6)
 
 
 def test_float32_shapes_and_range():
