@@ -84,8 +84,9 @@ class HashGridEncoding(nn.Module):
 
     Attributes: ``out_dim`` = L*F; ``scales`` (metres per level, coarsest first); ``backend``
     (the resolved name). Parameter ``table`` [L, T, F] (uniform +-1e-4); buffer ``shift``
-    [L, 3] (saved in the state_dict, not trained). Non-finite input yields a non-finite or
-    meaningless row for that point (never an error or out-of-range access).
+    [L, 3] (saved in the state_dict, not trained). Expects |x| / finest_scale < 10^7;
+    non-finite input yields a non-finite or meaningless row for that point (never an error or
+    out-of-range access): masking invalid points is the caller's job.
     """
 
     def __init__(

@@ -196,7 +196,7 @@ class PermutohedralEncoding(nn.Module):
     (the resolved name). Parameter ``table`` [L, T, F]; buffer ``shift`` [L, 3] (saved in the
     state_dict, not trained).
 
-    ``forward`` expects finite world coordinates with |x| / finest_scale < 10^8; a non-finite
+    ``forward`` expects finite world coordinates with |x| / finest_scale < 10^7; a non-finite
     point yields a non-finite or meaningless row (never an error or out-of-range access):
     masking invalid points is the caller's job.
     """

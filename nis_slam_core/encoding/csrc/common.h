@@ -37,11 +37,12 @@ inline uint32_t spatial_hash(int32_t a, int32_t b, int32_t c, uint32_t mask) {
 }
 
 // floor(v) and ceil(v) as ints (as torch.floor/ceil for finite input). The input is clamped
-// to +-2^30 first (NaN maps to the upper bound) so the conversion is always defined; every
-// finite coordinate the encodings accept lies inside.
+// to +-2^26 first (NaN maps to the upper bound) so the conversion and the integer lattice
+// arithmetic after it (4 x, sums of four) never overflow; every coordinate the encodings
+// accept (|x| / scale < 10^7) lies inside.
 inline float clamp_int_range(float v) {
-  v = v < 1073741824.0f ? v : 1073741824.0f;
-  return v > -1073741824.0f ? v : -1073741824.0f;
+  v = v < 67108864.0f ? v : 67108864.0f;
+  return v > -67108864.0f ? v : -67108864.0f;
 }
 inline int32_t floor_int(float v) {
   v = clamp_int_range(v);

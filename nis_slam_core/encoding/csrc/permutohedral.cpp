@@ -51,7 +51,7 @@ void PermutoCell::locate(const Points& pts, const float* sc, const float* sh, ui
     const float c0 = pts.c[0][i] * s0 + h0;
     const float c1 = pts.c[1][i] * s1 + h1;
     const float c2 = pts.c[2][i] * s2 + h2;
-    // Orthonormal elevation: e_i = sum_{j>=i} c_j - i c_{i-1}.
+    // Elevation (Adams et al.): e_i = sum_{j>=i} c_j - i c_{i-1}; sc holds the column norms.
     const float sm = c2 + c1;
     float el[4] = {sm + c0, sm - c0, c2 - 2.0f * c1, -3.0f * c2};
 
