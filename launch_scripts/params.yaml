@@ -1,0 +1,55 @@
+# Default ROS 2 parameters of the NIS-SLAM nodes (nis-slam-launch, nis_slam.launch.py,
+# or `--ros-args --params-file launch_scripts/params.yaml` on any node).
+# Every key maps onto a typed config: node settings (nis_slam_ros/node_config.py) and, under
+# `slam`, the core SlamConfig (nis_slam_core/config.py; paper defaults unless set here).
+# Unknown slam.* keys and wrongly typed values stop a node with a clear error.
+/**:
+  ros__parameters:
+    threads: 0                 # torch / onnxruntime threads; 0 = slam.threads
+    status_period: 1.0         # s between status messages on topics.status
+    log_period: 10.0           # s between progress log lines
+    config_file: ""            # optional core config YAML under slam.* (e.g. configs/tum.yaml)
+    topics:                    # name, reliability (reliable|best_effort), durability
+      color:                   # (volatile|transient_local), depth (keep-last history)
+        name: /camera/color/image_raw
+        reliability: best_effort
+        depth: 5
+      depth:
+        name: /camera/depth/image_raw   # registered to colour: 16UC1 mm or 32FC1 m
+        reliability: best_effort
+        depth: 5
+      camera_info:
+        name: /camera/color/camera_info
+        reliability: best_effort
+        depth: 5
+    slam:
+      threads: 2
+      mapping:
+        keyframe_every: 5
+        mesh_voxel_size: 0.02
+
+segmentation_node:
+  ros__parameters:
+    model: ""                  # .onnx; "" = models/nis_segmenter.onnx of the checkout
+    label_map: ""              # "" = <model stem>.labels.yaml beside the model, or its metadata
+    queue_size: 2
+
+tracking_node:
+  ros__parameters:
+    use_segmentation: true     # false: no segmentation node, no semantics
+    sync_slop: 0.02            # s
+    sync_queue_size: 10
+    frame_queue_size: 30       # frames waiting for tracking / the first map
+    path_period: 1.0           # s between /nis_slam/path messages
+    path_max_length: 10000
+
+mapping_node:
+  ros__parameters:
+    keyframe_queue_size: 16
+    checkpoint_dir: ""         # "" = no checkpoints (nis-slam-launch sets OUT/checkpoints)
+    checkpoint_every: 5        # keyframes
+    resume: true
+    mesh_period: 5.0           # s; meshes only while /nis_slam/semantic_mesh(_marker) has subscribers
+    mesh_voxel_size: 0.0       # m; 0 = slam.mapping.mesh_voxel_size
+    marker_color_by: semantic  # semantic | rgb
+    label_map: ""              # class names/colours of meshes; "" = the default model's label map if present

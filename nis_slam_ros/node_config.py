@@ -1,0 +1,333 @@
+"""Typed settings of the three nodes and how ROS parameters / params files map onto them.
+
+Every node reads two typed configs from its ROS parameters:
+
+* its node settings, one of :class:`SegmentationNodeConfig`, :class:`TrackingNodeConfig`,
+  :class:`MappingNodeConfig` (common fields in :class:`NodeCommon`), as flat dotted parameter
+  names: ``threads``, ``topics.color.name``, ``frame_queue_size`` ...;
+* the core :class:`~nis_slam_core.config.SlamConfig` under the ``slam.`` prefix:
+  ``slam.tracking.iterations``, ``slam.encoding.log2_hashmap_size`` ... over an optional core
+  YAML file named by ``config_file`` (e.g. ``configs/tum.yaml``) over the paper defaults.
+
+A standard ROS 2 params file sets them (``--ros-args --params-file FILE``; nested mappings
+are flattened to dotted names by rcl, ``/**`` applies to every node)::
+
+    /**:
+      ros__parameters:
+        threads: 1
+        slam: {tracking: {iterations: 20}, encoding: {log2_hashmap_size: 12}}
+    tracking_node:
+      ros__parameters:
+        frame_queue_size: 60
+
+Unknown ``slam.*`` keys and wrongly typed values are :class:`ConfigError` (the node exits);
+unknown other keys are reported by :func:`unknown_keys`. This module imports no ROS package:
+:func:`declare_node_config` takes the node and imports nothing itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from nis_slam_core.config import ConfigError, SlamConfig, config_from_dict, load_config
+from nis_slam_core.config import _apply as apply_mapping
+
+#: Prefix of the core config's parameters.
+SLAM_PREFIX = "slam"
+
+#: Parameters every rclpy node has; never reported as unknown.
+ROS_BUILTIN_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+
+#: Where the project's shipped segmentation model and its label map live in a source checkout.
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "nis_segmenter.onnx"
+DEFAULT_LABEL_MAP = DEFAULT_MODEL.with_name(DEFAULT_MODEL.stem + ".labels.yaml")
+
+
+@dataclass
+class TopicConfig:
+    """One topic: name and QoS (history keep-last ``depth``)."""
+
+    name: str
+    reliability: Literal["reliable", "best_effort"] = "reliable"
+    durability: Literal["volatile", "transient_local"] = "volatile"
+    depth: int = 10
+
+
+def _topic(name: str, reliability: str = "reliable", durability: str = "volatile", depth: int = 10):
+    return field(default_factory=lambda: TopicConfig(name, reliability, durability, depth))
+
+
+@dataclass
+class Topics:
+    """Every topic of the node system. Camera inputs default to RealSense names and
+    best-effort QoS (matches reliable and best-effort drivers alike)."""
+
+    color: TopicConfig = _topic("/camera/color/image_raw", "best_effort", depth=5)
+    depth: TopicConfig = _topic("/camera/depth/image_raw", "best_effort", depth=5)
+    camera_info: TopicConfig = _topic("/camera/color/camera_info", "best_effort", depth=5)
+    segmentation: TopicConfig = _topic("/nis_slam/segmentation", depth=10)
+    pose: TopicConfig = _topic("/nis_slam/pose", depth=100)
+    path: TopicConfig = _topic("/nis_slam/path", durability="transient_local", depth=1)
+    # Transient local: a (re)started mapping node still gets the latest keyframes.
+    keyframe: TopicConfig = _topic("/nis_slam/keyframe", durability="transient_local", depth=20)
+    map_update: TopicConfig = _topic("/nis_slam/map_update", durability="transient_local", depth=1)
+    keyframe_poses: TopicConfig = _topic("/nis_slam/keyframe_poses", durability="transient_local", depth=1)
+    semantic_mesh: TopicConfig = _topic("/nis_slam/semantic_mesh", durability="transient_local", depth=1)
+    semantic_mesh_marker: TopicConfig = _topic("/nis_slam/semantic_mesh_marker", durability="transient_local",
+                                               depth=1)
+    status: TopicConfig = _topic("/nis_slam/status", depth=10)  # std_msgs/String JSON of every node
+
+
+@dataclass
+class Services:
+    """Service names (mapping node: save_map, reset, checkpoint; tracking node:
+    save_trajectory; every node: ``<status topic>/<node name>`` is its status)."""
+
+    save_map: str = "/nis_slam/save_map"  # nis_slam_msgs/SaveMap: map.npz, mesh.ply, semantic_mesh.ply, keyframes.txt
+    save_trajectory: str = "/nis_slam/save_trajectory"  # nis_slam_msgs/SaveMap: trajectory.txt (TUM)
+    reset: str = "/nis_slam/reset"  # nis_slam_msgs/Reset
+    checkpoint: str = "/nis_slam/checkpoint"  # std_srvs/Trigger: write a checkpoint now
+
+
+@dataclass
+class NodeCommon:
+    """Settings every node has."""
+
+    threads: int = 0  # torch (and onnxruntime) threads; 0 = slam.threads
+    status_period: float = 1.0  # seconds between status messages
+    log_period: float = 10.0  # seconds between progress log lines
+    config_file: str = ""  # core SlamConfig YAML applied under the slam.* parameters
+    topics: Topics = field(default_factory=Topics)
+    services: Services = field(default_factory=Services)
+
+
+@dataclass
+class SegmentationNodeConfig(NodeCommon):
+    """segmentation_node: colour image -> ONNX model -> /nis_slam/segmentation."""
+
+    model: str = ""  # .onnx path; "" = models/nis_segmenter.onnx of the source checkout
+    label_map: str = ""  # label map YAML; "" = <model stem>.labels.yaml if present, else the model's metadata
+    queue_size: int = 2  # colour images waiting for inference; overflow drops the oldest (counted)
+    input_height: int = 0  # network input size; 0 = the model's own / its metadata
+    input_width: int = 0
+
+
+@dataclass
+class TrackingNodeConfig(NodeCommon):
+    """tracking_node: synchronised RGB-D (+ segmentation) -> pose, path, keyframes."""
+
+    use_segmentation: bool = True  # wait for /nis_slam/segmentation of every frame
+    sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
+    sync_queue_size: int = 10  # messages per input topic waiting for their partners
+    frame_queue_size: int = 30  # synchronised frames waiting for tracking (or the first map)
+    path_period: float = 1.0  # seconds between /nis_slam/path messages
+    path_max_length: int = 10000  # poses in /nis_slam/path (the newest)
+
+
+@dataclass
+class MappingNodeConfig(NodeCommon):
+    """mapping_node: keyframes -> fusion -> bundle adjustment -> map updates, meshes."""
+
+    keyframe_queue_size: int = 16  # keyframe messages waiting for mapping; overflow drops the oldest
+    checkpoint_dir: str = ""  # "" = no checkpoints (and no resume)
+    checkpoint_every: int = 5  # keyframes between checkpoints
+    resume: bool = True  # start from checkpoint_dir's checkpoint when there is one
+    mesh_period: float = 5.0  # seconds between semantic meshes (only while someone subscribes)
+    mesh_voxel_size: float = 0.0  # metres; 0 = slam.mapping.mesh_voxel_size
+    marker_color_by: Literal["semantic", "rgb"] = "semantic"
+    label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
+
+
+NODE_CONFIGS: dict[str, type[NodeCommon]] = {
+    "segmentation_node": SegmentationNodeConfig,
+    "tracking_node": TrackingNodeConfig,
+    "mapping_node": MappingNodeConfig,
+}
+
+
+# --------------------------------------------------------------------------- flat <-> nested
+
+
+def flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """A dataclass instance (or nested mapping) -> {dotted name: scalar value}."""
+    items = dataclasses.asdict(obj).items() if dataclasses.is_dataclass(obj) else obj.items()
+    out: dict[str, Any] = {}
+    for key, value in items:
+        name = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name))
+        else:
+            out[name] = value
+    return out
+
+
+def unflatten(values: Mapping[str, Any]) -> dict[str, Any]:
+    """{dotted name: value} -> nested mapping; a name that is both a value and a section is
+    a ConfigError."""
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        parts = name.split(".")
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"parameter {name!r}: {part!r} is a value, not a section")
+        if isinstance(node.get(parts[-1]), dict):
+            raise ConfigError(f"parameter {name!r} is a section, not a value")
+        node[parts[-1]] = value
+    return out
+
+
+def _field_names(cls: type[NodeCommon]) -> set[str]:
+    return set(flatten(cls()))
+
+
+def node_config_from_dict(cls: type[NodeCommon], data: Mapping[str, Any]) -> NodeCommon:
+    """Build a node config from nested plain data over its defaults (unknown keys and wrong
+    types are ConfigError)."""
+    cfg = cls()
+    apply_mapping(cfg, dict(data), "")
+    _validate(cfg)
+    return cfg
+
+
+def _validate(cfg: NodeCommon) -> None:
+    if cfg.threads < 0:
+        raise ConfigError(f"threads must be >= 0, got {cfg.threads}")
+    for name in ("status_period", "log_period"):
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
+    for name, topic in flatten_topics(cfg.topics).items():
+        if not topic.name or topic.depth < 1:
+            raise ConfigError(f"topics.{name}: needs a name and depth >= 1, got {topic}")
+    checks = {
+        "queue_size": 1, "sync_queue_size": 1, "frame_queue_size": 1, "path_max_length": 1,
+        "keyframe_queue_size": 1, "checkpoint_every": 1, "input_height": 0, "input_width": 0,
+    }
+    for name, least in checks.items():
+        if hasattr(cfg, name) and getattr(cfg, name) < least:
+            raise ConfigError(f"{name} must be >= {least}, got {getattr(cfg, name)}")
+    for name in ("sync_slop", "mesh_voxel_size"):
+        if hasattr(cfg, name) and getattr(cfg, name) < 0:
+            raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    for name in ("path_period", "mesh_period"):
+        if hasattr(cfg, name) and not getattr(cfg, name) > 0:
+            raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
+
+
+def flatten_topics(topics: Topics) -> dict[str, TopicConfig]:
+    return {f.name: getattr(topics, f.name) for f in dataclasses.fields(topics)}
+
+
+def load_node_config(cls: type[NodeCommon], values: Mapping[str, Any],
+                     base_dir: Path | None = None) -> tuple[NodeCommon, SlamConfig]:
+    """(node settings, SlamConfig) from flat parameter values (ROS parameters as a node sees
+    them). Keys that are neither this node's fields nor ``slam.*`` are ignored here (see
+    :func:`unknown_keys`). ``config_file`` is resolved against ``base_dir`` when relative."""
+    own = _field_names(cls)
+    node_values = {k: v for k, v in values.items() if k in own}
+    cfg = node_config_from_dict(cls, unflatten(node_values))
+    base = SlamConfig()
+    if cfg.config_file:
+        path = Path(cfg.config_file)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        base = load_config(path, base)
+    slam_values = {k[len(SLAM_PREFIX) + 1:]: v for k, v in values.items() if k.startswith(SLAM_PREFIX + ".")}
+    try:
+        slam = config_from_dict(unflatten(slam_values), base)
+    except ConfigError as exc:
+        raise ConfigError(f"{SLAM_PREFIX} parameters: {exc}") from None
+    if cfg.threads == 0:
+        cfg.threads = slam.threads
+    return cfg, slam
+
+
+def unknown_keys(values: Mapping[str, Any]) -> list[str]:
+    """Parameter names no node knows (typos), ``slam.*`` excluded (validated strictly)."""
+    known = set(ROS_BUILTIN_PARAMETERS)
+    for cls in NODE_CONFIGS.values():
+        known |= _field_names(cls)
+    return sorted(k for k in values if k not in known and not k.startswith(SLAM_PREFIX + "."))
+
+
+# --------------------------------------------------------------------------- params files
+
+
+def read_params_file(path: str | Path, node_name: str) -> dict[str, Any]:
+    """The flat parameters a params file gives node ``node_name``: its ``/**`` section, then
+    its own section (``node_name`` or ``/node_name``) on top, as rcl merges them."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"params file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of node names to ros__parameters")
+    out: dict[str, Any] = {}
+    for key in ("/**", node_name, "/" + node_name):
+        section = data.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(section.get("ros__parameters", {}), dict):
+            raise ConfigError(f"{path}: section {key!r} must hold a 'ros__parameters' mapping")
+        out.update(flatten(section.get("ros__parameters") or {}))
+    return out
+
+
+def config_from_params_file(path: str | Path, node_name: str) -> tuple[NodeCommon, SlamConfig]:
+    """What node ``node_name`` would run with, given only this params file."""
+    values = read_params_file(path, node_name)
+    return load_node_config(NODE_CONFIGS[node_name], values)
+
+
+def write_params_file(path: str | Path, sections: Mapping[str, Mapping[str, Any]]) -> None:
+    """Write {node name or "/**": {flat or nested parameters}} as a ROS 2 params file."""
+    data = {name: {"ros__parameters": unflatten(flatten(dict(values)))} for name, values in sections.items()}
+    Path(path).write_text(yaml.safe_dump(data, sort_keys=False))
+
+
+# --------------------------------------------------------------------------- rclpy side
+
+
+def declare_node_config(node, cls: type[NodeCommon]) -> tuple[NodeCommon, SlamConfig]:
+    """Read this node's settings and SlamConfig from its parameters, then declare every
+    field with its effective value (so ``ros2 param list/get`` shows the running config).
+
+    The node must be created with ``automatically_declare_parameters_from_overrides=True``
+    (see :func:`node_options`). Raises ConfigError for invalid values; logs unknown keys."""
+    given = {name: p.value for name, p in node.get_parameters_by_prefix("").items()}
+    cfg, slam = load_node_config(cls, given)
+    unknown = unknown_keys(given)
+    if unknown:
+        node.get_logger().warning(f"unknown parameters ignored: {unknown}")
+    effective = flatten(cfg) | flatten(slam, SLAM_PREFIX)
+    for name, value in effective.items():
+        if not node.has_parameter(name):
+            node.declare_parameter(name, value)
+    return cfg, slam
+
+
+def node_options() -> dict[str, Any]:
+    """Keyword arguments for ``rclpy.node.Node`` that :func:`declare_node_config` needs."""
+    return {"automatically_declare_parameters_from_overrides": True}
+
+
+def qos_profile(topic: TopicConfig):
+    """rclpy QoSProfile of a topic config."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=topic.depth,
+        reliability=(ReliabilityPolicy.RELIABLE if topic.reliability == "reliable"
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if topic.durability == "transient_local"
+                    else DurabilityPolicy.VOLATILE))

@@ -1,0 +1,203 @@
+"""What the three nodes share at run time: drop counters with rate-limited log lines, the
+JSON status message, the worker thread, and ``main()`` (DDS settings, rclpy, executor,
+clean SIGINT/SIGTERM shutdown, exit status).
+
+Every node keeps callbacks short (they only queue messages); the slow work runs in one worker
+thread per node, so the executor keeps servicing subscriptions, services and timers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+class DropCounter:
+    """Thread-safe counts of dropped inputs by reason and of events. Each drop is logged as a
+    warning naming the reason and its running count: the first of each reason always, then
+    at most one line per reason per ``log_period`` seconds (the count says how many)."""
+
+    def __init__(self, logger, log_period: float = 5.0):
+        self._logger = logger
+        self._lock = threading.Lock()
+        self.drops: Counter[str] = Counter()
+        self.events: Counter[str] = Counter()
+        self._last_log: dict[str, float] = {}
+        self.log_period = log_period
+
+    def drop(self, reason: str, message: str, n: int = 1) -> None:
+        """Count ``n`` drops for ``reason`` and log ``message`` (rate-limited)."""
+        with self._lock:
+            self.drops[reason] += n
+            total = self.drops[reason]
+            now = time.monotonic()
+            due = now - self._last_log.get(reason, -1e9) >= self.log_period
+            if due:
+                self._last_log[reason] = now
+        if due:
+            self._logger.warning(f"dropped ({reason}, {total} so far): {message}")
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.events[name] += n
+
+    def note(self, name: str, message: str) -> None:
+        """Count an event that is not a drop (e.g. a lost frame) with a rate-limited warning."""
+        with self._lock:
+            self.events[name] += 1
+            total = self.events[name]
+            now = time.monotonic()
+            due = now - self._last_log.get(name, -1e9) >= self.log_period
+            if due:
+                self._last_log[name] = now
+        if due:
+            self._logger.warning(f"{name} ({total} so far): {message}")
+
+    def snapshot(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {"drops": dict(self.drops), "events": dict(self.events)}
+
+
+class Latency:
+    """Running mean / max of a latency in milliseconds."""
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, 0.0
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        with self._lock:
+            ms = 1e3 * seconds
+            self.n += 1
+            self.total += ms
+            self.max = max(self.max, ms)
+
+    def report(self) -> dict[str, float]:
+        with self._lock:
+            return {"n": self.n, "mean_ms": round(self.total / self.n, 2) if self.n else 0.0,
+                    "max_ms": round(self.max, 2)}
+
+
+def status_message(node_name: str, started: float, fields: dict[str, Any]):
+    """std_msgs/String holding one JSON object: node name, uptime (s) and ``fields``."""
+    from std_msgs.msg import String
+
+    body = {"node": node_name, "uptime_s": round(time.monotonic() - started, 3)} | fields
+    return String(data=json.dumps(body, sort_keys=True))
+
+
+class Worker:
+    """One daemon thread calling ``step()`` until stopped. ``step`` returns quickly (it waits
+    on its own condition with a timeout); an exception in it is logged with its traceback and
+    counted, and the loop goes on (a bad input must never stop a node)."""
+
+    def __init__(self, name: str, step: Callable[[], None], logger, counter: DropCounter):
+        self._step = step
+        self._logger = logger
+        self._counter = counter
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                self._step()
+            except Exception as exc:  # noqa: BLE001 - the node reports and keeps going
+                self._counter.drop("internal_error", f"{type(exc).__name__}: {exc}")
+                self._logger.error("".join(traceback.format_exception(exc)))
+                time.sleep(0.1)
+
+    def stop(self, timeout: float = 10.0) -> bool:
+        """Ask the loop to end and wait for it; False when it is still busy after ``timeout``."""
+        self.stop_event.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout)
+        return not self.thread.is_alive()
+
+
+def set_threads(n: int) -> None:
+    """torch intra-op threads (and inter-op where still allowed) of this process."""
+    import torch
+
+    torch.set_num_threads(max(1, n))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set, or parallel work already ran
+        pass
+
+
+def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, executor_threads: int = 3) -> int:
+    """Run one node process until SIGINT/SIGTERM: DDS settings, ``rclpy.init(argv)``,
+    ``make_node()`` (a Node with ``start()`` / ``shutdown()``), a MultiThreadedExecutor.
+
+    Exit status: 0 after a signal, 2 when the node could not start (bad configuration or
+    input files: logged), 1 when the executor failed."""
+    from . import dds
+
+    dds.apply_dds_environment()
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    argv = sys.argv if argv is None else argv
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+                        stream=sys.stderr)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:  # set from a helper thread: never block in a handler
+        threading.Thread(target=stop.set, daemon=True).start()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = None
+    status = 0
+    try:
+        try:
+            node = make_node()
+        except Exception as exc:  # noqa: BLE001 - a clear message and exit 2, not a traceback
+            logging.getLogger("nis_slam").error("could not start: %s: %s", type(exc).__name__, exc)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=executor_threads)
+        executor.add_node(node)
+        failed = []
+
+        def spin() -> None:
+            try:
+                executor.spin()
+            except ExternalShutdownException:
+                pass
+            except Exception as exc:  # noqa: BLE001
+                failed.append(exc)
+                node.get_logger().error("executor failed: " + "".join(traceback.format_exception(exc)))
+                stop.set()
+
+        spinner = threading.Thread(target=spin, name="executor", daemon=True)
+        spinner.start()
+        node.start()
+        node.get_logger().info("running")
+        while not stop.wait(0.5):
+            pass
+        node.get_logger().info("shutting down")
+        node.shutdown()
+        executor.shutdown(timeout_sec=5.0)
+        spinner.join(5.0)
+        status = 1 if failed else 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

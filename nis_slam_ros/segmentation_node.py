@@ -1,0 +1,154 @@
+"""segmentation_node: colour images -> ONNX segmentation (onnxruntime) -> /nis_slam/segmentation.
+
+    segmentation_node --ros-args --params-file params.yaml      (or python -m nis_slam_ros.segmentation_node)
+
+Subscribes to ``topics.color`` (sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8); the
+callback only queues the image (at most ``queue_size``, the oldest dropped and counted); a
+worker thread runs the model and publishes a nis_slam_msgs/Segmentation with the colour
+image's stamp and frame id. Labels, confidence and class probabilities are all at 1 /
+``slam.semantic.downsample`` of the image resolution (the resolution the SLAM keeps them at).
+Images it cannot read are dropped with a counted log line; the node never stops on an input.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+
+from nis_slam_core.segmentation import (
+    LabelMap,
+    OnnxSegmenter,
+    SegmentationError,
+    SegmentationResult,
+    SegmenterConfig,
+    load_label_map,
+)
+
+from . import conversions as cv
+from .node_config import DEFAULT_MODEL, SegmentationNodeConfig, declare_node_config, node_options, qos_profile
+from .node_runtime import DropCounter, Latency, Worker, run_node, status_message
+
+NODE_NAME = "segmentation_node"
+
+
+def model_files(cfg: SegmentationNodeConfig) -> tuple[Path, Path | None]:
+    """(model path, label map path or None): ``model`` or the shipped default, ``label_map``
+    or ``<model stem>.labels.yaml`` beside the model when that exists."""
+    model = Path(cfg.model) if cfg.model else DEFAULT_MODEL
+    if cfg.label_map:
+        return model, Path(cfg.label_map)
+    beside = model.with_name(model.stem + ".labels.yaml")
+    return model, beside if beside.is_file() else None
+
+
+def downsampled(result: SegmentationResult) -> SegmentationResult:
+    """Labels and confidence recomputed at the probabilities' (reduced) resolution."""
+    probs = result.probabilities
+    if probs is None or probs.shape[:2] == result.labels.shape:
+        return result
+    return SegmentationResult(probs.argmax(-1).astype(np.uint16), probs.max(-1).astype(np.float32), probs)
+
+
+class SegmentationNode(Node):
+    def __init__(self):
+        super().__init__(NODE_NAME, **node_options())
+        self.cfg, self.slam_cfg = declare_node_config(self, SegmentationNodeConfig)
+        cfg = self.cfg
+        model, label_file = model_files(cfg)
+        label_map: LabelMap | None = load_label_map(label_file) if label_file is not None else None
+        self.segmenter = OnnxSegmenter(model, label_map, SegmenterConfig(
+            input_height=cfg.input_height or None, input_width=cfg.input_width or None,
+            num_threads=cfg.threads, probabilities_downsample=self.slam_cfg.semantic.downsample))
+        self.class_names: list[str] | None = (list(self.segmenter.label_map.names)
+                                              if self.segmenter.label_map is not None else None)
+        self.get_logger().info(
+            f"model {model} ({self.segmenter.output_format}, {cfg.threads} thread(s), providers "
+            f"{self.segmenter.providers}); classes {self.class_names or 'from the first output'}")
+        self.started = time.monotonic()
+        self.counter = DropCounter(self.get_logger())
+        self.latency = Latency()
+        self.queue: deque[tuple[float, Image]] = deque()
+        self.cond = threading.Condition()
+        self.busy = False
+        t = cfg.topics
+        self.pub = self.create_publisher(cv.SegmentationMsg, t.segmentation.name, qos_profile(t.segmentation))
+        self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
+        self.worker = Worker("segmentation", self._step, self.get_logger(), self.counter)
+        group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(Image, t.color.name, self._on_color, qos_profile(t.color), callback_group=group)
+        self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
+        self._last_log = time.monotonic()
+
+    def start(self) -> None:
+        self.worker.start()
+
+    def shutdown(self) -> None:
+        with self.cond:
+            self.cond.notify_all()
+        self.worker.stop()
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_color(self, msg: Image) -> None:
+        self.counter.count("received")
+        with self.cond:
+            if len(self.queue) >= self.cfg.queue_size:
+                self.queue.popleft()
+                self.counter.drop("queue_overflow", f"segmentation busy, {self.cfg.queue_size} image(s) queued: "
+                                  "the oldest is dropped")
+            self.queue.append((time.monotonic(), msg))
+            self.cond.notify()
+
+    def _step(self) -> None:
+        with self.cond:
+            if not self.queue:
+                self.busy = False
+                self.cond.wait(0.1)
+                return
+            received, msg = self.queue.popleft()
+            self.busy = True
+        stamp = cv.stamp_to_ns(msg.header.stamp)
+        try:
+            rgb = cv.image_to_rgb(msg)
+        except cv.ConversionError as exc:
+            self.counter.drop("bad_image", f"colour image at {stamp} ns: {exc}")
+            return
+        try:
+            result = downsampled(self.segmenter.segment(rgb))
+        except (SegmentationError, ValueError) as exc:
+            self.counter.drop("inference_error", f"image at {stamp} ns: {exc}")
+            return
+        if self.class_names is None:
+            self.class_names = [f"class_{i}" for i in range(result.n_classes)]
+        self.pub.publish(cv.segmentation_to_msg(result, self.class_names, stamp, msg.header.frame_id))
+        self.counter.count("published")
+        self.latency.add(time.monotonic() - received)
+
+    def _publish_status(self) -> None:
+        with self.cond:
+            queued, busy = len(self.queue), self.busy
+        counts = self.counter.snapshot()
+        fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report()}
+        self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
+        now = time.monotonic()
+        if now - self._last_log >= self.cfg.log_period:
+            self._last_log = now
+            self.get_logger().info(f"segmented {counts['events'].get('published', 0)} of "
+                                   f"{counts['events'].get('received', 0)} images, drops {counts['drops']}, "
+                                   f"latency {self.latency.report()}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_node(SegmentationNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
