@@ -66,7 +66,7 @@ def _config_for(kind: str, path: str | None) -> SlamConfig:
 def _frame_semantics(args, seq, frame, n_classes: int) -> Semantics2D | None:
     if not args.labels_dir:
         return None
-    stem = Path(seq.color_paths[frame.index]).stem
+    stem = seq.frame_files(frame.index)[0].stem
     labels = read_label_image(Path(args.labels_dir) / f"{stem}.png")
     conf = None
     if args.confidence_dir:
@@ -122,7 +122,9 @@ def cmd_run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / "config.yaml")
     cam: Intrinsics = seq.intrinsics
-    slam = Slam(cfg, cam, n_classes, use_gt_poses=args.gt_poses)
+    room = getattr(seq, "room_bounds", None)  # synthetic scenes know their extent
+    bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
+    slam = Slam(cfg, cam, n_classes, bounds=bounds, use_gt_poses=args.gt_poses, initial_pose=seq.poses_gt[0] if len(seq) else None)
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     stamps: list[float] = []
     t0 = time.perf_counter()
@@ -159,6 +161,13 @@ def cmd_run(args) -> int:
         _plot_trajectory(out, est, gt, ate.errors)
     else:
         _plot_trajectory(out, est, None, None)
+    gt_mesh = getattr(seq, "mesh_path", None)
+    if gt_mesh is not None and Path(gt_mesh).is_file() and not mesh.is_empty:
+        from .eval.mesh_metrics import cull_reconstruction, mesh_metrics
+
+        gt_poses_used = np.stack([seq.poses_gt[i] for i in range(0, n, max(1, n // 50))])
+        gt_m = cull_reconstruction(read_ply(gt_mesh), gt_poses_used, cam, max_depth=cfg.render.far)
+        metrics["mesh"] = mesh_metrics(mesh, gt_m).as_report()
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, dict)} | {"out": str(out)}))
     return 130 if interrupted else 0

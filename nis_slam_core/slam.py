@@ -181,11 +181,15 @@ class Slam:
     """Offline NIS-SLAM over a sequence of RGB-D frames with optional 2-D semantics."""
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, bounds: np.ndarray | None = None,
-                 use_gt_poses: bool = False):
+                 use_gt_poses: bool = False, initial_pose: np.ndarray | None = None):
+        """bounds: [2,3] metres map box (None: around the first camera); initial_pose: the
+        first frame's fixed pose (identity by default; evaluations anchor it to ground truth
+        as NICE-SLAM/Co-SLAM do, so maps and trajectories share the GT world frame)."""
         self.cfg = cfg
         self.camera = camera
         self.n_classes = n_classes
         self.use_gt_poses = use_gt_poses
+        self.initial_pose = np.eye(4) if initial_pose is None else np.asarray(initial_pose, np.float64)
         self.mapper = Mapper(cfg, camera, n_classes, bounds)
         self.tracker = Tracker(cfg, camera, n_classes)
         self.schedule = KeyframeSchedule(cfg.mapping.keyframe_every)
@@ -208,7 +212,7 @@ class Slam:
                 return None
             pose, tracked = np.asarray(gt_pose, np.float64), True
         elif first:
-            pose, tracked = np.eye(4), True
+            pose, tracked = self.initial_pose.copy(), True
             self.tracker.set_pose(pose)
         else:
             try:

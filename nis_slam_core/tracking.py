@@ -109,8 +109,9 @@ class Tracker:
             delta = progressive_delta(i, iterations, t.delta_max, t.delta_min) if t.progressive_delta else r.delta
             res = render_rays(self.model, rays, z, delta, semantics=False)
             loss = total_loss(self.cfg.loss, res, color[idx], d, self.cfg.model.truncation, sem_weight=0.0).total
-            if float(loss) < best_loss:
-                best_loss, best_xi = float(loss), xi.detach().clone()
+            value = float(loss.detach())
+            if value < best_loss:
+                best_loss, best_xi = value, xi.detach().clone()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

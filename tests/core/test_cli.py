@@ -1,0 +1,63 @@
+"""`nis-slam run` / `eval` end to end on a tiny synthetic scene: every promised output file."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from nis_slam_core.cli import main
+from nis_slam_core.eval.ate import read_tum_trajectory
+from nis_slam_core.mesh import read_ply
+from nis_slam_core.synthetic import generate_scene
+
+TINY = {
+    "encoding": {"log2_hashmap_size": 12},
+    "mapping": {"iterations": 8, "first_frame_iterations": 40, "rays": 256, "rays_per_keyframe": 256,
+                "keyframe_every": 4, "mesh_voxel_size": 0.1},
+    "tracking": {"iterations": 8, "rays": 256},
+    "render": {"n_uniform": 16, "n_surface": 8},
+}
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    generate_scene(root / "room", seed=3, n_frames=12, width=80, height=60, room_size=(4, 3.5, 2.6), progress=False)
+    cfg = root / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    return root / "room", cfg
+
+
+@pytest.mark.parametrize("gt_poses", [False, True])
+def test_run_writes_every_output(scene, tmp_path, gt_poses):
+    room, cfg = scene
+    out = tmp_path / "out"
+    args = ["run", str(room), "--out", str(out), "--config", str(cfg), "--max-frames", "9",
+            "--labels-dir", str(room / "labels")]
+    args += ["--gt-poses"] if gt_poses else []
+    assert main(args) == 0
+    traj = read_tum_trajectory(out / "trajectory.txt")
+    assert len(traj) == 9 and np.allclose(traj.timestamps, np.arange(9) / 30.0, atol=1e-3)
+    gt = read_tum_trajectory(room / "poses.txt")
+    assert np.allclose(traj.poses[0], gt.poses[0], atol=1e-6)  # anchored to the first GT pose
+    for name in ("mesh.ply", "semantic_mesh.ply", "map.npz", "trajectory.png", "config.yaml"):
+        assert (out / name).is_file(), name
+    mesh = read_ply(out / "semantic_mesh.ply")
+    assert mesh.num_faces > 0 and mesh.labels.max() >= 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 9 and metrics["dropped"] == 0
+    assert metrics["mesh"]["completion_ratio_percent"] > 0
+    if not gt_poses:
+        assert metrics["ate"]["ate_rmse_cm"] < 20.0  # a sanity bound for 8 iterations on 80x60 frames
+
+
+def test_eval_and_errors(scene, tmp_path, capsys):
+    room, cfg = scene
+    gt = room / "poses.txt"
+    assert main(["eval", "--trajectory", str(gt), "--gt-trajectory", str(gt), "--out", str(tmp_path / "m.json")]) == 0
+    assert json.loads((tmp_path / "m.json").read_text())["ate"]["ate_rmse_cm"] < 1e-6
+    assert main(["run", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["eval"]) == 2
+    assert main(["run", str(room), "--out", str(tmp_path / "o"), "--labels-dir", str(room / "labels"),
+                 "--dataset", "tum"]) == 2

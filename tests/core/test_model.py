@@ -1,0 +1,79 @@
+"""The implicit map: decoder sizes, stop-gradient, size budget, pickle-free snapshots."""
+
+import numpy as np
+import pytest
+import torch
+
+from nis_slam_core.config import SlamConfig, config_from_dict
+from nis_slam_core.model import ImplicitMap, load_checkpoint, save_checkpoint
+
+BOUNDS = np.array([[-3.5, -3.0, -1.5], [3.5, 3.0, 1.5]])  # a 7 x 6 x 3 m room
+
+
+def _small_cfg() -> SlamConfig:
+    return config_from_dict({"encoding": {"log2_hashmap_size": 12, "backend": "reference"}})
+
+
+def test_shapes_and_paper_sizes():
+    model = ImplicitMap(_small_cfg(), BOUNDS, n_classes=7)
+    q = model.query(torch.rand(64, 3) * 2 - 1)
+    assert q.sdf.shape == (64,) and q.rgb.shape == (64, 3) and q.sem_logits.shape == (64, 7)
+    assert torch.all((q.rgb > 0) & (q.rgb < 1))
+    assert model.geo[0].in_features == 80  # 48-d PE + 16 levels x 2 features
+    assert model.geo[-1].out_features == 16  # SDF + 15-d latent
+    assert model.color[0].in_features == 32 + 15 and model.semantic[0].in_features == 48 + 15
+
+
+def test_semantic_loss_does_not_reach_geometry():
+    model = ImplicitMap(_small_cfg(), BOUNDS, n_classes=4)
+    model.query(torch.rand(128, 3)).sem_logits.sum().backward()
+    assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in model.geo.parameters())
+    assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in model.grid.parameters())
+    assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in model.semantic.parameters())
+
+
+def test_default_map_size_matches_the_paper():
+    """16 levels x 2^16 entries x 2 float32 features = 8 MiB of lattice features plus the three
+    small decoders: 8.03 MiB, the paper's 8.02 MB for its Replica maps."""
+    model = ImplicitMap(SlamConfig(), BOUNDS, n_classes=10)
+    decoders = sum(p.numel() for m in (model.geo, model.color, model.semantic) for p in m.parameters())
+    assert model.size_bytes() == (16 * 2**16 * 2 + decoders) * 4
+    assert model.size_bytes() / 2**20 < 8.1
+
+
+def test_snapshot_round_trip_and_checkpoint(tmp_path):
+    cfg = _small_cfg()
+    a = ImplicitMap(cfg, BOUNDS, 5)
+    with torch.no_grad():
+        for p in a.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    snap = a.snapshot(version=3)
+    assert snap.data.dtype == np.float32 and snap.version == 3
+    b = ImplicitMap(cfg, BOUNDS, 5)
+    b.load_snapshot(snap)
+    x = torch.rand(32, 3)
+    assert torch.equal(a.query(x).sdf, b.query(x).sdf)
+    path = tmp_path / "map.npz"
+    save_checkpoint(path, a, snap_version=3)
+    c, meta = load_checkpoint(path)
+    assert meta["version"] == 3 and torch.equal(a.query(x).sem_logits, c.query(x).sem_logits)
+
+
+def test_bad_snapshots_and_checkpoints(tmp_path):
+    cfg = _small_cfg()
+    a = ImplicitMap(cfg, BOUNDS, 5)
+    snap = a.snapshot(1)
+    snap.data = snap.data.copy()
+    snap.data[0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        a.load_snapshot(snap)
+    with pytest.raises(ValueError, match="layout"):
+        ImplicitMap(cfg, BOUNDS, 6).load_snapshot(a.snapshot(1))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a nis-slam map checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="max > min"):
+        ImplicitMap(cfg, BOUNDS[::-1], 5)
