@@ -4,6 +4,11 @@
                  [--depth-scale S] [--max-frames N] [--gt-poses]
                  [--labels-dir DIR [--confidence-dir DIR] --classes FILE]
     nis-slam eval --out DIR [--trajectory FILE --gt-trajectory FILE] [--mesh FILE --gt-mesh FILE]
+    nis-slam render CHECKPOINT --poses FILE --out DIR [--intrinsics fx,fy,cx,cy] [--size WxH]
+                 [--tile N] [--prepass F] [--device DEV]
+    nis-slam ar CHECKPOINT --frame N --object MESH --at x,y,z [--object MESH --at x,y,z ...]
+                 [--scale S ...] [--color r,g,b] [--sequence PATH [--dataset KIND]]
+                 [--trajectory FILE] --out FILE.png [--tile N] [--device DEV]
 """
 
 from __future__ import annotations
@@ -194,6 +199,132 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size: expected WxH, e.g. 640x480, got {text!r}") from None
+    return w, h
+
+
+def _render_camera(meta: dict, intrinsics: str | None, size: str | None) -> Intrinsics:
+    """The camera of ``render``/``ar``: --intrinsics/--size over the checkpoint's stored ones
+    (--size alone rescales the stored intrinsics)."""
+    stored = (meta.get("extra") or {}).get("intrinsics")
+    wh = _size(size) if size else None
+    if intrinsics:
+        fx, fy, cx, cy = _floats(intrinsics, 4, "--intrinsics")
+        if wh is None and not stored:
+            raise ValueError("--intrinsics needs --size WxH: the checkpoint stores no image size")
+        return Intrinsics(fx, fy, cx, cy, *(wh or (int(stored[4]), int(stored[5]))))
+    if not stored:
+        raise ValueError("the checkpoint stores no intrinsics: give --intrinsics fx,fy,cx,cy --size WxH")
+    cam = Intrinsics(*stored[:4], int(stored[4]), int(stored[5]))
+    return cam.resized(*wh) if wh else cam
+
+
+def _write_image(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    if image.ndim == 3:
+        image = image[..., ::-1]  # OpenCV writes BGR
+    if not cv2.imwrite(str(path), np.ascontiguousarray(image)):
+        raise OSError(f"could not write {path}")
+
+
+def cmd_render(args) -> int:
+    import torch
+
+    from .model import load_checkpoint
+    from .view_render import IGNORE_LABEL, ViewRenderOptions, contact_sheet, render_view, view_images
+
+    model, meta = load_checkpoint(args.checkpoint, device=args.device)
+    torch.set_num_threads(model.cfg.threads)
+    cam = _render_camera(meta, args.intrinsics, args.size)
+    poses = read_tum_trajectory(args.poses).poses
+    if len(poses) == 0:
+        raise ValueError(f"{args.poses}: no poses")
+    ignore = IGNORE_LABEL if model.n_classes < IGNORE_LABEL else 65535
+    opts = ViewRenderOptions(tile_pixels=args.tile, prepass=args.prepass, ignore_label=ignore)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    views = []
+    t0 = time.perf_counter()
+    for i, pose in enumerate(poses):
+        view = render_view(model, pose, cam, opts)
+        for name, image in view_images(view).items():
+            _write_image(out / f"{name}_{i:06d}.png", image)
+        views.append(view)
+    seconds = time.perf_counter() - t0
+    _write_image(out / "contact_sheet.png", contact_sheet(views, model.n_classes))
+    print(json.dumps({"views": len(views), "size": f"{cam.width}x{cam.height}",
+                      "s_per_view": round(seconds / len(views), 3),
+                      "hit_fraction": round(float(np.mean([v.hit.mean() for v in views])), 4), "out": str(out)}))
+    return 0
+
+
+def _ar_pose(args, seq, frame_index: int) -> tuple[np.ndarray, str]:
+    """(pose [4,4], source): --trajectory, else the run's trajectory.txt next to the
+    checkpoint, else the sequence's ground truth. With a sequence, the trajectory entry is the
+    one with the frame's timestamp (within 1 ms); without, row ``frame_index``."""
+    traj_path = Path(args.trajectory) if args.trajectory else Path(args.checkpoint).parent / "trajectory.txt"
+    if args.trajectory or traj_path.is_file():
+        traj = read_tum_trajectory(traj_path)
+        if seq is None:
+            if not 0 <= frame_index < len(traj):
+                raise ValueError(f"--frame {frame_index}: {traj_path} has {len(traj)} poses")
+            return traj.poses[frame_index], str(traj_path)
+        stamp = float(seq.timestamps[frame_index])
+        k = int(np.argmin(np.abs(traj.timestamps - stamp))) if len(traj) else -1
+        if k < 0 or abs(traj.timestamps[k] - stamp) > 1e-3:
+            raise ValueError(f"{traj_path}: no pose for frame {frame_index} (timestamp {stamp:.6f})")
+        return traj.poses[k], str(traj_path)
+    if seq is None:
+        raise ValueError("ar needs --sequence or a trajectory (--trajectory, or trajectory.txt next to the checkpoint)")
+    pose = seq.poses_gt[frame_index]
+    if pose is None:
+        raise ValueError(f"frame {frame_index} has no ground-truth pose; give --trajectory")
+    return pose, "ground truth"
+
+
+def cmd_ar(args) -> int:
+    import torch
+
+    from .ar import composite, load_virtual_object
+    from .model import load_checkpoint
+    from .view_render import ViewRenderOptions, render_view
+
+    if len(args.at) != len(args.object):
+        raise ValueError(f"give one --at per --object ({len(args.object)} objects, {len(args.at)} positions)")
+    scales = args.scale or [1.0]
+    if len(scales) not in (1, len(args.object)):
+        raise ValueError("give one --scale for all objects or one per --object")
+    scales = scales * len(args.object) if len(scales) == 1 else scales
+    color = tuple(int(c) for c in _floats(args.color, 3, "--color")) if args.color else None
+    objects = [load_virtual_object(path, color).placed(_floats(at, 3, "--at"), s)
+               for path, at, s in zip(args.object, args.at, scales)]
+    model, meta = load_checkpoint(args.checkpoint, device=args.device)
+    torch.set_num_threads(model.cfg.threads)
+    opts = ViewRenderOptions(tile_pixels=args.tile)
+    seq = open_sequence(args.sequence, kind=args.dataset) if args.sequence else None
+    if seq is not None and not 0 <= args.frame < len(seq):
+        raise ValueError(f"--frame {args.frame}: the sequence has {len(seq)} frames")
+    pose, source = _ar_pose(args, seq, args.frame)
+    if seq is not None:
+        cam, background = seq.intrinsics, seq[args.frame].color
+    else:  # no real frame: composite into the map's own rendering of the view
+        cam = _render_camera(meta, None, None)
+        view = render_view(model, pose, cam, ViewRenderOptions(tile_pixels=args.tile, semantics=False))
+        background = np.clip(np.round(view.color * 255), 0, 255).astype(np.uint8)
+    result = composite(model, pose, cam, background, objects, opts)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _write_image(out, result.image)
+    print(json.dumps({"frame": args.frame, "pose": source, "background": "sequence" if seq is not None else "map",
+                      **result.as_report(), "out": str(out)}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nis-slam", description="NIS-SLAM: neural implicit semantic RGB-D SLAM")
     sub = p.add_subparsers(dest="command", required=True)
@@ -217,6 +348,30 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gt-mesh")
     e.add_argument("--out", help="write the metrics JSON here too")
     e.set_defaults(func=cmd_eval)
+    v = sub.add_parser("render", help="render colour, depth, labels and confidence from a map at given poses")
+    v.add_argument("checkpoint", help="map.npz written by nis-slam run")
+    v.add_argument("--poses", required=True, help="TUM trajectory file: one camera-to-world pose per view")
+    v.add_argument("--out", required=True)
+    v.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels (default: the checkpoint's)")
+    v.add_argument("--size", help="WxH image size (default: the checkpoint's; alone it rescales its intrinsics)")
+    v.add_argument("--tile", type=int, default=4096, help="rays rendered at once (bounds memory)")
+    v.add_argument("--prepass", type=int, default=4, help="free-space-skipping pre-pass resolution divisor (1 = off)")
+    v.add_argument("--device", default="cpu")
+    v.set_defaults(func=cmd_render)
+    a = sub.add_parser("ar", help="composite virtual meshes into a frame, occluded by the map's rendered depth")
+    a.add_argument("checkpoint", help="map.npz written by nis-slam run")
+    a.add_argument("--frame", type=int, required=True, help="frame index in the sequence (or trajectory row)")
+    a.add_argument("--object", action="append", required=True, help="mesh file (PLY, OBJ, ...); repeatable")
+    a.add_argument("--at", action="append", required=True, help="x,y,z world metres of the object's box centre")
+    a.add_argument("--scale", action="append", type=float, help="uniform scale (one, or one per --object)")
+    a.add_argument("--color", help="r,g,b 0..255 for all objects (default: the file's colours)")
+    a.add_argument("--sequence", help="dataset folder the map was made from (its frame is the background)")
+    a.add_argument("--dataset", choices=["tum", "replica", "scannet", "7scenes", "synthetic"])
+    a.add_argument("--trajectory", help="TUM poses (default: trajectory.txt next to the checkpoint, else ground truth)")
+    a.add_argument("--out", required=True, help="PNG to write")
+    a.add_argument("--tile", type=int, default=4096, help="rays rendered at once (bounds memory)")
+    a.add_argument("--device", default="cpu")
+    a.set_defaults(func=cmd_ar)
     return p
 
 
