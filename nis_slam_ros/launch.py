@@ -275,15 +275,16 @@ class Launcher:
             params = self.prepare()
             self.start_ros()
             names = self.start_nodes(params)
-            if not self.wait_until("start-up", lambda: all(self.monitor.latest(n) for n in names),
-                                   self.args.startup_timeout):
+            if not self.wait_until("start-up", lambda: all((self.monitor.latest(n) or {}).get("connected")
+                                                           for n in names), self.args.startup_timeout):
                 return self._finish(summary, False)
             log.info("all nodes up after %.1f s; playing %s at rate %g", time.monotonic() - t0, self.args.bag,
                      self.args.rate)
             t = self.tracking_cfg.topics
             player = self.spawn("player", [sys.executable, "-m", "nis_slam_ros.bag_cli", "play", str(self.args.bag),
                                            "--rate", str(self.args.rate), "--topics", t.color.name, t.depth.name,
-                                           t.camera_info.name, "--wait-for-subscribers", "1", "--wait-timeout", "60"],
+                                           t.camera_info.name, "--wait-for-subscribers", "1", "--wait-timeout", "60",
+                                           "--delay", str(self.args.player_delay)],
                                 expected_exit=True)
             played = self.wait_until("playback", lambda: player.proc.poll() is not None,
                                      self.args.timeout or float("inf"))
@@ -351,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     p.add_argument("--resume", action="store_true", help="keep DIR/checkpoints: the mapping node resumes from it")
+    p.add_argument("--player-delay", type=float, default=2.0,
+                   help="seconds between the player seeing its first subscribers and the first frame: the "
+                        "other subscribers (segmentation node) match meanwhile (default 2)")
     p.add_argument("--startup-timeout", type=float, default=120.0, help="seconds for the nodes to come up")
     p.add_argument("--timeout", type=float, default=0.0, help="seconds for the playback (0: no limit)")
     p.add_argument("--drain-timeout", type=float, default=600.0,

@@ -357,7 +357,7 @@ class MappingNode(Node):
         if self.checkpoint_dir is not None and (first or n % self.cfg.checkpoint_every == 0):
             self._write_checkpoint()
         self._publish_map()
-        loss = f", loss {float(terms.total):.4f}" if terms is not None else ""
+        loss = f", loss {float(terms.total.detach()):.4f}" if terms is not None else ""
         self.get_logger().info(
             f"keyframe {n} (frame {kf.index}{', fused' if fused is not None else ''}) mapped in {seconds:.2f} s{loss}: "
             f"map v{self.mapper.version}, {len(self.queue)} queued")
@@ -505,6 +505,7 @@ class MappingNode(Node):
             "keyframes": len(m.frame_indices) if m is not None else 0, "last_index": self.last_index,
             "resumed_from": self.resumed_from, "checkpoint_version": self.checkpoint_version,
             "mesh": self.mesh_info, "mapping_step": self.step_time.report(),
+            "connected": self.map_pub.get_subscription_count() > 0,
         }
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
         now = time.monotonic()

@@ -71,7 +71,7 @@ class Topics:
     color: TopicConfig = _topic("/camera/color/image_raw", "best_effort", depth=5)
     depth: TopicConfig = _topic("/camera/depth/image_raw", "best_effort", depth=5)
     camera_info: TopicConfig = _topic("/camera/color/camera_info", "best_effort", depth=5)
-    segmentation: TopicConfig = _topic("/nis_slam/segmentation", depth=10)
+    segmentation: TopicConfig = _topic("/nis_slam/segmentation", depth=30)
     pose: TopicConfig = _topic("/nis_slam/pose", depth=100)
     path: TopicConfig = _topic("/nis_slam/path", durability="transient_local", depth=1)
     # Transient local: a (re)started mapping node still gets the latest keyframes.

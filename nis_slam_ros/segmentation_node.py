@@ -136,7 +136,8 @@ class SegmentationNode(Node):
         with self.cond:
             queued, busy = len(self.queue), self.busy
         counts = self.counter.snapshot()
-        fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report()}
+        fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report(),
+                           "connected": self.pub.get_subscription_count() > 0}
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:

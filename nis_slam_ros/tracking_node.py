@@ -126,9 +126,11 @@ class TrackingNode(Node):
         for topic, msg_type in ((t.color, Image), (t.depth, Image), (t.camera_info, CameraInfo)):
             self.create_subscription(msg_type, topic.name, self._input_callback(topic.name), qos_profile(topic),
                                      callback_group=inputs_group)
+        self.seg_sub = None
         if cfg.use_segmentation:
-            self.create_subscription(cv.SegmentationMsg, t.segmentation.name, self._input_callback(t.segmentation.name),
-                                     qos_profile(t.segmentation), callback_group=inputs_group)
+            self.seg_sub = self.create_subscription(
+                cv.SegmentationMsg, t.segmentation.name, self._input_callback(t.segmentation.name),
+                qos_profile(t.segmentation), callback_group=inputs_group)
         map_group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(MapUpdate, t.map_update.name, self._on_map, qos_profile(t.map_update),
                                  callback_group=map_group)
@@ -461,6 +463,9 @@ class TrackingNode(Node):
             "keyframe_poses_version": self.keyframe_poses_version,
             "last_keyframe_index": self.last_keyframe_index,
             "latency": self.latency.report(), "sync": {k: sync[k] for k in ("received", "matched", "queued")},
+            # the mapping node listens and, with segmentation, the segmentation node is matched
+            "connected": self.kf_pub.get_subscription_count() > 0
+            and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),
         }
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
         now = time.monotonic()
