@@ -362,7 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("checkpoint", help="map.npz written by nis-slam run")
     a.add_argument("--frame", type=int, required=True, help="frame index in the sequence (or trajectory row)")
     a.add_argument("--object", action="append", required=True, help="mesh file (PLY, OBJ, ...); repeatable")
-    a.add_argument("--at", action="append", required=True, help="x,y,z world metres of the object's box centre")
+    a.add_argument("--at", action="append", required=True, help="x,y,z world metres of the object's box centre, one per --object "
+                   "(write --at=-1,2,0.5 when the first value is negative)")
     a.add_argument("--scale", action="append", type=float, help="uniform scale (one, or one per --object)")
     a.add_argument("--color", help="r,g,b 0..255 for all objects (default: the file's colours)")
     a.add_argument("--sequence", help="dataset folder the map was made from (its frame is the background)")
