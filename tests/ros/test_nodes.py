@@ -40,9 +40,9 @@ from nis_slam_ros.node_config import write_params_file  # noqa: E402
 
 WIDTH, HEIGHT = 80, 60
 N_FRAMES = 16
-SCENE_SEED = 5
+SCENE_SEED = 1
 N_CLASSES = 3
-ATE_BOUND_CM = 4.0  # the camera moves ~20 cm; a lost tracker is far above this
+ATE_BOUND_CM = 2.5  # the camera moves 17 cm (5.2 cm rms about its mean); offline Slam: 0.9 cm
 
 
 # --------------------------------------------------------------------------- shared helpers
@@ -295,6 +295,9 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     assert meshes and meshes[-1]["faces"] > 100, meshes
     assert meshes[-1]["class_names"] == ["reddish", "greenish", "bluish"]
     assert set(meshes[-1]["labels"]) <= {0, 1, 2}
+    markers = [e for e in got if e["type"] == "marker"]
+    assert markers and markers[-1]["marker_type"] == 11 and markers[-1]["frame_id"] == "map"  # TRIANGLE_LIST
+    assert markers[-1]["points"] == markers[-1]["colors"] > 300 and markers[-1]["points"] % 3 == 0
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ok"] is True and set(summary["exit_codes"].values()) == {0}
@@ -476,6 +479,7 @@ def _probe(argv: list[str]) -> int:
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import Image
     from std_msgs.msg import String
+    from visualization_msgs.msg import Marker
 
     from nis_slam_msgs.msg import SemanticMesh
     from nis_slam_ros import conversions as cv
@@ -499,6 +503,10 @@ def _probe(argv: list[str]) -> int:
         emit("mesh", vertices=mesh.num_vertices, faces=mesh.num_faces, map_version=msg.map_version,
              labels=sorted(set(mesh.labels.tolist())), class_names=list(msg.class_names))
 
+    def on_marker(msg: Marker) -> None:
+        emit("marker", points=len(msg.points), colors=len(msg.colors), marker_type=msg.type,
+             frame_id=msg.header.frame_id)
+
     def on_status(msg: String) -> None:
         emit("status", **json.loads(msg.data))
 
@@ -506,6 +514,7 @@ def _probe(argv: list[str]) -> int:
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(PoseStamped, f"{args.prefix}/pose", on_pose, reliable)
     node.create_subscription(SemanticMesh, f"{args.prefix}/semantic_mesh", on_mesh, latched)
+    node.create_subscription(Marker, f"{args.prefix}/semantic_mesh_marker", on_marker, latched)
     node.create_subscription(String, f"{args.prefix}/status", on_status, reliable)
     node.create_subscription(Image, COLOR_TOPIC, lambda m: emit("color", stamp=cv.stamp_to_ns(m.header.stamp)),
                              QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))

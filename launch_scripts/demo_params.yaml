@@ -1,0 +1,42 @@
+# CPU-light parameters for `make demo` (scripts/demo.py): a 160x120 synthetic sequence on a
+# 2-core machine in a few minutes. Smaller hash tables, fewer samples and iterations than the
+# paper; every frame is kept (large queues) so the run is as accurate as the machine allows.
+/**:
+  ros__parameters:
+    threads: 1
+    log_period: 10.0
+    topics:
+      color: {reliability: reliable, depth: 100}
+      depth: {reliability: reliable, depth: 100}
+      camera_info: {reliability: reliable, depth: 100}
+      segmentation: {depth: 100}
+    slam:
+      seed: 0
+      threads: 1
+      encoding: {log2_hashmap_size: 14, n_levels: 8}
+      render: {far: 8.0, n_uniform: 16, n_surface: 8}
+      tracking: {iterations: 15, rays: 384}
+      mapping:
+        iterations: 15
+        first_frame_iterations: 100
+        rays: 1024
+        rays_per_keyframe: 1024
+        keyframe_every: 5
+        mesh_voxel_size: 0.05
+      semantic: {n_classes: 11}
+
+segmentation_node:
+  ros__parameters:
+    queue_size: 100
+
+tracking_node:
+  ros__parameters:
+    use_segmentation: true
+    sync_queue_size: 100
+    frame_queue_size: 100
+
+mapping_node:
+  ros__parameters:
+    keyframe_queue_size: 32
+    checkpoint_every: 5
+    mesh_period: 10.0
