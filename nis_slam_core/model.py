@@ -103,14 +103,26 @@ class ImplicitMap(nn.Module):
         """World metres [N,3] -> [0,1]^3 inside the map box."""
         return (points - self.bounds[0]) / (self.bounds[1] - self.bounds[0])
 
-    def query(self, points: torch.Tensor, color: bool = True, semantics: bool = True) -> MapQuery:
-        """Decode points [N,3] (world metres). Colour and semantics are skipped when not needed."""
+    def geometry(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(sdf [N], latent [N,15], lattice features [N,L*F], PE [N,48]) at points [N,3] metres."""
         feats = self.grid(points)
         pe = self.pe(self.normalize(points))
         geo = self.geo(torch.cat([pe, feats], dim=-1))
-        sdf, latent = geo[:, 0], geo[:, 1:]
-        rgb = torch.sigmoid(self.color(torch.cat([feats, latent], dim=-1))) if color else None
-        sem = self.semantic(torch.cat([pe, latent.detach()], dim=-1)) if semantics else None
+        return geo[:, 0], geo[:, 1:], feats, pe
+
+    def decode_color(self, feats: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+        """RGB [N,3] in 0..1 from lattice features and the geometry latent."""
+        return torch.sigmoid(self.color(torch.cat([feats, latent], dim=-1)))
+
+    def decode_semantics(self, pe: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+        """Class logits [N,C] from PE and the latent, which is detached (stop-gradient)."""
+        return self.semantic(torch.cat([pe, latent.detach()], dim=-1))
+
+    def query(self, points: torch.Tensor, color: bool = True, semantics: bool = True) -> MapQuery:
+        """Decode points [N,3] (world metres). Colour and semantics are skipped when not needed."""
+        sdf, latent, feats, pe = self.geometry(points)
+        rgb = self.decode_color(feats, latent) if color else None
+        sem = self.decode_semantics(pe, latent) if semantics else None
         return MapQuery(sdf=sdf, rgb=rgb, sem_logits=sem)
 
     def sdf(self, points: torch.Tensor) -> torch.Tensor:
