@@ -5,8 +5,9 @@ none, so each ray first searches for its surface, then is rendered with the same
 as in training (``render.render_rays``):
 
 1. **Coarse search**: SDF-only samples every ``step`` metres (along the optical axis) from the
-   ray's start to its end (``[near, far]`` clipped to the map box), evaluated ``segment``
-   samples at a time so a ray stops at its first positive-to-negative zero crossing. A step
+   ray's start to its end (``[near, far]`` clipped to the map box), evaluated in growing
+   segments (4, 8, ... ``segment`` samples) so a ray stops at its first positive-to-negative
+   zero crossing. A step
    below the truncation distance cannot jump over the supervised negative band
    ``[surface, surface + truncation]``.
 2. **Refinement**: ``refine_iterations`` regula-falsi steps inside the bracketing interval.
@@ -163,13 +164,15 @@ def _sdf_at(model: ImplicitMap, rays: Rays, z: torch.Tensor) -> torch.Tensor:
     return model.sdf(pts.reshape(-1, 3)).reshape(z.shape)
 
 
+@torch.no_grad()
 def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: torch.Tensor,
                    step: float, segment: int = 16, refine_iterations: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     """First positive-to-negative SDF zero crossing of each ray in [start, end] (depths [R]).
 
     Returns (hit bool [R], depth float [R] metres of the refined crossing, 0 where no hit).
-    Coarse samples are ``start + k * step`` (the last one clamped to ``end``); a ray stops being
-    sampled after the segment holding its first crossing.
+    Coarse samples are ``start + k * step`` (clamped to ``end``), evaluated in segments of 4, 8,
+    ... up to ``segment`` samples; a ray stops being sampled after the segment holding its first
+    crossing.
     """
     n = start.shape[0]
     dev = start.device
@@ -179,11 +182,11 @@ def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: tor
     z_prev = start.clone()
     s_prev = _sdf_at(model, rays, start[:, None])[:, 0]
     active = torch.nonzero(start < end).squeeze(1)
-    offsets = step * torch.arange(1, segment + 1, device=dev, dtype=start.dtype)
-    k = 0
+    done_steps, size = 0, min(4, segment)  # segments grow 4, 8, ... up to ``segment`` samples
     while active.numel():
         sub = Rays(rays.origins[active], rays.directions[active])
-        z = torch.minimum(start[active, None] + (k * segment * step + offsets), end[active, None])
+        steps = torch.arange(done_steps + 1, done_steps + size + 1, device=dev, dtype=start.dtype)
+        z = torch.minimum(start[active, None] + step * steps, end[active, None])
         s = _sdf_at(model, sub, z)
         zz = torch.cat([z_prev[active, None], z], dim=1)
         ss = torch.cat([s_prev[active, None], s], dim=1)
@@ -199,7 +202,8 @@ def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: tor
         z_prev[active] = z[:, -1]
         s_prev[active] = s[:, -1]
         active = active[~found & (z[:, -1] < end[active])]
-        k += 1
+        done_steps += size
+        size = min(2 * size, segment)
     depth = torch.zeros(n, device=dev)
     idx = torch.nonzero(hit).squeeze(1)
     if idx.numel() == 0:

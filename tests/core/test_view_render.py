@@ -15,8 +15,9 @@ from nis_slam_core.cli import main
 from nis_slam_core.config import config_from_dict
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics, look_at_pose
-from nis_slam_core.model import ImplicitMap, MapQuery, save_checkpoint
-from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_pixels, render_view
+from nis_slam_core.model import ImplicitMap, save_checkpoint
+from nis_slam_core.render import pixel_rays
+from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_pixels, render_view, surface_search
 
 CAM = Intrinsics(60.0, 60.0, 39.5, 29.5, 80, 60)
 TINY = {"encoding": {"log2_hashmap_size": 10, "n_levels": 2}, "render": {"far": 6.0}}
@@ -126,16 +127,12 @@ def test_rays_without_a_surface_are_background(wall_map):
 def test_tiles_give_the_same_image_and_bound_the_batch(wall_map):
     pose = held_out_pose()
     one = render_view(wall_map, pose, CAM, ViewRenderOptions(tile_pixels=CAM.width * CAM.height, segment=8, n_fine=6))
-    sizes = []
-
-    class Counting(ImplicitMap):
-        def query(self, points, color=True, semantics=True):
-            sizes.append(points.shape[0])
-            return super().query(points, color, semantics)
-
-    counting = Counting(wall_map.cfg, wall_map.bounds.numpy(), wall_map.n_classes)
-    counting.load_state_dict(wall_map.state_dict())
-    tiled = render_view(counting, pose, CAM, ViewRenderOptions(tile_pixels=97, segment=8, n_fine=6))
+    sizes = []  # points decoded per call: every decode goes through the lattice encoding
+    hook = wall_map.grid.register_forward_hook(lambda mod, inp, out: sizes.append(inp[0].shape[0]))
+    try:
+        tiled = render_view(wall_map, pose, CAM, ViewRenderOptions(tile_pixels=97, segment=8, n_fine=6))
+    finally:
+        hook.remove()
     assert max(sizes) <= 97 * 8
     for name in ("hit", "labels"):
         assert np.array_equal(getattr(one, name), getattr(tiled, name)), name
@@ -145,19 +142,23 @@ def test_tiles_give_the_same_image_and_bound_the_batch(wall_map):
 
 def test_coarse_steps_never_jump_the_negative_band():
     """A truncated SDF that is +1 again behind its thin negative band (unobserved space) is
-    still found at every pixel, for steps just below the truncation distance."""
+    still found on every ray, for steps just below the truncation distance."""
 
     class Banded(ImplicitMap):
-        def query(self, points, color=True, semantics=True):
+        def sdf(self, points):
             s = (2.0 - points[:, 2]) / self.cfg.model.truncation
-            s = torch.where(s < -1, torch.ones_like(s), s.clamp(max=1))
-            return MapQuery(s, torch.full_like(points, 0.5) if color else None,
-                            torch.zeros(len(points), 2) if semantics else None)
+            return torch.where(s < -1, torch.ones_like(s), s.clamp(max=1))
 
     m = Banded(config_from_dict(TINY), [[-5, -5, -1], [5, 5, 5]], 2)
-    pose = look_at_pose(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 2.0]), up=(0.0, -1.0, 0.0))
-    view = render_view(m, pose, CAM, ViewRenderOptions(step=0.95 * m.cfg.model.truncation, prepass=1))
-    assert view.hit.all() and np.abs(view.depth - 2.0).max() < 1e-3
+    v, u = np.mgrid[0:CAM.height:3, 0:CAM.width:3].reshape(2, -1)
+    rays = pixel_rays(torch.eye(4), torch.tensor(u, dtype=torch.float32), torch.tensor(v, dtype=torch.float32),
+                      CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    n = len(u)
+    start = 0.1 + 0.05 * torch.rand(n, generator=torch.Generator().manual_seed(0))  # every phase of the step
+    hit, depth = surface_search(m, rays, start, torch.full((n,), 6.0), step=0.95 * m.cfg.model.truncation)
+    assert hit.all() and float((depth - 2.0).abs().max()) < 1e-4
+    hit, _ = surface_search(m, rays, start, torch.full((n,), 6.0), step=2.5 * m.cfg.model.truncation)
+    assert not hit.all()  # the check can fail: steps over twice the band width miss it
 
 
 def test_pixels_and_bad_input(wall_map):
