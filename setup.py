@@ -33,6 +33,10 @@ setup(
         "console_scripts": [
             "nis-slam = nis_slam_core.cli:main",
             "nis-slam-bag = nis_slam_ros.bag_cli:main",
+            "nis-slam-launch = nis_slam_ros.launch:main",
+            "segmentation_node = nis_slam_ros.segmentation_node:main",
+            "tracking_node = nis_slam_ros.tracking_node:main",
+            "mapping_node = nis_slam_ros.mapping_node:main",
         ],
     },
 )
