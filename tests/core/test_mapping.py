@@ -13,9 +13,9 @@ def map_cfg():
     return config_from_dict({
         "seed": 0,
         "encoding": {"log2_hashmap_size": 14},
-        "mapping": {"rays": 512, "rays_per_keyframe": 512, "first_frame_iterations": 150, "iterations": 30,
+        "mapping": {"rays": 256, "rays_per_keyframe": 512, "first_frame_iterations": 120, "iterations": 25,
                     "optimize_poses": False, "map_half_extent": 3.0},
-        "render": {"far": 3.0},
+        "render": {"far": 3.0, "n_uniform": 16, "n_surface": 8},
     })
 
 
