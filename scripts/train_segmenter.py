@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="models/nis_segmenter.onnx")
     p.add_argument("--scenes-dir", default="out/segmenter_scenes", help="where generated scenes are kept")
-    p.add_argument("--train-seeds", default="0-23")
+    p.add_argument("--train-seeds", default="0-47")
     p.add_argument("--eval-seeds", default="1000-1003", help="held-out scenes (must not overlap --train-seeds)")
     p.add_argument("--frames", type=int, default=30, help="frames rendered per training scene")
     p.add_argument("--eval-frames", type=int, default=20, help="frames rendered per held-out scene")
