@@ -278,9 +278,8 @@ def test_map_update_round_trip_of_a_hand_built_snapshot(rng):
 
 
 def test_map_update_round_trip_of_a_real_implicit_map():
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("nis_slam_core.encoding.positional",
-                        reason="nis_slam_core.encoding.positional is not written yet")
+    import torch
+
     from nis_slam_core.config import config_from_dict
     from nis_slam_core.model import ImplicitMap
 
