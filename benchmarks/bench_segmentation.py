@@ -7,6 +7,8 @@ Accuracy: mIoU and pixel accuracy on frames of synthetic scenes whose seeds the 
 saw (generated into --scenes-dir if missing; checked against the training seeds in the
 model's scores JSON). Latency: ``OnnxSegmenter.segment`` (pre-processing, network,
 post-processing) on 320x240 and 640x480 images, network input at the model's default size.
+Wall-clock figures stretch when other processes share the cores (the load average is
+printed with them); ``cpu_ms`` is the process CPU time per frame, summed over threads.
 Prints its figures last as one JSON line.
 """
 
@@ -45,11 +47,17 @@ def latency(seg: OnnxSegmenter, image: np.ndarray, runs: int) -> dict:
     for _ in range(3):
         seg.segment(image)
     times = []
+    cpu = time.process_time()
     for _ in range(runs):
         t = time.perf_counter()
         seg.segment(image)
         times.append((time.perf_counter() - t) * 1e3)
-    return {"median_ms": round(float(np.median(times)), 2), "p90_ms": round(float(np.percentile(times, 90)), 2)}
+    cpu_ms = (time.process_time() - cpu) * 1e3 / runs  # all threads: unaffected by waiting for a core
+    return {
+        "median_ms": round(float(np.median(times)), 2),
+        "p90_ms": round(float(np.percentile(times, 90)), 2),
+        "cpu_ms": round(cpu_ms, 2),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         "640x480_network_at_640x480": latency(native, img640, max(5, a.runs // 3)),
     }
     for k, v in lat.items():
-        print(f"latency {k:32s} median {v['median_ms']:7.2f} ms  p90 {v['p90_ms']:7.2f} ms")
+        print(f"latency {k:32s} median {v['median_ms']:7.2f} ms  p90 {v['p90_ms']:7.2f} ms  cpu {v['cpu_ms']:7.2f} ms")
     out = {
         "bench": "segmentation",
         "model": model.name,
