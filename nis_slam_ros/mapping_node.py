@@ -35,6 +35,7 @@ import os
 import sys
 import threading
 import time
+import zipfile
 from collections import deque
 from pathlib import Path
 
@@ -58,7 +59,14 @@ from nis_slam_msgs.msg import KeyframePoses
 from nis_slam_msgs.srv import Reset, SaveMap
 
 from . import conversions as cv
-from .node_config import DEFAULT_LABEL_MAP, MappingNodeConfig, declare_node_config, node_options, qos_profile
+from .node_config import (
+    DEFAULT_LABEL_MAP,
+    MappingNodeConfig,
+    declare_node_config,
+    map_bounds,
+    node_options,
+    qos_profile,
+)
 from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
 
 NODE_NAME = "mapping_node"
@@ -133,7 +141,7 @@ def load_mapper_state(path: str | Path, cfg: SlamConfig) -> tuple[Mapper, dict[i
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
         meta = json.loads(a.pop("meta").tobytes().decode())
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a mapper state file ({exc})") from exc
     if meta.get("format") != STATE_FORMAT:
         raise ValueError(f"{path}: unknown format {meta.get('format')!r}")
@@ -206,6 +214,7 @@ class MappingNode(Node):
         self.resumed_from: int | None = None
         self.mesh_version = -1
         self.mesh_info: dict = {}
+        self.bounds = map_bounds(cfg)
         self.checkpoint_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
         if self.checkpoint_dir is not None:
             self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -326,7 +335,7 @@ class MappingNode(Node):
             return
         n_classes = kf.num_classes or self.slam_cfg.semantic.n_classes
         if self.mapper is None:
-            self.mapper = Mapper(self.slam_cfg, kf.intrinsics, n_classes)
+            self.mapper = Mapper(self.slam_cfg, kf.intrinsics, n_classes, self.bounds)
             self.mapper.version = self.version_floor
             self.fusion = FusionBuffer(kf.intrinsics, self.slam_cfg.semantic)
             self.get_logger().info(f"new map from frame {kf.index}: camera {kf.intrinsics.width}x{kf.intrinsics.height},"

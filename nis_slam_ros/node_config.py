@@ -28,11 +28,13 @@ unknown other keys are reported by :func:`unknown_keys`. This module imports no 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import yaml
 
 from nis_slam_core.config import ConfigError, SlamConfig, config_from_dict, load_config
@@ -123,6 +125,7 @@ class TrackingNodeConfig(NodeCommon):
     """tracking_node: synchronised RGB-D (+ segmentation) -> pose, path, keyframes."""
 
     use_segmentation: bool = True  # wait for /nis_slam/segmentation of every frame
+    initial_pose: str = ""  # first frame's camera-to-world pose "tx ty tz qx qy qz qw" (m); "" = identity
     sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
     sync_queue_size: int = 10  # messages per input topic waiting for their partners
     frame_queue_size: int = 30  # synchronised frames waiting for tracking (or the first map)
@@ -135,6 +138,7 @@ class MappingNodeConfig(NodeCommon):
     """mapping_node: keyframes -> fusion -> bundle adjustment -> map updates, meshes."""
 
     keyframe_queue_size: int = 16  # keyframe messages waiting for mapping; overflow drops the oldest
+    map_bounds: str = ""  # map box "xmin ymin zmin xmax ymax zmax" (m); "" = first keyframe +- slam.mapping.map_half_extent
     checkpoint_dir: str = ""  # "" = no checkpoints (and no resume)
     checkpoint_every: int = 5  # keyframes between checkpoints
     resume: bool = True  # start from checkpoint_dir's checkpoint when there is one
@@ -219,6 +223,46 @@ def _validate(cfg: NodeCommon) -> None:
     for name in ("path_period", "mesh_period"):
         if hasattr(cfg, name) and not getattr(cfg, name) > 0:
             raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
+    if isinstance(cfg, TrackingNodeConfig):
+        initial_pose(cfg)
+    if isinstance(cfg, MappingNodeConfig):
+        map_bounds(cfg)
+
+
+def parse_floats(text: str, n: int, name: str) -> tuple[float, ...] | None:
+    """``n`` finite numbers separated by spaces or commas, or None for an empty string."""
+    if not text.strip():
+        return None
+    try:
+        values = tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        raise ConfigError(f"{name}: expected {n} numbers, got {text!r}") from None
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{name}: expected {n} finite numbers, got {text!r}")
+    return values
+
+
+def initial_pose(cfg: TrackingNodeConfig) -> np.ndarray:
+    """[4,4] camera-to-world start pose of ``cfg.initial_pose`` (identity when empty)."""
+    from nis_slam_core.geometry import tum_to_pose
+
+    values = parse_floats(cfg.initial_pose, 7, "initial_pose")
+    if values is None:
+        return np.eye(4)
+    if np.linalg.norm(values[3:]) < 1e-9:
+        raise ConfigError(f"initial_pose: the quaternion (qx qy qz qw) is zero: {cfg.initial_pose!r}")
+    return tum_to_pose(np.array(values))
+
+
+def map_bounds(cfg: MappingNodeConfig) -> np.ndarray | None:
+    """[2,3] map box of ``cfg.map_bounds`` (None when empty)."""
+    values = parse_floats(cfg.map_bounds, 6, "map_bounds")
+    if values is None:
+        return None
+    box = np.array(values).reshape(2, 3)
+    if not np.all(box[1] > box[0]):
+        raise ConfigError(f"map_bounds: max must exceed min on every axis, got {cfg.map_bounds!r}")
+    return box
 
 
 def flatten_topics(topics: Topics) -> dict[str, TopicConfig]:

@@ -8,7 +8,7 @@ matched by stamp (:class:`~nis_slam_ros.sync.ApproximateTimeSync`, bounded queue
 matched frame is queued (at most ``frame_queue_size``, the oldest dropped and counted) for
 the worker thread, which does what :class:`nis_slam_core.slam.Slam` does on the tracking side:
 
-* the first frame gets the start pose (identity) and becomes the first keyframe; until the
+* the first frame gets the start pose (``initial_pose``, default identity) and becomes the first keyframe; until the
   mapping node's first map arrives later frames wait in the queue (never blocking a callback);
 * every later frame is tracked (:class:`~nis_slam_core.tracking.Tracker`) against the newest
   map received on /nis_slam/map_update (newest version wins), and every
@@ -53,7 +53,7 @@ from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
 from . import conversions as cv
-from .node_config import TrackingNodeConfig, declare_node_config, node_options, qos_profile
+from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
 from .sync import ApproximateTimeSync, SyncedFrame
 
@@ -111,7 +111,7 @@ class TrackingNode(Node):
         self.last_kf: int | None = None
         self.last_keyframe_index = -1
         self.next_index = 0
-        self.start_pose = np.eye(4)
+        self.start_pose = initial_pose(cfg)
         self.last_pose: np.ndarray | None = None
         self.path_dirty = False
         self.last_path = 0.0

@@ -10,8 +10,11 @@
 3. runs ``nis-slam-launch`` on it: segmentation (the shipped ONNX model, when present),
    tracking and mapping nodes as separate processes, the bag player, the save services,
 4. evaluates the saved trajectory (ATE RMSE after rigid alignment, cm) and the mesh
-   (accuracy / completion / completion ratio against the ground-truth mesh, after the same
-   alignment) and prints where everything is; ``OUT/metrics.json`` holds the numbers.
+   (accuracy / completion / completion ratio against the ground-truth mesh, both culled to
+   the cameras' frusta) and prints where everything is; ``OUT/metrics.json`` holds them.
+
+As evaluations do, the run is anchored to the scene: the tracking node starts at the first
+ground-truth pose (``initial_pose``) and the map box is the room (``map_bounds``).
 """
 
 from __future__ import annotations
@@ -62,9 +65,21 @@ def bag(out: Path, scene_dir: Path) -> Path:
     return folder
 
 
-def params(out: Path, args) -> Path:
-    """The demo params, without the segmentation node when no model is shipped."""
+def params(out: Path, args, scene_dir: Path) -> Path:
+    """The demo params, anchored to the scene as evaluations do (NICE-SLAM / Co-SLAM): the first
+    frame's pose is the ground truth's and the map box is the room's, so trajectory and mesh
+    are in the ground-truth frame. No segmentation node when no model is shipped."""
+    from nis_slam_core.datasets import open_sequence
+    from nis_slam_core.geometry import pose_to_tum
+
+    seq = open_sequence(scene_dir)
     data = yaml.safe_load(Path(args.params).read_text())
+    room = np.asarray(seq.room_bounds)
+    sections = {"tracking_node": {"initial_pose": " ".join(f"{v:.9f}" for v in pose_to_tum(seq.poses_gt[0]))},
+                "mapping_node": {"map_bounds": " ".join(f"{v:.3f}" for v in np.concatenate([room[0] - 0.5,
+                                                                                           room[1] + 0.5]))}}
+    for name, values in sections.items():
+        data.setdefault(name, {}).setdefault("ros__parameters", {}).update(values)
     if not DEFAULT_MODEL.is_file() or args.no_segmentation:
         print(f"[demo] no segmentation ({'--no-segmentation' if args.no_segmentation else f'{DEFAULT_MODEL} missing'})")
         data.setdefault("tracking_node", {}).setdefault("ros__parameters", {})["use_segmentation"] = False
@@ -77,22 +92,38 @@ def evaluate(run: Path, scene_dir: Path) -> dict:
     from nis_slam_core.datasets import open_sequence
     from nis_slam_core.eval.ate import Trajectory, evaluate_ate, read_tum_trajectory
     from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics
-    from nis_slam_core.mesh import SemanticMesh, read_ply
+    from nis_slam_core.mesh import read_ply
 
     seq = open_sequence(scene_dir)
     est = read_tum_trajectory(run / "trajectory.txt")
     gt = Trajectory(np.asarray(seq.timestamps, np.float64), np.stack(seq.poses_gt))
     ate = evaluate_ate(est, gt)
     metrics = {"frames": len(seq), "poses": len(est), "ate": ate.as_report()}
-    mesh = read_ply(run / "mesh.ply")
+    mesh = read_ply(run / "mesh.ply")  # in the ground-truth frame: the first pose was anchored
     if not mesh.is_empty:
-        aligned = SemanticMesh(ate.alignment.apply(mesh.vertices), mesh.faces, mesh.colors, mesh.labels)
         used = np.stack(seq.poses_gt[:: max(1, len(seq) // 40)])
-        culled = cull_reconstruction(aligned, used, seq.intrinsics, max_depth=8.0)
+        culled = cull_reconstruction(mesh, used, seq.intrinsics, max_depth=8.0)
         gt_mesh = cull_reconstruction(read_ply(seq.mesh_path), used, seq.intrinsics, max_depth=8.0)
         metrics["mesh"] = mesh_metrics(culled, gt_mesh, num_points=50_000).as_report()
         metrics["mesh"] |= {"vertices": mesh.num_vertices, "faces": mesh.num_faces}
     return metrics
+
+
+def preview(run: Path) -> Path:
+    """run/preview.png: the mesh by colour and by class, seen from above a corner of the room."""
+    import cv2
+
+    from nis_slam_core.geometry import Intrinsics
+    from nis_slam_core.mesh import read_ply
+    from nis_slam_core.viz import mesh_preview, overview_pose
+
+    mesh, semantic = read_ply(run / "mesh.ply"), read_ply(run / "semantic_mesh.ply")
+    camera = Intrinsics(420.0, 420.0, 319.5, 239.5, 640, 480)
+    pose = overview_pose(mesh)
+    image = np.concatenate([mesh_preview(mesh, pose, camera), mesh_preview(semantic, pose, camera)], axis=1)
+    path = run / "preview.png"
+    cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    return path
 
 
 def main() -> int:
@@ -113,7 +144,7 @@ def main() -> int:
     t0 = time.perf_counter()
     scene_dir = scene(out, args)
     bag_dir = bag(out, scene_dir)
-    params_file = params(out, args)
+    params_file = params(out, args, scene_dir)
     run = out / "run"
     domain = args.domain_id if args.domain_id is not None else 1 + os.getpid() % 200
     cmd = [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(run),
@@ -138,7 +169,9 @@ def main() -> int:
         m = metrics["mesh"]
         print(f"[demo] mesh: accuracy {m['accuracy_cm']:.2f} cm, completion {m['completion_cm']:.2f} cm, "
               f"completion ratio {m['completion_ratio_percent']:.1f} % ({m['faces']} faces)")
-    for name in ("trajectory.txt", "keyframes.txt", "mesh.ply", "semantic_mesh.ply", "map.npz"):
+    if "mesh" in metrics:
+        preview(run)
+    for name in ("trajectory.txt", "keyframes.txt", "mesh.ply", "semantic_mesh.ply", "map.npz", "preview.png"):
         print(f"[demo] {name:18s} {run / name}")
     print(f"[demo] metrics            {out / 'metrics.json'}")
     print(f"[demo] done in {metrics['wall_s']:.0f} s")

@@ -11,8 +11,11 @@ and a subscriber, each its own OS process, on a tiny synthetic scene (80x60 pixe
 * ``nis_slam.launch.py`` (for ``ros2 launch``) builds the same processes (stub ``launch``
   modules: there is no ROS launch install here).
 
+Plus the pure parts: params files onto the typed configs, and the mapping node's pickle-free
+checkpoint (save, resume, refuse a foreign or broken file).
+
 Every process runs on a ROS domain id and topic prefix unique to the test; every wait has a
-deadline and every child is killed in ``finally``. The test process never imports rclpy.
+deadline and every child is killed in ``finally``. The test process never initialises rclpy.
 """
 
 from __future__ import annotations
@@ -92,6 +95,9 @@ def tiny_slam() -> dict:
         "mapping": {"iterations": 10, "first_frame_iterations": 60, "rays": 512, "rays_per_keyframe": 512,
                     "keyframe_every": 4, "mesh_voxel_size": 0.1},
         "semantic": {"n_classes": N_CLASSES},
+        # 0.1, not the paper's 1.0: the core's semantic rendering does not detach the bell
+        # weights, so L_sem pulls the geometry (see launch_scripts/demo_params.yaml)
+        "loss": {"semantic": 0.1},
     }
 
 
@@ -381,6 +387,91 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
     print(json.dumps({"poses_while_mapper_down": len(during), "resumed_from_version": resumed["resumed_from"],
                       "keyframes_at_kill": before["keyframes"], "keyframes_final": final["keyframes"],
                       "ate_cm": round(err, 3)}))
+
+
+def test_params_files_map_onto_the_typed_configs(tmp_path):
+    from nis_slam_core.config import ConfigError
+    from nis_slam_ros.node_config import (
+        NODE_CONFIGS,
+        config_from_params_file,
+        initial_pose,
+        map_bounds,
+        read_params_file,
+        unknown_keys,
+    )
+
+    for name in NODE_CONFIGS:  # the shipped files are valid for every node
+        for shipped in ("params.yaml", "demo_params.yaml"):
+            config_from_params_file(REPO / "launch_scripts" / shipped, name)
+    demo = REPO / "launch_scripts" / "demo_params.yaml"
+    trk, slam = config_from_params_file(demo, "tracking_node")
+    assert (trk.frame_queue_size, trk.threads, trk.topics.color.reliability) == (100, 1, "reliable")
+    assert (slam.tracking.iterations, slam.encoding.log2_hashmap_size, slam.optim.lr) == (15, 14, 0.01)
+    path = write_params(tmp_path / "p.yaml", "/x", segmentation=None, queue=7,
+                        tracking={"initial_pose": "1 2 3 0 0 0 1"}, mapping={"map_bounds": "-1 -2 -3 1 2 3"})
+    values = read_params_file(path, "tracking_node")
+    assert values["slam.tracking.iterations"] == 10 and values["frame_queue_size"] == 7
+    trk, slam = config_from_params_file(path, "tracking_node")
+    assert trk.topics.pose.name == "/x/pose" and trk.topics.pose.depth == 100 and slam.threads == 1
+    np.testing.assert_array_equal(initial_pose(trk)[:3, 3], [1, 2, 3])
+    mp, _ = config_from_params_file(path, "mapping_node")
+    np.testing.assert_array_equal(map_bounds(mp), [[-1, -2, -3], [1, 2, 3]])
+    assert unknown_keys(values | {"frame_queue_sise": 3}) == ["frame_queue_sise"]
+    bad = {"slam": {"tracking": {"iterationz": 3}}, "frame_queue_size": "many", "topics": {"pose": {"depth": 0}},
+           "initial_pose": "0 0 0 0 0 0 0", "sync_slop": -1.0}
+    for key, value in bad.items():
+        write_params_file(tmp_path / "bad.yaml", {"tracking_node": {key: value}})
+        with pytest.raises(ConfigError):
+            config_from_params_file(tmp_path / "bad.yaml", "tracking_node")
+    write_params_file(tmp_path / "bad.yaml", {"mapping_node": {"map_bounds": "0 0 0 1 1"}})
+    with pytest.raises(ConfigError, match="map_bounds"):
+        config_from_params_file(tmp_path / "bad.yaml", "mapping_node")
+
+
+def test_mapper_state_round_trip(tmp_path, scene_bag):
+    """The mapping node's checkpoint restores the map, Adam moments, ray database and poses;
+    a broken file or another map layout is refused with a clear error."""
+    import torch
+
+    from nis_slam_core.config import config_from_dict
+    from nis_slam_core.mapping import KeyframeInput, Mapper
+    from nis_slam_ros.mapping_node import load_mapper_state, save_mapper_state
+
+    seq, _, stamps = scene_bag
+    cfg = config_from_dict(tiny_slam() | {"mapping": tiny_slam()["mapping"] | {"first_frame_iterations": 5,
+                                                                               "iterations": 3}})
+    mapper = Mapper(cfg, seq.intrinsics, N_CLASSES)
+    sem = np.full((15, 20, N_CLASSES), 1.0 / N_CLASSES, np.float32)
+    for i in (0, 3, 6):
+        f = seq[i]
+        mapper.add_keyframe(KeyframeInput(i, f.color, f.depth, f.pose_gt, sem if i else None, sem if i == 6 else None))
+        mapper.optimize()
+    path = tmp_path / "state.npz"
+    save_mapper_state(path, mapper, dict(zip(range(16), stamps)))
+    restored, restored_stamps = load_mapper_state(path, cfg)
+    assert restored.frame_indices == [0, 3, 6] and restored_stamps == {0: stamps[0], 3: stamps[3], 6: stamps[6]}
+    assert restored.version == mapper.version
+    np.testing.assert_array_equal(restored.snapshot().data, mapper.snapshot().data)
+    np.testing.assert_allclose(restored.keyframe_poses(), mapper.keyframe_poses(), atol=1e-12)
+    np.testing.assert_array_equal(restored.mesh_bounds(), mapper.mesh_bounds())
+    for name in ("u", "v", "color", "depth"):
+        for a, b in zip(getattr(restored.db, name), getattr(mapper.db, name)):
+            assert torch.equal(a, b)
+    assert [s is None for s in restored.db.sem] == [True, False, False]
+    assert [f is None for f in restored.db.fused] == [True, True, False]
+    for p, q in zip(restored.optimizer.param_groups[0]["params"], mapper.optimizer.param_groups[0]["params"]):
+        a, b = restored.optimizer.state[p], mapper.optimizer.state[q]
+        assert float(a["step"]) == float(b["step"]) and torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
+    restored.optimize()  # it goes on mapping
+    assert restored.version == mapper.version + 1
+    assert all(torch.isfinite(t).all() for t in restored.model.parameters())
+
+    other = config_from_dict(tiny_slam() | {"encoding": {"log2_hashmap_size": 11, "n_levels": 8}})
+    with pytest.raises(ValueError, match="layout"):
+        load_mapper_state(path, other)
+    (tmp_path / "broken.npz").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="not a mapper state file"):
+        load_mapper_state(tmp_path / "broken.npz", cfg)
 
 
 def test_ros2_launch_file_builds_the_node_system(tmp_path):
