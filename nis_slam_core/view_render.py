@@ -6,10 +6,12 @@ as in training (``render.render_rays``):
 
 1. **Coarse search**: SDF-only samples every ``step`` metres (along the optical axis) from the
    ray's start to its end (``[near, far]`` clipped to the map box), evaluated in growing
-   segments (4, 8, ... ``segment`` samples) so a ray stops at its first positive-to-negative
-   zero crossing. A step
-   below the truncation distance cannot jump over the supervised negative band
-   ``[surface, surface + truncation]``.
+   segments (4, 8, ... ``segment`` samples) so that a ray stops at its first
+   positive-to-negative zero crossing. A step below the truncation distance cannot jump over
+   the supervised negative band ``[surface, surface + truncation]``. A crossing counts only if
+   the SDF ``confirm`` truncations behind it is clearly negative, as behind a real surface:
+   shallow dips of under-fitted free space ("floaters") are stepped over (a ray with nothing
+   better keeps its first crossing).
 2. **Refinement**: ``refine_iterations`` regula-falsi steps inside the bracketing interval.
 3. **Rendering**: ``n_fine`` samples evenly spread over ``root +- fine_range``, bell-weighted
    (``render.bell_weights``) into colour, depth and class probabilities.
@@ -26,7 +28,8 @@ every ray over its whole extent.
 
 Memory is bounded by ``tile_pixels``: rays are processed that many at a time (at most
 ``tile_pixels * max(segment, n_fine)`` decoded points at once). Results do not depend on the
-tile size (up to the last bit of batched matrix products). Everything runs under ``torch.no_grad`` on the map's device.
+tile size (up to the last bit of batched matrix products). Everything runs under
+``torch.no_grad`` on the map's device.
 """
 
 from __future__ import annotations
@@ -52,10 +55,11 @@ class ViewRenderOptions:
     """How novel views are rendered. ``None`` fields take the map config's value.
 
     tile_pixels: rays per tile; step: coarse sample spacing (metres along the optical axis;
-    None: 0.75 * truncation); segment: coarse samples evaluated per ray at once;
-    refine_iterations: regula-falsi steps; n_fine: rendering samples; fine_range: their
-    half-width (metres; None: 3 * delta); near, far, delta: metres (None: ``cfg.render``);
-    prepass: resolution divisor of the free-space-skipping pre-pass (1 = off); prepass_margin:
+    None: 0.75 * truncation); segment: most coarse samples evaluated per ray at once;
+    refine_iterations: regula-falsi steps; confirm: truncations behind a crossing where the SDF
+    must be below ``-confirm / 2`` for it to count (0 = off; see ``surface_search``); n_fine:
+    rendering samples; fine_range: their half-width (metres; None: 3 * delta); near, far,
+    delta: metres (None: ``cfg.render``); prepass: resolution divisor of the free-space-skipping pre-pass (1 = off); prepass_margin:
     metres (None: 2 * truncation); color / semantics: decode them (off: depth only);
     background: RGB in 0..1 of rays with no surface; ignore_label: their class id.
     """
@@ -64,6 +68,7 @@ class ViewRenderOptions:
     step: float | None = None
     segment: int = 16
     refine_iterations: int = 3
+    confirm: float = 1.0
     n_fine: int = 8
     fine_range: float | None = None
     near: float | None = None
@@ -82,6 +87,8 @@ class ViewRenderOptions:
                 raise ValueError(f"ViewRenderOptions.{name} must be >= {least}, got {getattr(self, name)}")
         if self.refine_iterations < 0:
             raise ValueError(f"ViewRenderOptions.refine_iterations must be >= 0, got {self.refine_iterations}")
+        if not (np.isfinite(self.confirm) and self.confirm >= 0):
+            raise ValueError(f"ViewRenderOptions.confirm must be a finite number >= 0, got {self.confirm}")
         for name in ("step", "fine_range", "near", "far", "delta", "prepass_margin"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value >= 0):
@@ -166,26 +173,34 @@ def _sdf_at(model: ImplicitMap, rays: Rays, z: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: torch.Tensor,
-                   step: float, segment: int = 16, refine_iterations: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+                   step: float, segment: int = 16, refine_iterations: int = 3,
+                   confirm: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """First positive-to-negative SDF zero crossing of each ray in [start, end] (depths [R]).
 
     Returns (hit bool [R], depth float [R] metres of the refined crossing, 0 where no hit).
     Coarse samples are ``start + k * step`` (clamped to ``end``), evaluated in segments of 4, 8,
     ... up to ``segment`` samples; a ray stops being sampled after the segment holding its first
-    crossing.
+    crossing. With ``confirm = c > 0`` a crossing only counts when the SDF ``c`` truncation
+    distances behind it is below ``-c / 2`` (half what a true surface gives there): shallow dips
+    of an under-fitted free space ("floaters") are skipped and the search goes on behind them;
+    a ray with no confirmed crossing takes its first unconfirmed one.
     """
     n = start.shape[0]
     dev = start.device
+    tr = model.cfg.model.truncation
     hit = torch.zeros(n, dtype=torch.bool, device=dev)
     za, sa = torch.zeros(n, device=dev), torch.zeros(n, device=dev)
     zb, sb = torch.zeros(n, device=dev), torch.zeros(n, device=dev)
+    has_dip = torch.zeros(n, dtype=torch.bool, device=dev)
+    da, dsa, db, dsb = (torch.zeros(n, device=dev) for _ in range(4))
     z_prev = start.clone()
     s_prev = _sdf_at(model, rays, start[:, None])[:, 0]
+    k = torch.zeros(n, device=dev, dtype=start.dtype)  # coarse steps done per ray
     active = torch.nonzero(start < end).squeeze(1)
-    done_steps, size = 0, min(4, segment)  # segments grow 4, 8, ... up to ``segment`` samples
+    size = min(4, segment)  # segments grow 4, 8, ... up to ``segment`` samples
     while active.numel():
         sub = Rays(rays.origins[active], rays.directions[active])
-        steps = torch.arange(done_steps + 1, done_steps + size + 1, device=dev, dtype=start.dtype)
+        steps = k[active, None] + torch.arange(1, size + 1, device=dev, dtype=start.dtype)
         z = torch.minimum(start[active, None] + step * steps, end[active, None])
         s = _sdf_at(model, sub, z)
         zz = torch.cat([z_prev[active, None], z], dim=1)
@@ -193,17 +208,36 @@ def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: tor
         cross = (ss[:, :-1] > 0) & (ss[:, 1:] <= 0)
         found = cross.any(dim=1)
         first = torch.argmax(cross.to(torch.int8), dim=1, keepdim=True)
+        a, fa = zz.gather(1, first).squeeze(1), ss.gather(1, first).squeeze(1)
+        b, fb = zz.gather(1, first + 1).squeeze(1), ss.gather(1, first + 1).squeeze(1)
+        resume = torch.zeros_like(found)
+        if confirm > 0 and bool(found.any()):
+            f_idx = torch.nonzero(found).squeeze(1)
+            zc = a[f_idx] + (b[f_idx] - a[f_idx]) * fa[f_idx] / (fa[f_idx] - fb[f_idx])
+            behind = _sdf_at(model, Rays(sub.origins[f_idx], sub.directions[f_idx]), (zc + confirm * tr)[:, None])[:, 0]
+            resume[f_idx[behind >= -0.5 * confirm]] = True
+            found &= ~resume
+            keep = active[resume] if bool(resume.any()) else active[:0]
+            first_dip = keep[~has_dip[keep]]  # the first unconfirmed crossing: the fallback
+            sel = ~has_dip[keep]
+            has_dip[first_dip] = True
+            da[first_dip], dsa[first_dip] = a[resume][sel], fa[resume][sel]
+            db[first_dip], dsb[first_dip] = b[resume][sel], fb[resume][sel]
         idx = active[found]
         hit[idx] = True
-        za[idx] = zz.gather(1, first).squeeze(1)[found]
-        sa[idx] = ss.gather(1, first).squeeze(1)[found]
-        zb[idx] = zz.gather(1, first + 1).squeeze(1)[found]
-        sb[idx] = ss.gather(1, first + 1).squeeze(1)[found]
-        z_prev[active] = z[:, -1]
-        s_prev[active] = s[:, -1]
-        active = active[~found & (z[:, -1] < end[active])]
-        done_steps += size
+        za[idx], sa[idx], zb[idx], sb[idx] = a[found], fa[found], b[found], fb[found]
+        last = torch.full_like(k[active], float(size))
+        last[resume] = first[resume, 0].to(last.dtype) + 1  # go on from the sample behind the dip
+        pick = last.long()[:, None] - 1
+        z_prev[active] = z.gather(1, pick).squeeze(1)
+        s_prev[active] = s.gather(1, pick).squeeze(1)
+        k[active] += last
+        active = active[~found & (z_prev[active] < end[active])]
         size = min(2 * size, segment)
+    fallback = has_dip & ~hit  # rays whose only crossings were unconfirmed take the first one
+    hit |= fallback
+    za, sa = torch.where(fallback, da, za), torch.where(fallback, dsa, sa)
+    zb, sb = torch.where(fallback, db, zb), torch.where(fallback, dsb, sb)
     depth = torch.zeros(n, device=dev)
     idx = torch.nonzero(hit).squeeze(1)
     if idx.numel() == 0:
@@ -223,7 +257,7 @@ def surface_search(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: tor
 def _render_tile(model: ImplicitMap, rays: Rays, start: torch.Tensor, end: torch.Tensor,
                  opts: ViewRenderOptions, res: _Resolved) -> dict[str, torch.Tensor]:
     n, dev = start.shape[0], start.device
-    hit, z0 = surface_search(model, rays, start, end, res.step, opts.segment, opts.refine_iterations)
+    hit, z0 = surface_search(model, rays, start, end, res.step, opts.segment, opts.refine_iterations, opts.confirm)
     out = {"hit": hit, "depth": torch.zeros(n, device=dev)}
     if opts.color:
         out["color"] = torch.tensor(opts.background, dtype=torch.float32, device=dev).repeat(n, 1)
@@ -316,7 +350,7 @@ def prepass_start(model: ImplicitMap, pose, camera: Intrinsics, opts: ViewRender
     v = np.minimum(vl * f + (f - 1) / 2.0, h - 1)
 
     def search(rays: Rays, lo: torch.Tensor, hi: torch.Tensor) -> dict[str, torch.Tensor]:
-        hit, depth = surface_search(model, rays, lo, hi, res.step, opts.segment, opts.refine_iterations)
+        hit, depth = surface_search(model, rays, lo, hi, res.step, opts.segment, opts.refine_iterations, opts.confirm)
         return {"hit": hit, "depth": depth}
 
     low = _over_tiles(model, pose, camera, u.ravel(), v.ravel(), None, opts.tile_pixels, res, search)

@@ -161,6 +161,29 @@ def test_coarse_steps_never_jump_the_negative_band():
     assert not hit.all()  # the check can fail: steps over twice the band width miss it
 
 
+def test_floaters_are_stepped_over():
+    """A shallow negative dip in free space (an under-fitted "floater") 1 m in front of the wall
+    is skipped when the SDF behind it is not clearly negative; a ray that sees only the dip
+    keeps it."""
+
+    class Floater(ImplicitMap):
+        def sdf(self, points):
+            z = points[:, 2]
+            s = ((2.0 - z) / self.cfg.model.truncation).clamp(max=1)
+            return s - 1.3 * torch.exp(-(((z - 1.0) / 0.01) ** 2))  # dips to -0.3 around z = 1 m
+
+    m = Floater(config_from_dict(TINY), [[-5, -5, -1], [5, 5, 5]], 2)
+    n = 50
+    rays = pixel_rays(torch.eye(4), torch.linspace(0, 79, n), torch.linspace(0, 59, n), CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    start, end = torch.full((n,), 0.1), torch.full((n,), 6.0)
+    hit, depth = surface_search(m, rays, start, end, step=0.02, confirm=1.0)
+    assert hit.all() and float((depth - 2.0).abs().max()) < 1e-3
+    hit, depth = surface_search(m, rays, start, end, step=0.02, confirm=0.0)
+    assert hit.all() and float((depth - 1.0).abs().max()) < 0.01  # without the check: the floater
+    hit, depth = surface_search(m, rays, start, torch.full((n,), 1.5), step=0.02, confirm=1.0)
+    assert hit.all() and float((depth - 1.0).abs().max()) < 0.01  # nothing behind it: keep the dip
+
+
 def test_pixels_and_bad_input(wall_map):
     pose = held_out_pose()
     gt, _ = plane_hits(pose, CAM, WALL_N, WALL_P)
