@@ -5,13 +5,15 @@
 
 Starts segmentation_node (unless ``use_segmentation:=false``), tracking_node and mapping_node
 with the params file and the project's Fast DDS settings, and, when ``bag`` is given, plays
-its camera topics with ``nis-slam-bag play`` once the nodes subscribed. Saving results is a
+its camera topics with the project's player (``nis-slam-bag play``, run as
+``python -m nis_slam_ros.bag_cli`` with this interpreter) once the nodes subscribed. Saving results is a
 service call: ``ros2 service call /nis_slam/save_map nis_slam_msgs/srv/SaveMap "{path: DIR}"``
 and ``/nis_slam/save_trajectory`` likewise. Only this file imports ``launch`` / ``launch_ros``.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from launch import LaunchDescription
@@ -54,8 +56,9 @@ def _actions(context) -> list:
     bag = cfg.get("bag", "")
     if bag:
         actions.append(ExecuteProcess(
-            cmd=["nis-slam-bag", "play", bag, "--rate", cfg.get("rate", "1.0"), "--topics", COLOR_TOPIC,
-                 DEPTH_TOPIC, CAMERA_INFO_TOPIC, "--wait-for-subscribers", "1", "--wait-timeout", "120"],
+            cmd=[sys.executable, "-m", "nis_slam_ros.bag_cli", "play", bag, "--rate", cfg.get("rate", "1.0"),
+                 "--topics", COLOR_TOPIC, DEPTH_TOPIC, CAMERA_INFO_TOPIC, "--wait-for-subscribers", "1",
+                 "--wait-timeout", "120", "--delay", "2"],
             additional_env=env, output="screen"))
     return actions
 

@@ -15,7 +15,7 @@
         reliability: best_effort
         depth: 5
       depth:
-        name: /camera/depth/image_raw   # registered to colour: 16UC1 mm or 32FC1 m
+        name: /camera/depth/image_raw   # registered to colour (RealSense: /camera/aligned_depth_to_color/image_raw); 16UC1 mm or 32FC1 m
         reliability: best_effort
         depth: 5
       camera_info:

@@ -225,7 +225,8 @@ class MappingNode(Node):
         self.map_pub = self.create_publisher(cv.MapUpdateMsg, t.map_update.name, qos_profile(t.map_update))
         self.poses_pub = self.create_publisher(KeyframePoses, t.keyframe_poses.name, qos_profile(t.keyframe_poses))
         self.mesh_pub = self.create_publisher(cv.SemanticMeshMsg, t.semantic_mesh.name, qos_profile(t.semantic_mesh))
-        self.marker_pub = self.create_publisher(Marker, t.semantic_mesh_marker.name, qos_profile(t.semantic_mesh_marker))
+        self.marker_pub = self.create_publisher(Marker, t.semantic_mesh_marker.name,
+                                                qos_profile(t.semantic_mesh_marker))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
         self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
                                  callback_group=MutuallyExclusiveCallbackGroup())
@@ -237,11 +238,11 @@ class MappingNode(Node):
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
         self._last_log = time.monotonic()
         self.worker = Worker("mapping", self._step, self.get_logger(), self.counter)
+        m, e = self.slam_cfg.mapping, self.slam_cfg.encoding
+        checkpoints = f"{self.checkpoint_dir} every {cfg.checkpoint_every} keyframes" if self.checkpoint_dir else "off"
         self.get_logger().info(
-            f"{self.slam_cfg.mapping.iterations} BA iterations per keyframe ({self.slam_cfg.mapping.first_frame_iterations}"
-            f" for the first), {self.slam_cfg.encoding.kind} encoding 2^{self.slam_cfg.encoding.log2_hashmap_size} x "
-            f"{self.slam_cfg.encoding.n_levels} levels, checkpoints "
-            f"{str(self.checkpoint_dir) + ' every %d keyframes' % cfg.checkpoint_every if self.checkpoint_dir else 'off'}")
+            f"{m.iterations} BA iterations per keyframe ({m.first_frame_iterations} for the first), {e.kind} encoding "
+            f"2^{e.log2_hashmap_size} x {e.n_levels} levels, checkpoints {checkpoints}")
 
     def start(self) -> None:
         if self.mapper is not None:  # resumed: tell the tracking node at once
@@ -328,7 +329,9 @@ class MappingNode(Node):
             return
         sem = None
         if kf.labels is not None:
-            probs = kf.probabilities if kf.probabilities is not None else Semantics2D.from_labels(kf.labels, kf.num_classes).probs
+            probs = kf.probabilities
+            if probs is None:
+                probs = Semantics2D.from_labels(kf.labels, kf.num_classes).probs
             sem = Semantics2D(probs, kf.confidence)
         if not kf.is_keyframe:
             self._add_semantic_frame(kf, sem)
@@ -338,8 +341,8 @@ class MappingNode(Node):
             self.mapper = Mapper(self.slam_cfg, kf.intrinsics, n_classes, self.bounds)
             self.mapper.version = self.version_floor
             self.fusion = FusionBuffer(kf.intrinsics, self.slam_cfg.semantic)
-            self.get_logger().info(f"new map from frame {kf.index}: camera {kf.intrinsics.width}x{kf.intrinsics.height},"
-                                   f" {n_classes} classes")
+            self.get_logger().info(f"new map from frame {kf.index}: camera {kf.intrinsics.width}x"
+                                   f"{kf.intrinsics.height}, {n_classes} classes")
         elif kf.intrinsics != self.mapper.camera or n_classes != self.mapper.n_classes:
             self.counter.drop("camera_changed", f"frame {kf.index}: camera {kf.intrinsics} / {n_classes} classes, the "
                               f"map has {self.mapper.camera} / {self.mapper.n_classes}")
@@ -477,13 +480,14 @@ class MappingNode(Node):
                 (self.checkpoint_dir / STATE_FILE).unlink(missing_ok=True)
                 _atomic_write(self.checkpoint_dir / VERSION_FILE,
                               json.dumps({"published_version": last + 1}).encode())
-            self.poses_pub.publish(KeyframePoses(header=cv.make_header(self.get_clock().now().nanoseconds, cv.MAP_FRAME),
-                                                 map_version=last + 1))
+            header = cv.make_header(self.get_clock().now().nanoseconds, cv.MAP_FRAME)
+            self.poses_pub.publish(KeyframePoses(header=header, map_version=last + 1))
             self.published_version = last + 1
         if dropped:
             self.counter.drop("reset", f"{dropped} queued keyframes of the old map", dropped)
         self.counter.count("resets")
-        response.success, response.message = True, f"map dropped (versions up to v{last + 1}); next keyframe starts anew"
+        response.success = True
+        response.message = f"map dropped (versions up to v{last + 1}); the next keyframe starts a new one"
         self.get_logger().info(response.message)
         return response
 

@@ -138,7 +138,8 @@ class MappingNodeConfig(NodeCommon):
     """mapping_node: keyframes -> fusion -> bundle adjustment -> map updates, meshes."""
 
     keyframe_queue_size: int = 16  # keyframe messages waiting for mapping; overflow drops the oldest
-    map_bounds: str = ""  # map box "xmin ymin zmin xmax ymax zmax" (m); "" = first keyframe +- slam.mapping.map_half_extent
+    # map box "xmin ymin zmin xmax ymax zmax" (m); "" = first keyframe +- slam.mapping.map_half_extent
+    map_bounds: str = ""
     checkpoint_dir: str = ""  # "" = no checkpoints (and no resume)
     checkpoint_every: int = 5  # keyframes between checkpoints
     resume: bool = True  # start from checkpoint_dir's checkpoint when there is one

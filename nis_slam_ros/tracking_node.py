@@ -85,7 +85,8 @@ class TrackingNode(Node):
         set_threads(cfg.threads)
         self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
-        self.latency = Latency()
+        self.latency = Latency()  # frame set complete -> pose published (queueing included)
+        self.step_time = Latency()  # decoding + tracking + publishing of one frame
         inputs = [t.color.name, t.depth.name] + ([t.segmentation.name] if cfg.use_segmentation else [])
         self.sync = ApproximateTimeSync(inputs, slop=cfg.sync_slop, queue_size=cfg.sync_queue_size,
                                         camera_info=t.camera_info.name)
@@ -177,8 +178,8 @@ class TrackingNode(Node):
                     self.counter.drop("waiting_for_map", f"no map from the mapping node yet and {len(self.frames) + 1} "
                                       f"frames queued: frame @ {old.stamp_ns} ns dropped")
                 else:
-                    self.counter.drop("queue_overflow", f"tracking slower than the input: {len(self.frames) + 1} frames "
-                                      f"queued, frame @ {old.stamp_ns} ns dropped")
+                    self.counter.drop("queue_overflow", f"tracking slower than the input: {len(self.frames) + 1} "
+                                      f"frames queued, frame @ {old.stamp_ns} ns dropped")
             self.frames.append((time.monotonic(), frame))
             self.cond.notify()
 
@@ -218,17 +219,24 @@ class TrackingNode(Node):
                     if len(msg.frame_indices):
                         self._apply_poses(msg)
         with self.cond:
-            if not self.frames or self._waiting_for_map():
+            idle = not self.frames or self._waiting_for_map()
+            if idle:
                 if self._waiting_for_map() and self.waiting_since is None:
                     self.waiting_since = time.monotonic()
-                self.busy = False
                 self.cond.wait(0.1)
-                return
-            received, frame = self.frames.popleft()
-            self.busy = True
+            else:
+                received, frame = self.frames.popleft()
+            self.busy = not idle
+        if idle:
+            if self.path_dirty:  # the newest poses and refinements, also when no frame comes
+                with self.state:
+                    self._maybe_publish_path()
+            return
         with self.state:
+            t0 = time.monotonic()
             try:
                 self._process(received, frame)
+                self.step_time.add(time.monotonic() - t0)
             except Drop as drop:
                 self.counter.drop(drop.reason, str(drop))
             self._maybe_publish_path()
@@ -324,7 +332,8 @@ class TrackingNode(Node):
         probs = result.probabilities
         if probs is None:
             probs = Semantics2D.from_labels(result.labels, n).probs
-        sem = resize_semantics(Semantics2D(probs, result.confidence), semantic_size(camera, self.slam_cfg.semantic.downsample))
+        size = semantic_size(camera, self.slam_cfg.semantic.downsample)
+        sem = resize_semantics(Semantics2D(probs, result.confidence), size)
         return color, depth, camera, sem, n
 
     def _undistorted(self, camera: Intrinsics, color: np.ndarray, depth: np.ndarray):
@@ -462,7 +471,8 @@ class TrackingNode(Node):
             "map_version": self.tracker.map_version if self.have_map else -1,
             "keyframe_poses_version": self.keyframe_poses_version,
             "last_keyframe_index": self.last_keyframe_index,
-            "latency": self.latency.report(), "sync": {k: sync[k] for k in ("received", "matched", "queued")},
+            "latency": self.latency.report(), "tracking_step": self.step_time.report(),
+            "sync": {k: sync[k] for k in ("received", "matched", "queued")},
             # the mapping node listens and, with segmentation, the segmentation node is matched
             "connected": self.kf_pub.get_subscription_count() > 0
             and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),
@@ -475,7 +485,8 @@ class TrackingNode(Node):
             self.get_logger().info(
                 f"{e.get('poses', 0)} poses from {e.get('frames_synced', 0)} synchronised frames "
                 f"({e.get('keyframes_sent', 0)} keyframes, {e.get('lost', 0)} lost), {queued} queued, map "
-                f"v{fields['map_version']}, drops {counts['drops']}, latency {self.latency.report()}")
+                f"v{fields['map_version']}, drops {counts['drops']}, per frame {self.step_time.report()}, latency "
+                f"{self.latency.report()}")
 
 
 def main(argv: list[str] | None = None) -> int:

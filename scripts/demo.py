@@ -159,7 +159,9 @@ def main() -> int:
     metrics = evaluate(run, scene_dir)
     trk, mp = summary.get("tracking_node", {}), summary.get("mapping_node", {})
     metrics |= {"wall_s": round(time.perf_counter() - t0, 1), "keyframes": mp.get("keyframes"),
-                "tracking_latency_ms": trk.get("latency"), "mapping_step_ms": mp.get("mapping_step"),
+                "tracking_latency_ms": trk.get("latency"), "tracking_step_ms": trk.get("tracking_step"),
+                "segmentation_ms": summary.get("segmentation_node", {}).get("latency"),
+                "mapping_step_ms": mp.get("mapping_step"),
                 "drops": {n: summary.get(n, {}).get("drops") for n in ("segmentation_node", "tracking_node",
                                                                         "mapping_node")}}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

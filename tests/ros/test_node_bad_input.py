@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -419,8 +418,6 @@ class Driver:
                 "tracking": self.status["tracking_node"], "poses": self.poses - poses}
 
     def services(self) -> dict:
-        import rclpy  # noqa: F401
-
         from nis_slam_msgs.srv import SaveMap
 
         out = Path(self.args.report).parent / "saved"

@@ -301,6 +301,8 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     assert meshes and meshes[-1]["faces"] > 100, meshes
     assert meshes[-1]["class_names"] == ["reddish", "greenish", "bluish"]
     assert set(meshes[-1]["labels"]) <= {0, 1, 2}
+    paths = [e for e in got if e["type"] == "path"]
+    assert paths and paths[-1]["stamps"] == stamps and paths[-1]["frame_id"] == "map"
     markers = [e for e in got if e["type"] == "marker"]
     assert markers and markers[-1]["marker_type"] == 11 and markers[-1]["frame_id"] == "map"  # TRIANGLE_LIST
     assert markers[-1]["points"] == markers[-1]["colors"] > 300 and markers[-1]["points"] % 3 == 0
@@ -330,7 +332,8 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     print(json.dumps({"frames_in": N_FRAMES, "poses_out": len(pose_events), "ate_cm": round(err, 3),
                       "ate_refined_cm": round(refined, 3),
                       "latency_median_s": round(float(np.median(latencies)), 3) if latencies else None,
-                      "tracking_latency_ms": trk["latency"], "mapping_step_ms": mp["mapping_step"],
+                      "tracking_latency_ms": trk["latency"], "tracking_step_ms": trk["tracking_step"],
+                      "segmentation_ms": seg["latency"], "mapping_step_ms": mp["mapping_step"],
                       "keyframes": mp["keyframes"], "mesh_faces": meshes[-1]["faces"], "wall_s": round(wall, 1)}))
 
 
@@ -349,8 +352,11 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
                                                 for n in ("tracking_node", "mapping_node")), 60, kids)
         kids.start("player", player_cmd(bag_dir, 1.0))
         # kill the mapper once it checkpointed a few keyframes
-        before = wait_for("checkpoints", lambda: (lambda s: s if s.get("checkpoint_version", -1) >= 3 else None)(
-            latest_status(read_events(events), "mapping_node")), 120, kids)
+        def checkpointed():
+            s = latest_status(read_events(events), "mapping_node")
+            return s if s.get("checkpoint_version", -1) >= 3 else None
+
+        before = wait_for("checkpoints", checkpointed, 120, kids)
         killed = kids.procs.pop("mapping")  # no longer a child that must stay alive
         killed.kill()
         assert killed.wait(timeout=10) == -signal.SIGKILL
@@ -361,11 +367,17 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
                  lambda: len(poses_by_stamp(read_events(events))) >= poses_at_kill + 2, 60, kids)
         restarted_at = time.time()
         kids.start("mapping2", node_cmd("mapping_node", params))
-        resumed = wait_for("resumed mapper", lambda: (lambda s: s if s.get("resumed_from") is not None else None)(
-            latest_status([e for e in read_events(events) if e["t"] > restarted_at], "mapping_node")), 60, kids)
+        def resumed_status():
+            s = latest_status([e for e in read_events(events) if e["t"] > restarted_at], "mapping_node")
+            return s if s.get("resumed_from") is not None else None
+
+        resumed = wait_for("resumed mapper", resumed_status, 60, kids)
         wait_for("every frame tracked", lambda: len(poses_by_stamp(read_events(events))) == N_FRAMES, 120, kids)
-        final = wait_for("mapping after the resume", lambda: (lambda s: s if s.get("idle") and s.get(
-            "keyframes", 0) > resumed["keyframes"] else None)(latest_status(read_events(events), "mapping_node")), 60, kids)
+        def mapped_more():
+            s = latest_status(read_events(events), "mapping_node")
+            return s if s.get("idle") and s.get("keyframes", 0) > resumed["keyframes"] else None
+
+        final = wait_for("mapping after the resume", mapped_more, 60, kids)
         wait_for("tracking on the resumed map", lambda: latest_status(read_events(events), "tracking_node").get(
             "map_version", -1) >= final["map_version"], 30, kids)
         assert kids.stop("mapping2") == 0 and kids.stop("tracking") == 0, kids.logs()
@@ -387,6 +399,27 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
     print(json.dumps({"poses_while_mapper_down": len(during), "resumed_from_version": resumed["resumed_from"],
                       "keyframes_at_kill": before["keyframes"], "keyframes_final": final["keyframes"],
                       "ate_cm": round(err, 3)}))
+
+
+def test_launcher_fails_clearly(tmp_path, scene_bag):
+    """Bad params: exit 2 before anything starts. A node that cannot start: the launcher stops
+    the others and exits 1, naming the node."""
+    _, bag_dir, _ = scene_bag
+    env = env_for(domain_id(4))
+    launch = [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--domain-id", str(domain_id(4))]
+    write_params_file(tmp_path / "typo.yaml", {"/**": {"slam": {"tracking": {"iterationz": 3}}}})
+    result = subprocess.run(launch + ["--out", str(tmp_path / "a"), "--params", str(tmp_path / "typo.yaml")],
+                            cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "unknown config key 'tracking.iterationz'" in result.stderr, result.stderr
+    params = write_params(tmp_path / "p.yaml", f"/nis_test_{os.getpid()}_f", segmentation=None, queue=4,
+                          mapping={"label_map": str(tmp_path / "missing.labels.yaml")})
+    result = subprocess.run(launch + ["--out", str(tmp_path / "b"), "--params", str(params)],
+                            cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stderr
+    assert "node(s) exited early: mapping_node (exit 2)" in result.stderr, result.stderr
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["ok"] is False and summary["exit_codes"] == {"tracking_node": 0, "mapping_node": 2}
+    assert "label map file not found" in (tmp_path / "b" / "logs" / "mapping_node.log").read_text()
 
 
 def test_params_files_map_onto_the_typed_configs(tmp_path):
@@ -547,7 +580,8 @@ def test_ros2_launch_file_builds_the_node_system(tmp_path):
         assert node["additional_env"]["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp"
         assert node["additional_env"]["FASTDDS_DEFAULT_PROFILES_FILE"] == str(dds.PROFILE_PATH)
     (player,) = recorded["processes"]
-    assert player["cmd"][:4] == ["nis-slam-bag", "play", "/data/bag", "--rate"] and "0.5" in player["cmd"]
+    assert player["cmd"][:6] == [sys.executable, "-m", "nis_slam_ros.bag_cli", "play", "/data/bag", "--rate"]
+    assert player["cmd"][6] == "0.5" and player["additional_env"]["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp"
     assert len(actions) == 3
 
 
@@ -566,6 +600,7 @@ def _probe(argv: list[str]) -> int:
     dds.apply_dds_environment()
     import rclpy
     from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import Image
@@ -594,6 +629,10 @@ def _probe(argv: list[str]) -> int:
         emit("mesh", vertices=mesh.num_vertices, faces=mesh.num_faces, map_version=msg.map_version,
              labels=sorted(set(mesh.labels.tolist())), class_names=list(msg.class_names))
 
+    def on_path(msg: PathMsg) -> None:
+        emit("path", poses=len(msg.poses), frame_id=msg.header.frame_id,
+             stamps=[cv.stamp_to_ns(p.header.stamp) for p in msg.poses])
+
     def on_marker(msg: Marker) -> None:
         emit("marker", points=len(msg.points), colors=len(msg.colors), marker_type=msg.type,
              frame_id=msg.header.frame_id)
@@ -606,6 +645,7 @@ def _probe(argv: list[str]) -> int:
     node.create_subscription(PoseStamped, f"{args.prefix}/pose", on_pose, reliable)
     node.create_subscription(SemanticMesh, f"{args.prefix}/semantic_mesh", on_mesh, latched)
     node.create_subscription(Marker, f"{args.prefix}/semantic_mesh_marker", on_marker, latched)
+    node.create_subscription(PathMsg, f"{args.prefix}/path", on_path, latched)
     node.create_subscription(String, f"{args.prefix}/status", on_status, reliable)
     node.create_subscription(Image, COLOR_TOPIC, lambda m: emit("color", stamp=cv.stamp_to_ns(m.header.stamp)),
                              QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
