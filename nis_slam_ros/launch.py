@@ -49,11 +49,21 @@ from .node_config import (
 log = logging.getLogger("nis_slam_launch")
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_PARAMS = REPO / "launch_scripts" / "params.yaml"
 SIGINT_GRACE_S = 20.0  # a mapping step in progress finishes first
 SIGTERM_GRACE_S = 5.0
 
 
+def default_params() -> Path:
+    """launch_scripts/params.yaml of the source checkout, else the installed package's copy."""
+    path = REPO / "launch_scripts" / "params.yaml"
+    if path.is_file():
+        return path
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("nis_slam_ros")) / "launch" / "params.yaml"
+    except (ImportError, LookupError):
+        return path
 @dataclass
 class Child:
     name: str
@@ -348,7 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nis-slam-launch", description=__doc__.splitlines()[0])
     p.add_argument("--bag", required=True, help="rosbag2 folder with the camera topics")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--params", default=str(DEFAULT_PARAMS), help=f"ROS 2 params file (default {DEFAULT_PARAMS})")
+    p.add_argument("--params", default=str(default_params()),
+                   help="ROS 2 params file (default: launch_scripts/params.yaml)")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the environment's)")
     p.add_argument("--resume", action="store_true", help="keep DIR/checkpoints: the mapping node resumes from it")
