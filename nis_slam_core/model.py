@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,7 +202,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ImplicitMap,
         with np.load(path, allow_pickle=False) as z:
             data, bounds = z["data"], z["bounds"]
             meta = json.loads(z["meta"].tobytes().decode())
-    except (ValueError, KeyError, OSError) as exc:
+    except (ValueError, KeyError, OSError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a nis-slam map checkpoint ({exc})") from exc
     if meta.get("format") != "nis-slam-map/1":
         raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r}")

@@ -114,6 +114,7 @@ def render_rays(
     sem = None
     if semantics:
         probs = torch.softmax(q.sem_logits.reshape(r, m, -1), dim=-1)
-        sem = (weights[..., None] * probs).sum(dim=1)
+        # detached weights: the semantic loss must not move the geometry (paper: stop-gradient)
+        sem = (weights.detach()[..., None] * probs).sum(dim=1)
     depth = (weights * z).sum(dim=1)
     return RenderResult(rgb=rgb, depth=depth, sem_prob=sem, z=z, sdf=sdf, weights=weights)

@@ -69,6 +69,11 @@ def test_bad_snapshots_and_checkpoints(tmp_path):
         a.load_snapshot(snap)
     with pytest.raises(ValueError, match="layout"):
         ImplicitMap(cfg, BOUNDS, 6).load_snapshot(a.snapshot(1))
+    truncated = tmp_path / "truncated.npz"
+    save_checkpoint(truncated, a, snap_version=1)
+    truncated.write_bytes(truncated.read_bytes()[:200])
+    with pytest.raises(ValueError, match="not a nis-slam map checkpoint"):
+        load_checkpoint(truncated)
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a nis-slam map checkpoint"):

@@ -61,3 +61,19 @@ def test_bell_weights_render_the_first_surface():
     # a wider bell still centres on the surface (the coarse stage of progressive tracking)
     w3 = bell_weights(sdf, z, tr, 0.04)
     assert abs(float((w3 * z).sum()) - wall) < 5e-3
+
+
+def test_semantic_rendering_does_not_move_the_geometry():
+    from nis_slam_core.config import config_from_dict
+    from nis_slam_core.model import ImplicitMap
+    from nis_slam_core.render import Rays, render_rays
+
+    cfg = config_from_dict({"encoding": {"log2_hashmap_size": 10}})
+    model = ImplicitMap(cfg, [[-2, -2, -2], [2, 2, 2]], n_classes=3)
+    rays = Rays(torch.zeros(8, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(8, 3))
+    z = sample_depths(torch.full((8,), 1.0), 8, 4, 0.1, 3.0, 0.05, generator=torch.Generator().manual_seed(0))
+    res = render_rays(model, rays, z, delta=0.02)
+    res.sem_prob.log().sum().backward()
+    for part in (model.geo, model.grid):
+        assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in part.parameters())
+    assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in model.semantic.parameters())
