@@ -28,6 +28,8 @@ setup(
         # ament index marker + manifest, so colcon / ros2 tools see the package.
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/launch", ["launch_scripts/nis_slam.launch.py", "launch_scripts/params.yaml",
+                                          "launch_scripts/demo_params.yaml"]),
     ],
     entry_points={
         "console_scripts": [
