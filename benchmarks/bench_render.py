@@ -7,7 +7,9 @@ held-out frames -- frames that were never keyframes, so the map never saw their 
 mean absolute depth error (cm, on pixels where both have a surface) and the share of pixels
 with a surface that got one, rendered-label pixel accuracy and mIoU (``eval.semantic``; a
 pixel without a rendered surface counts as wrong), PSNR of the rendered colour, and seconds
-per rendered 640x480 view (colour + depth + labels + confidence). Last line: one JSON object.
+per rendered 640x480 view (colour + depth + labels + confidence; wall and CPU seconds, with the
+machine's load average, since a shared machine's wall time says little alone). Last line: one
+JSON object. ``--reuse-map`` renders the map of an earlier run instead of mapping again.
 
 With ``--ar-demo FILE.png`` it also writes an AR picture through ``nis-slam ar``: a virtual
 object on the floor behind the scene's table, in a held-out real frame, occluded by the
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -168,13 +171,14 @@ def main() -> None:
     opts = ViewRenderOptions(tile_pixels=args.tile, prepass=args.prepass)
     cm = ConfusionMatrix(n_classes, IGNORE_LABEL)
     abs_err, surface_px, hit_px, sq_err, px = 0.0, 0, 0, 0.0, 0
-    seconds = []
+    seconds, cpu_seconds = [], []
     rows = []
     for i in tqdm(views, desc="rendering held-out views", unit="view"):
         f = seq[i]
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         view = render_view(model, f.pose_gt, cam, opts)
         seconds.append(time.perf_counter() - t1)
+        cpu_seconds.append(time.process_time() - c1)
         gt_surface = f.depth > 0
         both = gt_surface & view.hit
         abs_err += float(np.abs(view.depth[both] - f.depth[both]).sum())
@@ -203,8 +207,10 @@ def main() -> None:
         "miou_percent": round(100 * sem.miou, 2),
         "color_psnr_db": round(10 * np.log10(px / sq_err), 2) if sq_err > 0 else float("inf"),
         "s_per_view": round(float(np.mean(seconds)), 2),
+        "cpu_s_per_view": round(float(np.mean(cpu_seconds)), 2),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "render_size": f"{cam.width}x{cam.height}",
-        "tile_pixels": args.tile, "prepass": args.prepass, "threads": cfg.threads,
+        "tile_pixels": args.tile, "prepass": args.prepass, "confirm": opts.confirm, "threads": cfg.threads,
         "mapping_s": map_s, "mapping_iterations": cfg.mapping.iterations, "rays": cfg.mapping.rays,
         "log2_hashmap_size": cfg.encoding.log2_hashmap_size,
     }

@@ -236,7 +236,7 @@ def cmd_render(args) -> int:
     import torch
 
     from .model import load_checkpoint
-    from .view_render import IGNORE_LABEL, ViewRenderOptions, contact_sheet, render_view, view_images
+    from .view_render import IGNORE_LABEL, ViewRenderOptions, contact_sheet, render_view, sheet_rows, view_images
 
     model, meta = load_checkpoint(args.checkpoint, device=args.device)
     torch.set_num_threads(model.cfg.threads)
@@ -248,18 +248,21 @@ def cmd_render(args) -> int:
     opts = ViewRenderOptions(tile_pixels=args.tile, prepass=args.prepass, ignore_label=ignore)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    views = []
+    on_sheet = set(sheet_rows(len(poses)))
+    sheet, hits = [], []  # only the contact sheet's views stay in memory
     t0 = time.perf_counter()
     for i, pose in enumerate(poses):
         view = render_view(model, pose, cam, opts)
         for name, image in view_images(view).items():
             _write_image(out / f"{name}_{i:06d}.png", image)
-        views.append(view)
+        hits.append(float(view.hit.mean()))
+        if i in on_sheet:
+            sheet.append(view)
     seconds = time.perf_counter() - t0
-    _write_image(out / "contact_sheet.png", contact_sheet(views, model.n_classes))
-    print(json.dumps({"views": len(views), "size": f"{cam.width}x{cam.height}",
-                      "s_per_view": round(seconds / len(views), 3),
-                      "hit_fraction": round(float(np.mean([v.hit.mean() for v in views])), 4), "out": str(out)}))
+    _write_image(out / "contact_sheet.png", contact_sheet(sheet, model.n_classes))
+    print(json.dumps({"views": len(poses), "size": f"{cam.width}x{cam.height}",
+                      "s_per_view": round(seconds / len(poses), 3),
+                      "hit_fraction": round(float(np.mean(hits)), 4), "out": str(out)}))
     return 0
 
 

@@ -400,11 +400,17 @@ def view_images(view: RenderedView) -> dict[str, np.ndarray]:
     return out
 
 
-def contact_sheet(views: list[RenderedView], n_classes: int, max_rows: int = 16, panel_width: int = 240,
+def sheet_rows(n_views: int, max_rows: int = 16) -> list[int]:
+    """Indices of the views a contact sheet shows: all, or ``max_rows`` evenly spread."""
+    return sorted({int(i) for i in np.linspace(0, n_views - 1, min(max_rows, n_views)).round()})
+
+
+def contact_sheet(views: list[RenderedView], n_classes: int, panel_width: int = 240,
                   max_depth: float | None = None) -> np.ndarray:
-    """uint8 [H,W,3] picture: one row per view (at most ``max_rows``, evenly chosen) of
-    colour | depth (turbo, black = no surface) | labels (``mesh.default_palette``, black = none)
-    | confidence (grey), each panel scaled to ``panel_width`` pixels wide."""
+    """uint8 [H,W,3] picture with one row per view (pick them with :func:`sheet_rows`):
+    colour | depth (turbo up to ``max_depth``, default the largest depth; black = no surface) |
+    labels (``mesh.default_palette``; black = none) | confidence (grey), each panel
+    ``panel_width`` pixels wide."""
     import cv2
 
     from .mesh import default_palette
@@ -412,13 +418,11 @@ def contact_sheet(views: list[RenderedView], n_classes: int, max_rows: int = 16,
 
     if not views:
         raise ValueError("contact_sheet needs at least one view")
-    pick = np.unique(np.linspace(0, len(views) - 1, min(max_rows, len(views))).round().astype(int))
-    top = max_depth or max(float(views[i].depth.max()) for i in pick) or 1.0
+    top = max_depth or max(float(v.depth.max()) for v in views) or 1.0
     palette = np.zeros((max(n_classes, 1) + 1, 3), np.uint8)
     palette[:-1] = default_palette(max(n_classes, 1))
     rows = []
-    for i in pick:
-        v = views[i]
+    for v in views:
         h, w = v.depth.shape
         blank = np.zeros((h, w, 3), np.uint8)
         color = blank if v.color is None else np.clip(np.round(v.color * 255), 0, 255).astype(np.uint8)

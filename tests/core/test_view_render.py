@@ -17,7 +17,7 @@ from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics, look_at_pose
 from nis_slam_core.model import ImplicitMap, save_checkpoint
 from nis_slam_core.render import pixel_rays
-from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_pixels, render_view, surface_search
+from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_pixels, render_view, sheet_rows, surface_search
 
 CAM = Intrinsics(60.0, 60.0, 39.5, 29.5, 80, 60)
 TINY = {"encoding": {"log2_hashmap_size": 10, "n_levels": 2}, "render": {"far": 6.0}}
@@ -224,7 +224,9 @@ def test_cli_render_writes_every_file(wall_map, tmp_path):
         color = cv2.imread(str(out / f"color_{i:06d}.png"), cv2.IMREAD_COLOR)[..., ::-1]
         expect = 255 / (1 + np.exp(-2 * points))
         assert np.abs(color - expect).max() <= 4
-    assert cv2.imread(str(out / "contact_sheet.png")) is not None
+    sheet = cv2.imread(str(out / "contact_sheet.png"))
+    assert sheet.shape == (2 * 180, 4 * 240, 3)  # a row of 4 panels per view, 80x60 scaled to 240x180
+    assert sheet_rows(2) == [0, 1] and len(sheet_rows(1000)) == 16 and sheet_rows(1000)[-1] == 999
     # another size: the stored intrinsics are rescaled
     assert main(["render", str(ckpt), "--poses", str(tmp_path / "poses.txt"), "--out", str(tmp_path / "big"),
                  "--size", "40x30"]) == 0
