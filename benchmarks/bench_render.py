@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import time
 from pathlib import Path
 
@@ -170,7 +171,7 @@ def main() -> None:
     views = [held_out[int(k)] for k in np.linspace(0, len(held_out) - 1, min(args.views, len(held_out))).round()]
     opts = ViewRenderOptions(tile_pixels=args.tile, prepass=args.prepass)
     cm = ConfusionMatrix(n_classes, IGNORE_LABEL)
-    abs_err, surface_px, hit_px, sq_err, px = 0.0, 0, 0, 0.0, 0
+    errors, surface_px, hit_px, sq_err, px = [], 0, 0, 0.0, 0
     seconds, cpu_seconds = [], []
     rows = []
     for i in tqdm(views, desc="rendering held-out views", unit="view"):
@@ -181,7 +182,7 @@ def main() -> None:
         cpu_seconds.append(time.process_time() - c1)
         gt_surface = f.depth > 0
         both = gt_surface & view.hit
-        abs_err += float(np.abs(view.depth[both] - f.depth[both]).sum())
+        errors.append(np.abs(view.depth[both] - f.depth[both]))
         hit_px += int(both.sum())
         surface_px += int(gt_surface.sum())
         cm.update(view.labels, f.labels_gt)
@@ -201,7 +202,8 @@ def main() -> None:
     result = {
         "frames": len(seq), "size": f"{width}x{height}", "keyframes": len(keyframes),
         "held_out_views": views,
-        "depth_mae_cm": round(100 * abs_err / max(hit_px, 1), 3),
+        "depth_mae_cm": round(100 * float(np.concatenate(errors).mean()), 3),
+        "depth_median_cm": round(100 * float(np.median(np.concatenate(errors))), 3),
         "surface_hit_percent": round(100 * hit_px / max(surface_px, 1), 2),
         "label_accuracy_percent": round(100 * sem.total_accuracy, 2),
         "miou_percent": round(100 * sem.miou, 2),
@@ -213,6 +215,7 @@ def main() -> None:
         "tile_pixels": args.tile, "prepass": args.prepass, "confirm": opts.confirm, "threads": cfg.threads,
         "mapping_s": map_s, "mapping_iterations": cfg.mapping.iterations, "rays": cfg.mapping.rays,
         "log2_hashmap_size": cfg.encoding.log2_hashmap_size,
+        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
     if args.ar_demo:
         obj = out / "robot.ply"
