@@ -122,6 +122,7 @@ class Mapper:
         self.pose_delta = torch.zeros(0, 6)  # left corrections from BA, [K,6]
         self.version = 0
         self.last_keyframe: KeyframeInput | None = None
+        self._last_valid: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
         self.observed_min = np.full(3, np.inf)
         self.observed_max = np.full(3, -np.inf)
 
@@ -175,6 +176,7 @@ class Mapper:
         self.poses0.append(torch.from_numpy(pose).float())
         self.pose_delta = torch.cat([self.pose_delta, torch.zeros(1, 6)])
         self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
+        self._last_valid = (uu, vv)  # its valid-depth pixels, drawn from every BA iteration
         if len(self.frame_indices) == 1:
             self.optimize(self.cfg.mapping.first_frame_iterations, optimize_poses=False)
 
@@ -200,7 +202,7 @@ class Mapper:
         if n_new:
             kf = self.last_keyframe
             cam = self.camera
-            vv, uu = np.nonzero(kf.depth > 0)
+            uu, vv = self._last_valid
             pick = self.rng.integers(0, len(uu), n_new)
             u, v = uu[pick], vv[pick]
             new = {
