@@ -121,12 +121,24 @@ class Mapper:
         self.poses0: list[torch.Tensor] = []  # [4,4] poses as received
         self.pose_delta = torch.zeros(0, 6)  # left corrections from BA, [K,6]
         self.version = 0
-        self.last_keyframe: KeyframeInput | None = None
+        self._last_keyframe: KeyframeInput | None = None
         self._last_valid: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
         self.observed_min = np.full(3, np.inf)
         self.observed_max = np.full(3, -np.inf)
 
     # --- keyframes -------------------------------------------------------------------
+    @property
+    def last_keyframe(self) -> KeyframeInput | None:
+        """The newest keyframe (sanitised depth); a quarter of every BA batch is drawn from it."""
+        return self._last_keyframe
+
+    @last_keyframe.setter
+    def last_keyframe(self, kf: KeyframeInput) -> None:
+        depth = sanitize_depth(kf.depth, self.cfg.render.far)
+        self._last_keyframe = KeyframeInput(kf.index, kf.color, depth, kf.pose, kf.sem_prob, kf.sem_fused)
+        vv, uu = np.nonzero(depth > 0)
+        self._last_valid = (uu, vv)  # its valid-depth pixels, found once rather than per BA iteration
+
     def _check(self, kf: KeyframeInput) -> tuple[np.ndarray, np.ndarray]:
         cam = self.camera
         if kf.color.shape != (cam.height, cam.width, 3):
@@ -176,7 +188,6 @@ class Mapper:
         self.poses0.append(torch.from_numpy(pose).float())
         self.pose_delta = torch.cat([self.pose_delta, torch.zeros(1, 6)])
         self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
-        self._last_valid = (uu, vv)  # its valid-depth pixels, drawn from every BA iteration
         if len(self.frame_indices) == 1:
             self.optimize(self.cfg.mapping.first_frame_iterations, optimize_poses=False)
 
