@@ -28,7 +28,10 @@ class EncodingConfig:
     kind: Literal["permutohedral", "hashgrid"] = "permutohedral"  # "hashgrid" = cube ablation
     n_levels: int = 16
     n_features: int = 2  # per level
-    log2_hashmap_size: int = 16  # table entries per level = 2**this
+    log2_hashmap_size: int = 16  # at most 2**this table entries per level
+    # "scene": coarse levels get only the entries their vertices in the map box need
+    # (encoding/levels.py); "uniform": every level 2**log2_hashmap_size (the paper's layout)
+    table_sizing: Literal["scene", "uniform"] = "scene"
     finest_scale: float = 0.02  # metres: lattice scale of the finest level (see permutohedral.py)
     coarsest_scale: float = 1.0  # metres
     backend: Literal["auto", "reference", "compiled"] = "auto"

@@ -26,9 +26,12 @@ from torch import nn
 from .config import EncodingConfig, SlamConfig, config_from_dict, config_to_dict
 
 
-def make_grid_encoding(cfg: EncodingConfig) -> nn.Module:
-    """The multi-resolution feature encoding chosen by ``cfg.kind`` (lattice or cube ablation)."""
+def make_grid_encoding(cfg: EncodingConfig, extent: tuple[float, float, float]) -> nn.Module:
+    """The multi-resolution feature encoding chosen by ``cfg.kind`` (lattice or cube ablation);
+    ``extent`` (metres, the map box's sides) sizes coarse levels' tables unless
+    ``cfg.table_sizing`` is "uniform"."""
     kwargs = dict(
+        extent=extent if cfg.table_sizing == "scene" else None,
         n_levels=cfg.n_levels,
         n_features=cfg.n_features,
         log2_hashmap_size=cfg.log2_hashmap_size,
@@ -88,12 +91,13 @@ class ImplicitMap(nn.Module):
 
         self.cfg = cfg
         self.n_classes = int(n_classes)
-        bounds = torch.as_tensor(np.array(bounds, dtype=np.float32)).reshape(2, 3)
+        bounds = (bounds.detach().to("cpu", torch.float32).clone() if isinstance(bounds, torch.Tensor)
+                  else torch.from_numpy(np.array(bounds, dtype=np.float32))).reshape(2, 3)
         if not torch.all(bounds[1] > bounds[0]):
             raise ValueError(f"map bounds must have max > min, got {bounds.tolist()}")
         self.register_buffer("bounds", bounds)
         torch.manual_seed(cfg.model.seed)
-        self.grid = make_grid_encoding(cfg.encoding)
+        self.grid = make_grid_encoding(cfg.encoding, tuple((bounds[1] - bounds[0]).tolist()))
         self.pe = PositionalEncoding(cfg.encoding.n_frequencies)
         hidden, latent = cfg.model.hidden_dim, cfg.model.latent_dim
         self.geo = _mlp(self.pe.out_dim + self.grid.out_dim, hidden, 1 + latent)

@@ -26,11 +26,9 @@ tetrahedron edges of 2.0 cm and 2.31 cm. (In PermutoSDF's own convention, where 
 point is x / sigma, the same lattice has sigma = s / sqrt(12) = 0.289 s.)
 
 Levels are geometrically spaced from ``coarsest_scale`` (level 0) to ``finest_scale`` (level
-L-1). Every level hashes into a table of T = 2^log2_hashmap_size entries, all levels stored
-in one parameter ``table`` [L, T, F]; coarse levels with fewer vertices than T in a scene
-simply leave entries unused (the encoding is unbounded, so no dense indexing). Each level has
-a random offset ``shift`` [L, 3] (a seeded buffer, uniform in [-4, 4) in the units of c) so
-that lattice vertices of different levels do not coincide.
+L-1) and hash into one parameter ``table`` [R, F], sized per level as ``levels.py`` explains.
+Each level has a random offset ``shift`` [L, 3] (a seeded buffer, uniform in [-4, 4) in the
+units of c) so that lattice vertices of different levels do not coincide.
 
 Backends: the C++ kernels (``csrc/``, built ahead of time by ``python -m
 nis_slam_core.encoding._build``) run float32 CPU inputs; everything else (CUDA or other
@@ -41,41 +39,11 @@ same discrete choices and agree to float rounding.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
-from torch import nn
 
-from nis_slam_core.encoding._kernels import kernel_applies, load_extension, resolve_backend
-
-_MAX_LOG2_TABLE = 24
-_P1 = 2654435761
-_P2 = 805459861
-
-
-def level_scales(n_levels: int, finest_scale: float, coarsest_scale: float) -> list[float]:
-    """Geometric sequence of per-level scales (metres), coarsest first."""
-    if n_levels < 1:
-        raise ValueError(f"n_levels must be >= 1, got {n_levels}")
-    if not (0.0 < finest_scale <= coarsest_scale) or not math.isfinite(coarsest_scale):
-        raise ValueError(
-            f"need 0 < finest_scale <= coarsest_scale, got {finest_scale}, {coarsest_scale}"
-        )
-    if n_levels == 1:
-        return [finest_scale]
-    ratio = finest_scale / coarsest_scale
-    return [coarsest_scale * ratio ** (i / (n_levels - 1)) for i in range(n_levels)]
-
-
-def spatial_hash(keys: torch.Tensor, log2_size: int) -> torch.Tensor:
-    """Instant-NGP spatial hash of integer keys [..., 3] (int64) into [0, 2^log2_size).
-
-    Same as the C++ ``spatial_hash`` (XOR of key_i * prime_i modulo 2^32, then the low bits):
-    only the low ``log2_size`` <= 24 bits matter, so products stay exact in int64.
-    """
-    mask = (1 << log2_size) - 1
-    k = keys & mask
-    h = (k[..., 0] ^ (k[..., 1] * (_P1 & mask))) ^ (k[..., 2] * (_P2 & mask))
-    return h & mask
+from nis_slam_core.encoding.levels import MultiLevelHashEncoding
 
 
 def lattice_scale_factors(scales: list[float]) -> torch.Tensor:
@@ -138,68 +106,31 @@ def lattice_simplex(
     return keys, weights
 
 
-def permutohedral_reference(
-    x: torch.Tensor, table: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor
-) -> torch.Tensor:
-    """Pure-PyTorch encoding (any device/dtype; autograd to x and table). x [N,3] -> [N, L*F]."""
-    n_levels, size, n_features = table.shape
-    keys, weights = lattice_simplex(x, scale.to(x.dtype), shift.to(x.dtype))
-    idx = spatial_hash(keys, size.bit_length() - 1)  # [N, L, 4]
-    idx = idx + size * torch.arange(n_levels, device=x.device)[:, None]
-    feats = table.reshape(n_levels * size, n_features).index_select(0, idx.reshape(-1))
-    feats = feats.reshape(*idx.shape, n_features)
-    out = (weights.to(table.dtype)[..., None] * feats).sum(-2)
-    return out.reshape(x.shape[0], n_levels * n_features)
-
-
-class _PermutohedralFunction(torch.autograd.Function):
-    """Compiled forward; backward to the table (level-parallel scatter) and to the points."""
-
-    @staticmethod
-    def forward(ctx, x, table, scale, shift):
-        ctx.save_for_backward(x, table, scale, shift)
-        return load_extension().permutohedral_forward(x, table, scale, shift)
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        x, table, scale, shift = ctx.saved_tensors
-        need_x, need_table = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gx, gt = load_extension().permutohedral_backward(
-            grad_out, x, table, scale, shift, need_x, need_table
-        )
-        return gx, gt, None, None
-
-
-def check_points(x: torch.Tensor) -> None:
-    """Raise ValueError unless x is a floating tensor of shape [..., 3]."""
-    if not isinstance(x, torch.Tensor) or x.ndim < 1 or x.shape[-1] != 3:
-        raise ValueError(f"expected points of shape [..., 3], got {getattr(x, 'shape', x)}")
-    if not x.is_floating_point():
-        raise ValueError(f"expected floating-point points, got {x.dtype}")
-
-
-class PermutohedralEncoding(nn.Module):
+class PermutohedralEncoding(MultiLevelHashEncoding):
     """Multi-resolution permutohedral-lattice hash encoding: [..., 3] metres -> [..., L*F].
 
     Args:
         n_levels: L, number of resolutions.
         n_features: F, features per level (the paper: 16 x 2 = 32 channels).
-        log2_hashmap_size: table entries per level T = 2^this (1..24).
+        log2_hashmap_size: at most T = 2^this table rows per level (1..24).
         finest_scale, coarsest_scale: nearest-neighbour vertex spacing (metres) of the finest
             and the coarsest level; see the module docstring for the lattice geometry.
         seed: seeds the table initialisation (uniform +-1e-4) and the level shifts.
         backend: "compiled" (C++/OpenMP CPU kernels), "reference" (pure PyTorch) or "auto"
             (compiled when built, else reference with a one-time warning). Inputs on other
             devices than the CPU or not float32 always use the reference.
+        extent: side lengths (metres) of the scene box, to size coarse levels' tables to the
+            vertices they need (``levels.py``); None gives every level T rows.
 
-    Attributes: ``out_dim`` = L*F; ``scales`` (metres per level, coarsest first); ``backend``
-    (the resolved name). Parameter ``table`` [L, T, F]; buffer ``shift`` [L, 3] (saved in the
-    state_dict, not trained).
+    Attributes and buffers as :class:`~nis_slam_core.encoding.levels.MultiLevelHashEncoding`;
+    the ``level_scale`` [L, 3] buffer maps metres to lattice units (``lattice_scale_factors``).
 
     ``forward`` expects finite world coordinates with |x| / finest_scale < 10^7; a non-finite
     point yields a non-finite or meaningless row (never an error or out-of-range access):
     masking invalid points is the caller's job.
     """
+
+    kernel = "permutohedral"
 
     def __init__(
         self,
@@ -210,31 +141,20 @@ class PermutohedralEncoding(nn.Module):
         coarsest_scale: float = 1.0,
         seed: int = 0,
         backend: str = "auto",
+        extent: Sequence[float] | None = None,
     ) -> None:
-        super().__init__()
-        if not 1 <= log2_hashmap_size <= _MAX_LOG2_TABLE:
-            raise ValueError(f"log2_hashmap_size must be in [1, 24], got {log2_hashmap_size}")
-        if n_features < 1:
-            raise ValueError(f"n_features must be >= 1, got {n_features}")
-        self.scales = level_scales(n_levels, finest_scale, coarsest_scale)
-        self.n_levels = n_levels
-        self.n_features = n_features
-        self.out_dim = n_levels * n_features
-        self.backend = resolve_backend(backend)
-        gen = torch.Generator().manual_seed(seed)
-        table = (torch.rand(n_levels, 1 << log2_hashmap_size, n_features, generator=gen) * 2 - 1)
-        self.table = nn.Parameter(table * 1e-4)
-        self.register_buffer("shift", (torch.rand(n_levels, 3, generator=gen) * 2 - 1) * 4.0)
-        self.register_buffer("lattice_scale", lattice_scale_factors(self.scales), persistent=False)
+        super().__init__(n_levels, n_features, log2_hashmap_size, finest_scale, coarsest_scale,
+                         seed, backend, extent)
+        self.register_buffer("level_scale", lattice_scale_factors(self.scales), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: [..., 3] float (metres, world frame) -> features [..., L*F], level-major."""
-        check_points(x)
-        pts = x.reshape(-1, 3)
-        if self.backend == "compiled" and kernel_applies(pts, self.table):
-            out = _PermutohedralFunction.apply(
-                pts.contiguous(), self.table, self.lattice_scale, self.shift
-            )
-        else:
-            out = permutohedral_reference(pts, self.table, self.lattice_scale, self.shift)
-        return out.reshape(*x.shape[:-1], self.out_dim)
+    @staticmethod
+    def level_vertices(scale: float, extent: tuple[float, float, float]) -> float:
+        """Vertices of the simplices that points in a box touch: 1.30 / s^3 per m^3 over the box
+        grown by sqrt(3) s per axis (fits brute-force counts within a few percent)."""
+        return 3.0 * math.sqrt(3.0) / 4.0 / scale**3 * math.prod(e + math.sqrt(3.0) * scale for e in extent)
+
+    def initial_shift(self, gen: torch.Generator) -> torch.Tensor:
+        return (torch.rand(self.n_levels, 3, generator=gen) * 2 - 1) * 4.0
+
+    def cell(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return lattice_simplex(x, self.level_scale.to(x.dtype), self.shift.to(x.dtype))

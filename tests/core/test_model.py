@@ -33,12 +33,18 @@ def test_semantic_loss_does_not_reach_geometry():
 
 
 def test_default_map_size_matches_the_paper():
-    """16 levels x 2^16 entries x 2 float32 features = 8 MiB of lattice features plus the three
-    small decoders: 8.03 MiB, the paper's 8.02 MB for its Replica maps."""
-    model = ImplicitMap(SlamConfig(), BOUNDS, n_classes=10)
+    """The paper's layout, 16 levels x 2^16 entries x 2 float32 features = 8 MiB of lattice
+    features plus the three small decoders: 8.03 MiB, the paper's 8.02 MB for its Replica maps.
+    Scene-sized tables (the default) only shrink the coarse levels."""
+    cfg = SlamConfig()
+    cfg.encoding.table_sizing = "uniform"
+    model = ImplicitMap(cfg, BOUNDS, n_classes=10)
     decoders = sum(p.numel() for m in (model.geo, model.color, model.semantic) for p in m.parameters())
     assert model.size_bytes() == (16 * 2**16 * 2 + decoders) * 4
     assert model.size_bytes() / 2**20 < 8.1
+    scene = ImplicitMap(SlamConfig(), BOUNDS, n_classes=10)
+    assert decoders * 4 < scene.size_bytes() < model.size_bytes()
+    assert scene.grid.table_sizes[-1] == 2**16
 
 
 def test_snapshot_round_trip_and_checkpoint(tmp_path):

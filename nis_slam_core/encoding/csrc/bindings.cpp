@@ -22,25 +22,34 @@ void check_f32_cpu(const at::Tensor& t, const char* name) {
 }
 
 nis_enc::Problem make_problem(const at::Tensor& x, const at::Tensor& table,
-                              const at::Tensor& scale, const at::Tensor& shift) {
+                              const at::Tensor& offsets, const at::Tensor& scale,
+                              const at::Tensor& shift) {
   check_f32_cpu(x, "x");
   check_f32_cpu(table, "table");
   check_f32_cpu(scale, "scale");
   check_f32_cpu(shift, "shift");
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "x must be [N,3]");
-  TORCH_CHECK(table.dim() == 3, "table must be [L,T,F]");
-  const int64_t L = table.size(0), T = table.size(1);
-  TORCH_CHECK(T > 0 && (T & (T - 1)) == 0 && T <= (int64_t(1) << 31),
-              "table size must be a power of two <= 2^31");
-  TORCH_CHECK(scale.dim() == 2 && scale.size(0) == L && scale.size(1) == 3, "scale must be [L,3]");
+  TORCH_CHECK(table.dim() == 2, "table must be [R,F]");
+  TORCH_CHECK(scale.dim() == 2 && scale.size(1) == 3, "scale must be [L,3]");
+  const int64_t L = scale.size(0);
   TORCH_CHECK(shift.dim() == 2 && shift.size(0) == L && shift.size(1) == 3, "shift must be [L,3]");
+  TORCH_CHECK(offsets.device().is_cpu() && offsets.scalar_type() == at::kLong &&
+                  offsets.is_contiguous() && offsets.dim() == 1 && offsets.size(0) == L + 1,
+              "offsets must be a contiguous int64 CPU tensor [L+1]");
+  const int64_t* off = offsets.data_ptr<int64_t>();
+  TORCH_CHECK(off[0] == 0 && off[L] == table.size(0), "offsets must run from 0 to the table's rows");
+  for (int64_t l = 0; l < L; ++l) {
+    const int64_t T = off[l + 1] - off[l];
+    TORCH_CHECK(T > 0 && (T & (T - 1)) == 0 && T <= (int64_t(1) << 31),
+                "every level's row count must be a power of two <= 2^31");
+  }
   nis_enc::Problem p;
   p.x = x.data_ptr<float>();
   p.n_points = x.size(0);
   p.table = table.data_ptr<float>();
+  p.offsets = off;
   p.n_levels = (int)L;
-  p.table_size = T;
-  p.n_features = (int)table.size(2);
+  p.n_features = (int)table.size(1);
   p.scale = scale.data_ptr<float>();
   p.shift = shift.data_ptr<float>();
   p.n_threads = std::max(1, at::get_num_threads());
@@ -51,9 +60,9 @@ using ForwardFn = void (*)(const nis_enc::Problem&, float*);
 using BackwardFn = void (*)(const nis_enc::Problem&, const float*, int64_t, float*, float*);
 
 at::Tensor forward(ForwardFn fn, const at::Tensor& x, const at::Tensor& table,
-                   const at::Tensor& scale, const at::Tensor& shift) {
-  const nis_enc::Problem p = make_problem(x, table, scale, shift);
-  at::Tensor out = at::empty({x.size(0), table.size(0) * table.size(2)}, x.options());
+                   const at::Tensor& offsets, const at::Tensor& scale, const at::Tensor& shift) {
+  const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
+  at::Tensor out = at::empty({x.size(0), scale.size(0) * table.size(1)}, x.options());
   {
     pybind11::gil_scoped_release no_gil;
     fn(p, out.data_ptr<float>());
@@ -62,13 +71,14 @@ at::Tensor forward(ForwardFn fn, const at::Tensor& x, const at::Tensor& table,
 }
 
 std::vector<at::Tensor> backward(BackwardFn fn, const at::Tensor& grad_out, const at::Tensor& x,
-                                 const at::Tensor& table, const at::Tensor& scale,
-                                 const at::Tensor& shift, bool need_x, bool need_table) {
-  const nis_enc::Problem p = make_problem(x, table, scale, shift);
+                                 const at::Tensor& table, const at::Tensor& offsets,
+                                 const at::Tensor& scale, const at::Tensor& shift, bool need_x,
+                                 bool need_table) {
+  const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
   TORCH_CHECK(grad_out.device().is_cpu() && grad_out.scalar_type() == at::kFloat,
               "grad_out must be a float32 CPU tensor");
   TORCH_CHECK(grad_out.dim() == 2 && grad_out.size(0) == x.size(0) &&
-                  grad_out.size(1) == table.size(0) * table.size(2),
+                  grad_out.size(1) == scale.size(0) * table.size(1),
               "grad_out must be [N, L*F]");
   // Rows may be strided (a column slice of a larger gradient); elements within a row not.
   const at::Tensor g = (grad_out.stride(1) == 1 && grad_out.stride(0) >= grad_out.size(1))
@@ -86,22 +96,23 @@ std::vector<at::Tensor> backward(BackwardFn fn, const at::Tensor& grad_out, cons
 
 // pybind11 wrappers binding a kernel pair to Python signatures.
 template <ForwardFn fn>
-at::Tensor forward_py(const at::Tensor& x, const at::Tensor& table, const at::Tensor& scale,
-                      const at::Tensor& shift) {
-  return forward(fn, x, table, scale, shift);
+at::Tensor forward_py(const at::Tensor& x, const at::Tensor& table, const at::Tensor& offsets,
+                      const at::Tensor& scale, const at::Tensor& shift) {
+  return forward(fn, x, table, offsets, scale, shift);
 }
 
 template <BackwardFn fn>
 std::vector<at::Tensor> backward_py(const at::Tensor& grad_out, const at::Tensor& x,
-                                    const at::Tensor& table, const at::Tensor& scale,
-                                    const at::Tensor& shift, bool need_x, bool need_table) {
-  return backward(fn, grad_out, x, table, scale, shift, need_x, need_table);
+                                    const at::Tensor& table, const at::Tensor& offsets,
+                                    const at::Tensor& scale, const at::Tensor& shift,
+                                    bool need_x, bool need_table) {
+  return backward(fn, grad_out, x, table, offsets, scale, shift, need_x, need_table);
 }
 
-constexpr const char* kForwardDoc = "x [N,3], table [L,T,F], scale [L,3], shift [L,3] -> [N, L*F]";
+constexpr const char* kForwardDoc = "x [N,3], table [R,F], offsets [L+1] int64, scale [L,3], shift [L,3] -> [N, L*F]";
 constexpr const char* kBackwardDoc =
-    "grad_out [N, L*F] (rows may be strided), x, table, scale, shift, need_x, need_table -> "
-    "[grad_x [N,3] or None, grad_table [L,T,F] or None]";
+    "grad_out [N, L*F] (rows may be strided), x, table, offsets, scale, shift, need_x, "
+    "need_table -> [grad_x [N,3] or None, grad_table [R,F] or None]";
 
 }  // namespace
 

@@ -55,18 +55,24 @@ inline int32_t ceil_int(float v) {
   return i + (int32_t)(v > (float)i);
 }
 
-// Problem description shared by both encodings. x: [N,3]; table: [L,T,F]; scale, shift: [L,3].
+// Problem description shared by both encodings. x: [N,3]; table: [R,F], level l owning rows
+// offsets[l] .. offsets[l+1] (a power of two of them); scale, shift: [L,3].
 struct Problem {
   const float* x;
   int64_t n_points;
   const float* table;
+  const int64_t* offsets;  // [L+1]
   int n_levels;
-  int64_t table_size;  // T, a power of two
-  int n_features;      // F
+  int n_features;  // F
   const float* scale;
   const float* shift;
   int n_threads;
 };
+
+// Hash mask of level l: its row count minus one.
+inline uint32_t level_mask(const Problem& p, int l) {
+  return (uint32_t)(p.offsets[l + 1] - p.offsets[l] - 1);
+}
 
 // A chunk of points in structure-of-arrays form (unused lanes zero).
 struct Points {
@@ -197,7 +203,6 @@ void forward_impl(const Problem& p, float* out) {
   const int L = p.n_levels;
   const int F = FT > 0 ? FT : p.n_features;
   const int64_t LF = (int64_t)L * F;
-  const uint32_t mask = (uint32_t)(p.table_size - 1);
   const int64_t n_groups = (p.n_points + kGroupPoints - 1) / kGroupPoints;
 #pragma omp parallel num_threads(p.n_threads)
   {
@@ -209,7 +214,8 @@ void forward_impl(const Problem& p, float* out) {
       const int n_chunks = (int)((std::min(p.n_points - g0, kGroupPoints) + kChunk - 1) / kChunk);
       for (int c = 0; c < n_chunks; ++c) load_points(p, g0 + (int64_t)c * kChunk, pts[c]);
       for (int l = 0; l < L; ++l) {
-        const float* tl = p.table + (int64_t)l * p.table_size * F;
+        const float* tl = p.table + p.offsets[l] * F;
+        const uint32_t mask = level_mask(p, l);
         for (int c = 0; c < n_chunks; ++c) {
           Cell::locate(pts[c], p.scale + 3 * l, p.shift + 3 * l, mask, cell);
           chunk_gather<Cell, FT>(cell, tl, F, out + (g0 + (int64_t)c * kChunk) * LF + l * F, LF);
@@ -226,7 +232,6 @@ void backward_x_impl(const Problem& p, const float* grad_out, int64_t gs, float*
   constexpr int64_t kGroupPoints = (int64_t)kGroup * kChunk;
   const int L = p.n_levels;
   const int F = FT > 0 ? FT : p.n_features;
-  const uint32_t mask = (uint32_t)(p.table_size - 1);
   const int64_t n_groups = (p.n_points + kGroupPoints - 1) / kGroupPoints;
 #pragma omp parallel num_threads(p.n_threads)
   {
@@ -241,7 +246,8 @@ void backward_x_impl(const Problem& p, const float* grad_out, int64_t gs, float*
       for (int c = 0; c < n_chunks; ++c) load_points(p, g0 + (int64_t)c * kChunk, pts[c]);
       std::fill(gx.begin(), gx.end(), 0.0f);
       for (int l = 0; l < L; ++l) {
-        const float* tl = p.table + (int64_t)l * p.table_size * F;
+        const float* tl = p.table + p.offsets[l] * F;
+        const uint32_t mask = level_mask(p, l);
         for (int c = 0; c < n_chunks; ++c) {
           const int64_t n0 = g0 + (int64_t)c * kChunk;
           Cell::locate(pts[c], p.scale + 3 * l, p.shift + 3 * l, mask, cell);
@@ -263,7 +269,7 @@ void backward_x_impl(const Problem& p, const float* grad_out, int64_t gs, float*
   }
 }
 
-// Backward with the table gradient (grad_table zeroed [L,T,F]; grad_x [N,3] optional).
+// Backward with the table gradient (grad_table zeroed [R,F]; grad_x [N,3] optional).
 // Level-owned: thread t handles levels t, t + nt, ... (a fixed assignment, so every table
 // row is written by one thread, in point order: deterministic, no atomics). Per block of
 // points, each thread first copies its levels' gradient columns out of grad_out into a
@@ -277,7 +283,6 @@ void backward_table_impl(const Problem& p, const float* grad_out, int64_t gs, fl
   constexpr int K = Cell::K;
   const int L = p.n_levels;
   const int F = FT > 0 ? FT : p.n_features;
-  const uint32_t mask = (uint32_t)(p.table_size - 1);
   const bool need_x = grad_x != nullptr;
   const int nt = std::max(1, std::min(p.n_threads, L));
   const int64_t bsize = std::min<int64_t>(kBlock, p.n_points);
@@ -312,8 +317,9 @@ void backward_table_impl(const Problem& p, const float* grad_out, int64_t gs, fl
       float G[K][kChunk];
       for (int j = 0; j < n_own; ++j) {
         const int l = tid + j * nt;
-        const float* tl = p.table + (int64_t)l * p.table_size * F;
-        float* gt = grad_table + (int64_t)l * p.table_size * F;
+        const float* tl = p.table + p.offsets[l] * F;
+        float* gt = grad_table + p.offsets[l] * F;
+        const uint32_t mask = level_mask(p, l);
         const float* gl = gdst + (size_t)j * bsize * F;
         for (int64_t c0 = 0; c0 < nb; c0 += kChunk) {
           load_points(p, b0 + c0, pts);
@@ -357,7 +363,7 @@ void forward_dispatch(const Problem& p, float* out) {
 }
 
 // Backward. grad_out: [N, L*F] with row stride gs >= L*F (e.g. a column slice of the gradient
-// of a concatenation). grad_table (zeroed [L,T,F]) and grad_x ([N,3]) are each optional.
+// of a concatenation). grad_table (zeroed [R,F]) and grad_x ([N,3]) are each optional.
 template <class Cell, int FT>
 void backward_impl(const Problem& p, const float* g, int64_t gs, float* gt, float* gx) {
   if (gt != nullptr) {

@@ -6,7 +6,8 @@ import torch
 from nis_slam_core.encoding import HashGridEncoding
 from nis_slam_core.encoding._build import build
 from nis_slam_core.encoding._kernels import load_extension
-from nis_slam_core.encoding.hashgrid import grid_cell, hashgrid_reference
+from nis_slam_core.encoding.hashgrid import grid_cell
+from nis_slam_core.encoding.levels import hash_gather
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def test_cell_corners_and_trilinear_weights():
     enc = HashGridEncoding(finest_scale=0.02, backend="reference")
     gen = torch.Generator().manual_seed(0)
     x = (torch.rand(300, 3, generator=gen, dtype=torch.float64) - 0.5) * 6
-    scale, shift = enc.grid_scale.double(), enc.shift.double()
+    scale, shift = enc.level_scale.double(), enc.shift.double()
     keys, w = grid_cell(x, scale, shift)
     torch.testing.assert_close(w.sum(-1), torch.ones_like(w[..., 0]))
     assert w.min() >= 0
@@ -52,7 +53,7 @@ def test_compiled_matches_reference_values_and_gradients(compiled, zero_shift):
     special = torch.cat([torch.stack([t, z, z], -1), torch.stack([t, t, t], -1), torch.zeros(1, 3)])
     x = torch.cat([(torch.rand(3000, 3, generator=gen) * 2 - 1) * 3, special]).requires_grad_()
     out = enc(x)
-    ref = hashgrid_reference(x, enc.table, enc.grid_scale, enc.shift)
+    ref = enc.reference(x)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
     g = torch.randn(out.shape, generator=gen)
     gx, gt = torch.autograd.grad(out, (x, enc.table), g)
@@ -67,9 +68,9 @@ def test_gradcheck_float64_reference():
     enc = HashGridEncoding(n_levels=4, log2_hashmap_size=4, finest_scale=0.05)
     x = torch.rand(6, 3, generator=torch.Generator().manual_seed(8), dtype=torch.float64) - 0.5
     table = (torch.rand(enc.table.shape, dtype=torch.float64) * 2 - 1).requires_grad_()
-    scale, shift = enc.grid_scale.double(), enc.shift.double()
+    scale, shift = enc.level_scale.double(), enc.shift.double()
     assert torch.autograd.gradcheck(
-        lambda p, t: hashgrid_reference(p, t, scale, shift),
+        lambda p, t: hash_gather(*grid_cell(p, scale, shift), t, enc.table_sizes),
         (x.requires_grad_(), table),
         eps=1e-7,
         atol=1e-5,
@@ -92,7 +93,7 @@ def test_parameters_buffers_and_inputs(compiled):
     assert set(enc.state_dict()) == {"table", "shift"}
     random_table(enc)
     x = torch.rand(40, 3, generator=torch.Generator().manual_seed(2))
-    expected = hashgrid_reference(x, enc.table, enc.grid_scale, enc.shift)
+    expected = enc.reference(x)
     torch.testing.assert_close(enc(x), expected, rtol=1e-5, atol=1e-5)  # F = 4 kernel
     torch.testing.assert_close(enc(x.reshape(4, 10, 3)).reshape(40, -1), enc(x))
     torch.testing.assert_close(enc.double()(x.double()).float(), expected, rtol=1e-5, atol=1e-5)

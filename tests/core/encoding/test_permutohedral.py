@@ -8,14 +8,14 @@ import torch
 from nis_slam_core.encoding import PermutohedralEncoding
 from nis_slam_core.encoding._build import build
 from nis_slam_core.encoding._kernels import load_extension, resolve_backend
+from nis_slam_core.encoding.levels import hash_gather
 from nis_slam_core.encoding.permutohedral import (
     lattice_scale_factors,
     lattice_simplex,
-    permutohedral_reference,
 )
 
-# Elevation e = M c of the scaled point c = x * lattice_scale + shift onto the plane sum(e) = 0
-# (orthogonal columns of squared norms 2, 6, 12; lattice_scale holds the normalisation).
+# Elevation e = M c of the scaled point c = x * level_scale + shift onto the plane sum(e) = 0
+# (orthogonal columns of squared norms 2, 6, 12; level_scale holds the normalisation).
 ELEVATE = torch.tensor(
     [[1.0, 1.0, 1.0], [-1.0, 1.0, 1.0], [0.0, -2.0, 1.0], [0.0, 0.0, -3.0]], dtype=torch.float64
 )
@@ -25,7 +25,7 @@ COL_NORM2 = torch.tensor([2.0, 6.0, 12.0], dtype=torch.float64)
 def to_world(v4: torch.Tensor, enc: PermutohedralEncoding, level: int) -> torch.Tensor:
     """Points e on the plane [..., 4] (lattice coordinates) -> world metres [..., 3]."""
     c = (v4 @ ELEVATE) / COL_NORM2
-    return (c - enc.shift[level].double()) / enc.lattice_scale[level].double()
+    return (c - enc.shift[level].double()) / enc.level_scale[level].double()
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def boundary_points(enc: PermutohedralEncoding) -> torch.Tensor:
     seeds = torch.rand(16, 3, generator=gen, dtype=torch.float64) * 2 - 1
     pts = []
     for level in (0, 7, enc.n_levels - 1):
-        keys, _ = lattice_simplex(seeds, enc.lattice_scale.double(), enc.shift.double())
+        keys, _ = lattice_simplex(seeds, enc.level_scale.double(), enc.shift.double())
         v = keys[:, level].double()  # [N, 4, 3]
         v4 = torch.cat([v, -v.sum(-1, keepdim=True)], dim=-1)  # on the plane
         for combo in (v4[:, 0], (v4[:, 0] + v4[:, 1]) / 2, (v4[:, 1] + v4[:, 2] + v4[:, 3]) / 3):
@@ -63,7 +63,7 @@ def boundary_points(enc: PermutohedralEncoding) -> torch.Tensor:
 def test_finest_level_vertex_spacing_is_the_finest_scale():
     enc = PermutohedralEncoding(finest_scale=0.02, backend="reference")
     x = torch.rand(200, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    keys, _ = lattice_simplex(x, enc.lattice_scale.double(), enc.shift.double())
+    keys, _ = lattice_simplex(x, enc.level_scale.double(), enc.shift.double())
     level = enc.n_levels - 1
     v = keys[:, level].double()
     v4 = torch.cat([v, -v.sum(-1, keepdim=True)], dim=-1)
@@ -90,8 +90,8 @@ def test_points_5cm_apart_get_different_finest_vertices():
     gen = torch.Generator().manual_seed(3)
     x = torch.rand(500, 3, generator=gen) * 4 - 2
     direction = torch.nn.functional.normalize(torch.randn(500, 3, generator=gen), dim=-1)
-    keys_a, _ = lattice_simplex(x, enc.lattice_scale, enc.shift)
-    keys_b, _ = lattice_simplex(x + 0.05 * direction, enc.lattice_scale, enc.shift)
+    keys_a, _ = lattice_simplex(x, enc.level_scale, enc.shift)
+    keys_b, _ = lattice_simplex(x + 0.05 * direction, enc.level_scale, enc.shift)
     fine_a, fine_b = keys_a[:, -1], keys_b[:, -1]  # [N, 4, 3]
     shared = (fine_a[:, :, None, :] == fine_b[:, None, :, :]).all(-1).any(-1).sum(-1)
     assert int(shared.max()) == 0  # no vertex in common at all
@@ -104,7 +104,7 @@ def test_simplex_contains_point_and_weights_are_barycentric():
     enc = PermutohedralEncoding(backend="reference")
     gen = torch.Generator().manual_seed(4)
     x = (torch.rand(300, 3, generator=gen, dtype=torch.float64) * 2 - 1) * 5
-    scale, shift = enc.lattice_scale.double(), enc.shift.double()
+    scale, shift = enc.level_scale.double(), enc.shift.double()
     keys, w = lattice_simplex(x, scale, shift)
     torch.testing.assert_close(w.sum(-1), torch.ones_like(w[..., 0]))
     assert w.min() >= -1e-9 and w.max() <= 1 + 1e-9
@@ -127,7 +127,7 @@ def test_compiled_matches_reference_values_and_gradients(compiled, zero_shift):
     x = torch.cat([(torch.rand(3000, 3, generator=gen) * 2 - 1) * 3, boundary_points(enc)])
     x.requires_grad_(True)
     out = enc(x)
-    ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    ref = enc.reference(x)
     assert out.is_contiguous() and out.shape == (x.shape[0], 32)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
     g = torch.randn(out.shape, generator=gen)
@@ -143,7 +143,7 @@ def test_compiled_matches_reference_values_and_gradients(compiled, zero_shift):
     # Through a concatenation (as the decoders consume it): the kernel gets strided rows.
     cat = torch.cat([torch.sin(x), enc(x)], -1)
     cat_grads = torch.autograd.grad(cat.square().sum(), (x, enc.table))
-    ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    ref = enc.reference(x)
     cat = torch.cat([torch.sin(x), ref], -1)
     ref_grads = torch.autograd.grad(cat.square().sum(), (x, enc.table))
     torch.testing.assert_close(cat_grads[1], ref_grads[1], rtol=1e-5, atol=1e-5)
@@ -178,7 +178,7 @@ def test_compiled_backward_over_several_point_blocks(compiled):
     x = (torch.rand(65536 + 300, 3, generator=gen) * 2 - 1).requires_grad_()
     g = torch.randn(x.shape[0], enc.out_dim, generator=gen)
     gx, gt = torch.autograd.grad(enc(x), (x, enc.table), g)
-    ref = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    ref = enc.reference(x)
     rx, rt = torch.autograd.grad(ref, (x, enc.table), g)
     torch.testing.assert_close(gt, rt, rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(gx, rx, rtol=1e-4, atol=1e-3 * rx.abs().max().item())
@@ -193,9 +193,9 @@ def test_gradcheck_float64_reference():
     enc = PermutohedralEncoding(n_levels=4, log2_hashmap_size=4, finest_scale=0.05)
     x = (torch.rand(6, 3, generator=torch.Generator().manual_seed(8), dtype=torch.float64) - 0.5)
     table = (torch.rand(enc.table.shape, dtype=torch.float64) * 2 - 1).requires_grad_()
-    scale, shift = enc.lattice_scale.double(), enc.shift.double()
+    scale, shift = enc.level_scale.double(), enc.shift.double()
     assert torch.autograd.gradcheck(
-        lambda p, t: permutohedral_reference(p, t, scale, shift),
+        lambda p, t: hash_gather(*lattice_simplex(p, scale, shift), t, enc.table_sizes),
         (x.requires_grad_(), table),
         eps=1e-7,
         atol=1e-5,
@@ -218,7 +218,7 @@ def test_float64_meta_and_batched_inputs_use_the_reference(compiled):
     enc = PermutohedralEncoding(backend=compiled)
     random_table(enc)
     x = torch.rand(50, 3, generator=torch.Generator().manual_seed(10)) * 2 - 1
-    expected = permutohedral_reference(x, enc.table, enc.lattice_scale, enc.shift)
+    expected = enc.reference(x)
     enc64 = PermutohedralEncoding(backend=compiled).double()
     enc64.load_state_dict(enc.state_dict())
     torch.testing.assert_close(enc64(x.double()).float(), expected, rtol=1e-5, atol=1e-5)
@@ -245,7 +245,8 @@ def test_parameters_buffers_and_seeding():
     enc = PermutohedralEncoding(n_levels=16, n_features=2, log2_hashmap_size=16, seed=0)
     assert enc.out_dim == 32
     assert [name for name, _ in enc.named_parameters()] == ["table"]
-    assert enc.table.shape == (16, 1 << 16, 2) and enc.table.dtype == torch.float32
+    assert enc.table.shape == (16 << 16, 2) and enc.table.dtype == torch.float32
+    assert enc.table_sizes == [1 << 16] * 16 and enc.offsets.tolist() == [i << 16 for i in range(17)]
     assert enc.table.abs().max() <= 1e-4
     state = enc.state_dict()
     assert set(state) == {"table", "shift"} and state["shift"].shape == (16, 3)
