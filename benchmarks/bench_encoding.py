@@ -14,7 +14,10 @@ table, then the figures as one JSON line (last line):
   (frozen table, the tracking case), ``compiled_cpu_ms`` (process CPU time of the compiled
   forward + backward, all threads: about threads x wall when nothing else competes);
 - the same under ``hashgrid_*`` keys, and ``load_average`` (the machine is shared: compare
-  runs at similar load).
+  runs at similar load);
+- ``map_bytes_room`` / ``map_bytes_room_uniform``: parameters of the paper's map
+  (``ImplicitMap.size_bytes()``, 11 classes) of a 7 x 6 x 3 m room with 0.5 m margins, with
+  scene-sized level tables (the default) and with every level at 2^16 entries.
 """
 
 from __future__ import annotations
@@ -28,8 +31,19 @@ from collections.abc import Callable
 
 import torch
 
+from nis_slam_core.config import SlamConfig
 from nis_slam_core.encoding import HashGridEncoding, PermutohedralEncoding
 from nis_slam_core.encoding._kernels import BUILD_HINT, load_extension
+from nis_slam_core.model import ImplicitMap
+
+ROOM_BOUNDS = torch.tensor([[-4.0, -3.5, -2.0], [4.0, 3.5, 2.0]])  # 7 x 6 x 3 m + 0.5 m margins
+
+
+def room_map_bytes(table_sizing: str) -> int:
+    """Parameter bytes of the default map of ROOM_BOUNDS with the given table sizing."""
+    cfg = SlamConfig()
+    cfg.encoding.table_sizing = table_sizing
+    return ImplicitMap(cfg, ROOM_BOUNDS, n_classes=11).size_bytes()
 
 
 def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> tuple[float, float]:
@@ -119,6 +133,10 @@ def main() -> None:
                 f"{prefix}compiled_cpu_ms": round(comp["fwd_bwd_cpu_ms"], 2),
             }
         )
+    figures["map_bytes_room"] = room_map_bytes("scene")
+    figures["map_bytes_room_uniform"] = room_map_bytes("uniform")
+    print(f"map of a 7 x 6 x 3 m room: {figures['map_bytes_room'] / 1e6:.2f} MB scene-sized tables, "
+          f"{figures['map_bytes_room_uniform'] / 1e6:.2f} MB uniform")
     figures["load_average"] = round(os.getloadavg()[0], 2)
     print(json.dumps(figures))
 
