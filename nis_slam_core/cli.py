@@ -2,7 +2,8 @@
 
     nis-slam run PATH --out DIR [--dataset KIND] [--config FILE] [--intrinsics fx,fy,cx,cy]
                  [--depth-scale S] [--max-frames N] [--gt-poses]
-                 [--labels-dir DIR [--confidence-dir DIR] --classes FILE]
+                 [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]]
+                 [--semantic-eval-frames N]
     nis-slam eval --out DIR [--trajectory FILE --gt-trajectory FILE] [--mesh FILE --gt-mesh FILE]
     nis-slam render CHECKPOINT --poses FILE --out DIR [--intrinsics fx,fy,cx,cy] [--size WxH]
                  [--tile N] [--prepass F] [--device DEV]
@@ -28,8 +29,10 @@ from .datasets import DatasetError, open_sequence
 from .datasets.base import read_label_image
 from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
 from .geometry import Intrinsics
-from .mesh import read_ply, semantic_colored, write_ply
+from .mesh import default_palette, read_ply, semantic_colored, write_ply
 from .model import save_checkpoint
+from .segmentation import LabelMap, OnnxSegmenter, SegmentationError, SegmenterConfig
+from .segmentation import label_map_from_names, load_label_map
 from .slam import Semantics2D, Slam
 
 log = logging.getLogger("nis_slam")
@@ -68,15 +71,65 @@ def _config_for(kind: str, path: str | None) -> SlamConfig:
     return cfg
 
 
-def _frame_semantics(args, seq, frame, n_classes: int) -> Semantics2D | None:
+def _segmenter_label_map(model: Path, classes: str | None) -> LabelMap | None:
+    """The segmenter's classes: --classes FILE (a label map, or a plain list of names), else
+    ``<model>.labels.yaml``, else ``labels.yaml`` next to the model; None: the model file's own
+    class names (its metadata)."""
+    if classes:
+        data = yaml.safe_load(Path(classes).read_text())
+        return label_map_from_names(read_classes(Path(classes))) if isinstance(data, list) else load_label_map(classes)
+    for path in (model.with_suffix(".labels.yaml"), model.parent / "labels.yaml"):
+        if path.is_file():
+            return load_label_map(path)
+    return None
+
+
+def _open_segmenter(args, seq, cfg: SlamConfig) -> OnnxSegmenter:
+    """The --segmenter model on onnxruntime (cfg.threads threads), probabilities at the
+    semantic resolution; its classes must be the dataset's ground-truth classes, if any."""
+    model = Path(args.segmenter)
+    seg = OnnxSegmenter(model, _segmenter_label_map(model, args.classes),
+                        SegmenterConfig(num_threads=cfg.threads, probabilities_downsample=cfg.semantic.downsample))
+    if seg.label_map is None:
+        raise ValueError(f"{model}: the model names no classes; give --classes FILE or put "
+                         f"{model.with_suffix('.labels.yaml').name} next to it")
+    names = list(seg.label_map.names)
+    gt = list(getattr(seq, "class_names", None) or [])
+    if gt and names != gt:
+        raise ValueError(f"the segmenter's classes {names} are not the dataset's ground-truth classes {gt}; "
+                         "give --classes with a label map whose model_classes map the model's classes onto them")
+    return seg
+
+
+def _frame_semantics(args, seq, frame, n_classes: int,
+                     segmenter: OnnxSegmenter | None) -> tuple[Semantics2D | None, np.ndarray | None]:
+    """(the frame's 2-D semantics, its label map [H,W] at full resolution), or (None, None)."""
+    if segmenter is not None:
+        res = segmenter.segment(frame.color)
+        return Semantics2D(res.probabilities, res.confidence), res.labels
     if not args.labels_dir:
-        return None
+        return None, None
     stem = seq.frame_files(frame.index)[0].stem
     labels = read_label_image(Path(args.labels_dir) / f"{stem}.png")
     conf = None
     if args.confidence_dir:
         conf = read_label_image(Path(args.confidence_dir) / f"{stem}.png").astype(np.float32) / 255.0
-    return Semantics2D.from_labels(labels, n_classes, conf)
+    return Semantics2D.from_labels(labels, n_classes, conf), labels
+
+
+def _semantic_evaluation(args, seq, classes: list[str], n: int):
+    """A :class:`~.eval.semantic_views.SemanticEvaluation` when the run has 2-D semantics and
+    the sequence has ground-truth labels of the same classes; else None."""
+    from .eval.semantic_views import SemanticEvaluation
+
+    given = bool(args.segmenter or args.labels_dir)
+    if not given or args.semantic_eval_frames <= 0 or n == 0 or seq[0].labels_gt is None:
+        return None
+    gt = list(getattr(seq, "class_names", None) or [])
+    if gt and classes != gt:
+        log.warning("classes %s differ from the ground truth's %s: no semantic evaluation", classes, gt)
+        return None
+    return SemanticEvaluation(seq.intrinsics, classes, n, args.semantic_eval_frames)
 
 
 def _plot_trajectory(out: Path, est: Trajectory, gt: Trajectory | None, errors: np.ndarray | None) -> None:
@@ -114,7 +167,14 @@ def cmd_run(args) -> int:
     cfg = _config_for(seq.kind, args.config)
     if args.gt_poses:
         cfg.mapping.optimize_poses = False
-    classes = read_classes(args.classes) if args.classes else list(getattr(seq, "class_names", None) or [])
+    if args.segmenter and (args.labels_dir or args.confidence_dir):
+        raise ValueError("--segmenter and --labels-dir/--confidence-dir are mutually exclusive: "
+                         "take the 2-D semantics from a model or from label images, not both")
+    segmenter = _open_segmenter(args, seq, cfg) if args.segmenter else None
+    if segmenter is not None:
+        classes = list(segmenter.label_map.names)
+    else:
+        classes = read_classes(args.classes) if args.classes else list(getattr(seq, "class_names", None) or [])
     if args.labels_dir and not classes:
         raise ValueError("--labels-dir needs --classes FILE")
     n_classes = len(classes) if classes else cfg.semantic.n_classes
@@ -131,13 +191,17 @@ def cmd_run(args) -> int:
     bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
     slam = Slam(cfg, cam, n_classes, bounds=bounds, use_gt_poses=args.gt_poses, initial_pose=seq.poses_gt[0] if len(seq) else None)
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
+    sem_eval = _semantic_evaluation(args, seq, classes, n)
     stamps: list[float] = []
     t0 = time.perf_counter()
     interrupted = False
     try:
         for i in tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame"):
             frame = seq[i]
-            res = slam.process(i, frame.color, frame.depth, _frame_semantics(args, seq, frame, n_classes), frame.pose_gt)
+            sem, labels_2d = _frame_semantics(args, seq, frame, n_classes, segmenter)
+            if sem_eval is not None and sem_eval.wants(i) and frame.pose_gt is not None:
+                sem_eval.add(i, frame.color, frame.depth, frame.labels_gt, labels_2d, frame.pose_gt)
+            res = slam.process(i, frame.color, frame.depth, sem, frame.pose_gt)
             if res is not None:
                 stamps.append(float(frame.timestamp))
     except KeyboardInterrupt:
@@ -173,6 +237,15 @@ def cmd_run(args) -> int:
         gt_poses_used = np.stack([seq.poses_gt[i] for i in range(0, n, max(1, n // 50))])
         gt_m = cull_reconstruction(read_ply(gt_mesh), gt_poses_used, cam, max_depth=cfg.render.far)
         metrics["mesh"] = mesh_metrics(mesh, gt_m).as_report()
+    if sem_eval is not None and sem_eval.views:
+        sem_eval.render(slam.mapper.model)
+        metrics["semantic"] = sem = sem_eval.report()
+        colors = getattr(seq, "class_colors", None)
+        if colors is None or len(colors) != n_classes:
+            colors = segmenter.label_map.colors if segmenter is not None else default_palette(n_classes)
+        _write_image(out / "semantic_views.png", sem_eval.picture(colors))
+        log.info("semantics on %d frames at %s: 2-D input mIoU %.4f, 3-D field mIoU %.4f", len(sem["frames"]),
+                 sem["resolution"], sem["input_2d"]["miou"], sem["field_3d"]["miou"])
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, dict)} | {"out": str(out)}))
     return 130 if interrupted else 0
@@ -342,7 +415,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gt-poses", action="store_true", help="map with the ground-truth poses (no tracking)")
     r.add_argument("--labels-dir", help="one label PNG per frame, named like the colour image")
     r.add_argument("--confidence-dir", help="8-bit confidence PNGs (255 = 1.0), named like the colour image")
-    r.add_argument("--classes", help="YAML file with the class names")
+    r.add_argument("--classes", help="YAML file with the class names (with --segmenter: a label map, "
+                   "default MODEL.labels.yaml or labels.yaml next to the model)")
+    r.add_argument("--segmenter", help="ONNX segmentation model run on every frame (onnxruntime, CPU) "
+                   "instead of --labels-dir")
+    r.add_argument("--semantic-eval-frames", type=int, default=10,
+                   help="frames, spread over the run, on which the 2-D input and the 3-D field's rendered "
+                   "labels are scored against ground-truth labels where the dataset has them (0 = off)")
     r.set_defaults(func=cmd_run)
     e = sub.add_parser("eval", help="metrics of a trajectory and/or mesh against ground truth")
     e.add_argument("--trajectory")
@@ -384,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, DatasetError, FileNotFoundError, ValueError, SegmentationError) as exc:
         log.error("%s", exc)
         return 2
 

@@ -126,6 +126,7 @@ class SemanticConfig:
     n_classes: int = 10
     fusion: bool = True  # False: no multi-view fusion (ablation)
     fusion_frames: int = 4  # k previous non-keyframes warped into each keyframe
+    fusion_weights: Literal["confidence", "uniform"] = "confidence"  # softmax(Conf) per view (paper), or equal (ablation)
     downsample: int = 4  # semantic maps are kept at 1/downsample of the image resolution
 
 

@@ -54,14 +54,18 @@ def semantic_size(camera: Intrinsics, downsample: int) -> tuple[int, int]:
 
 
 def resize_semantics(sem: Semantics2D, size: tuple[int, int]) -> Semantics2D:
-    """Semantics resampled to ``size`` = (w, h) (area-averaged, renormalised)."""
+    """Semantics resampled to ``size`` = (w, h) (area-averaged, renormalised); probabilities
+    and confidence each only where not at that size already."""
     w, h = size
-    if sem.probs.shape[:2] == (h, w):
+    probs, conf = sem.probs, sem.confidence
+    if probs.shape[:2] != (h, w):
+        probs = cv2.resize(probs, (w, h), interpolation=cv2.INTER_AREA).reshape(h, w, -1)
+        probs = probs / np.maximum(probs.sum(-1, keepdims=True), 1e-6)
+    if conf.shape != (h, w):
+        conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_AREA)
+    if probs is sem.probs and conf is sem.confidence:
         return sem
-    probs = cv2.resize(sem.probs, (w, h), interpolation=cv2.INTER_AREA).reshape(h, w, -1)
-    probs = probs / np.maximum(probs.sum(-1, keepdims=True), 1e-6)
-    conf = cv2.resize(sem.confidence, (w, h), interpolation=cv2.INTER_AREA)
-    return Semantics2D(probs.astype(np.float32), conf.astype(np.float32))
+    return Semantics2D(probs.astype(np.float32, copy=False), conf.astype(np.float32, copy=False))
 
 
 def semantic_view(pose: np.ndarray, depth: np.ndarray, sem: Semantics2D) -> SemanticView:
@@ -91,15 +95,20 @@ class KeyframeSchedule:
 
 class FusionBuffer:
     """The semantics of the last ``cfg.fusion_frames`` non-keyframes since the latest
-    keyframe, fused into the next keyframe (paper Sec. Multi-view Noisy Semantic Fusion)."""
+    keyframe, fused into the next keyframe (paper Sec. Multi-view Noisy Semantic Fusion).
+    ``cfg.fusion_weights == "uniform"`` gives every view that sees a pixel the same weight
+    (the views' confidences are taken as 1) instead of softmax(confidence)."""
 
     def __init__(self, camera: Intrinsics, cfg: SemanticConfig):
         self.camera = camera
         self.enabled = cfg.fusion
+        self.uniform = cfg.fusion_weights == "uniform"
         self.recent: deque[SemanticView] = deque(maxlen=cfg.fusion_frames)
 
     def add(self, pose: np.ndarray, depth: np.ndarray, sem: Semantics2D) -> None:
         """Keep a tracked non-keyframe (depth [H,W] or already at the semantic resolution)."""
+        if self.uniform:
+            sem = Semantics2D(sem.probs, np.ones_like(sem.confidence))
         self.recent.append(semantic_view(pose, depth, sem))
 
     def fuse(self, pose: np.ndarray, depth: np.ndarray, sem: Semantics2D) -> np.ndarray | None:

@@ -34,7 +34,7 @@ def test_run_writes_every_output(scene, tmp_path, gt_poses):
     room, cfg = scene
     out = tmp_path / "out"
     args = ["run", str(room), "--out", str(out), "--config", str(cfg), "--max-frames", "9",
-            "--labels-dir", str(room / "labels")]
+            "--labels-dir", str(room / "labels"), "--semantic-eval-frames", "2"]
     args += ["--gt-poses"] if gt_poses else []
     assert main(args) == 0
     traj = read_tum_trajectory(out / "trajectory.txt")
@@ -48,6 +48,9 @@ def test_run_writes_every_output(scene, tmp_path, gt_poses):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == 9 and metrics["dropped"] == 0
     assert metrics["mesh"]["completion_ratio_percent"] > 0
+    sem = metrics["semantic"]  # ground-truth labels as the 2-D input: a perfect 2-D score
+    assert sem["frames"] == [0, 8] and sem["input_2d"]["miou"] == 1.0 and sem["input_2d"]["total_accuracy"] == 1.0
+    assert 0.0 <= sem["field_3d"]["miou"] <= 1.0 and (out / "semantic_views.png").is_file()
     if not gt_poses:
         assert metrics["ate"]["ate_rmse_cm"] < 20.0  # a sanity bound for 8 iterations on 80x60 frames
 
