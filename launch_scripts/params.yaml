@@ -53,3 +53,4 @@ mapping_node:
     mesh_voxel_size: 0.0       # m; 0 = slam.mapping.mesh_voxel_size
     marker_color_by: semantic  # semantic | rgb
     label_map: ""              # class names/colours of meshes; "" = the default model's label map if present
+    render_max_pixels: 2073600 # largest width x height a render_view request may ask for (1920x1080)

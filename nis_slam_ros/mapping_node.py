@@ -19,7 +19,17 @@ so services and timers are answered while the worker optimises.
   ``mesh.ply``, ``semantic_mesh.ply``, ``keyframes.txt`` TUM into the requested directory),
   ``services.reset`` (nis_slam_msgs/Reset: drop the map; an empty KeyframePoses tells the
   tracking node to start a new one from its next frame), ``services.checkpoint``
-  (std_srvs/Trigger: write a checkpoint now).
+  (std_srvs/Trigger: write a checkpoint now), ``services.render_view`` (nis_slam_msgs/RenderView,
+  see below).
+* Novel views (``services.render_view``, for AR clients): the latest published map version is
+  rendered from the requested camera-to-world pose (map frame, OpenCV axes) and pinhole
+  intrinsics (:func:`nis_slam_core.view_render.render_view`, in tiles): colour rgb8, depth
+  32FC1 metres along the optical axis (0 = no surface), labels 16UC1 class ids (65535 = no
+  surface). Rendering uses a private copy of the map in its own callback group, so keyframes
+  keep being received and mapped meanwhile. Before the first keyframe, and for a request that
+  is not a unit-quaternion pose, positive finite focal lengths and a size of 1 ..
+  ``render_max_pixels`` pixels, the answer is ``success = false`` with the reason (bad
+  requests are counted drops, ``bad_render_request``).
 * Checkpoints: every ``checkpoint_every`` keyframes the whole mapper state (map parameters,
   Adam moments, ray database, keyframe poses, bounds; a pickle-free ``.npz``) is written
   atomically to ``checkpoint_dir/mapper_state.npz``; a mapping node started with such a
@@ -29,6 +39,7 @@ so services and timers are answered while the worker optimises.
 
 from __future__ import annotations
 
+import array
 import io
 import json
 import os
@@ -43,6 +54,7 @@ import numpy as np
 import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
@@ -52,11 +64,12 @@ from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.mapping import FrameError, KeyframeInput, Mapper
 from nis_slam_core.mesh import semantic_colored, write_ply
-from nis_slam_core.model import MapSnapshot, save_checkpoint
+from nis_slam_core.model import ImplicitMap, MapSnapshot, save_checkpoint
 from nis_slam_core.segmentation import load_label_map
 from nis_slam_core.slam import FusionBuffer, Semantics2D, map_mesh, semantic_size
+from nis_slam_core.view_render import ViewRenderOptions, render_view
 from nis_slam_msgs.msg import KeyframePoses
-from nis_slam_msgs.srv import Reset, SaveMap
+from nis_slam_msgs.srv import RenderView, Reset, SaveMap
 
 from . import conversions as cv
 from .node_config import (
@@ -73,6 +86,8 @@ NODE_NAME = "mapping_node"
 STATE_FILE = "mapper_state.npz"
 VERSION_FILE = "published_version.json"
 STATE_FORMAT = "nis-slam-mapper-state/1"
+#: Largest deviation of a render request's quaternion norm from 1.
+QUATERNION_NORM_TOL = 1e-3
 
 
 # --------------------------------------------------------------------------- mapper state files
@@ -214,6 +229,10 @@ class MappingNode(Node):
         self.resumed_from: int | None = None
         self.mesh_version = -1
         self.mesh_info: dict = {}
+        self.render_time = Latency()
+        self.view_source: tuple[MapSnapshot, int] | None = None  # (latest published map, classes)
+        self.view_model: ImplicitMap | None = None  # the render copy: only the render service touches it
+        self.view_model_version = -1
         self.bounds = map_bounds(cfg)
         self.checkpoint_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
         if self.checkpoint_dir is not None:
@@ -234,6 +253,8 @@ class MappingNode(Node):
         self.create_service(SaveMap, cfg.services.save_map, self._save_map, callback_group=services)
         self.create_service(Reset, cfg.services.reset, self._reset, callback_group=services)
         self.create_service(Trigger, cfg.services.checkpoint, self._checkpoint_now, callback_group=services)
+        self.create_service(RenderView, cfg.services.render_view, self._render_view,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(cfg.mesh_period, self._mesh_tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
         self._last_log = time.monotonic()
@@ -398,7 +419,9 @@ class MappingNode(Node):
             _atomic_write(self.checkpoint_dir / VERSION_FILE,
                           json.dumps({"published_version": m.version}).encode())
         stamp = self.get_clock().now().nanoseconds
-        self.map_pub.publish(cv.snapshot_to_map_update(m.snapshot(), self.slam_cfg.encoding.kind, stamp))
+        snap = m.snapshot()
+        self.view_source = (snap, m.n_classes)
+        self.map_pub.publish(cv.snapshot_to_map_update(snap, self.slam_cfg.encoding.kind, stamp))
         poses = KeyframePoses(header=cv.make_header(stamp, cv.MAP_FRAME), map_version=m.version,
                               frame_indices=[int(i) for i in m.frame_indices],
                               poses=[cv.matrix_to_pose(p) for p in m.keyframe_poses()])
@@ -473,6 +496,7 @@ class MappingNode(Node):
         with self.lock:
             last = max(self.published_version, self.version_floor - 1)
             self.mapper, self.fusion = None, None
+            self.view_source = None
             self.stamps.clear()
             self.version_floor = last + 2
             self.mesh_version = -1
@@ -507,6 +531,76 @@ class MappingNode(Node):
                 response.success, response.message = False, f"checkpoint failed: {exc}"
         return response
 
+    def _render_view(self, request, response):
+        self.counter.count("render_requests")
+        try:
+            pose, cam = self._render_request(request)
+        except ValueError as exc:
+            response.success, response.message = False, f"bad render request: {exc}"
+            self.counter.drop("bad_render_request", response.message)
+            return response
+        t0 = time.monotonic()
+        try:
+            model = self._view_model()
+            if model is None:
+                response.success, response.message = False, "no map yet: no keyframe was mapped"
+                return response
+            view = render_view(model, pose, cam, ViewRenderOptions(ignore_label=cv.MSG_UNKNOWN_LABEL))
+        except (ValueError, RuntimeError, MemoryError) as exc:
+            response.success, response.message = False, f"rendering failed: {type(exc).__name__}: {exc}"
+            self.counter.drop("render_failed", response.message)
+            return response
+        seconds = time.monotonic() - t0
+        self.render_time.add(seconds)
+        stamp = self.get_clock().now().nanoseconds
+        color = np.clip(np.round(view.color * 255.0), 0, 255).astype(np.uint8)
+        response.color = cv.rgb_to_image(color, stamp, cv.MAP_FRAME)
+        response.depth = cv.depth_to_image(view.depth, stamp, cv.MAP_FRAME)
+        response.labels = _labels_image(view.labels, stamp, cv.MAP_FRAME)
+        response.success = True
+        response.message = (f"{cam.width}x{cam.height} view of map v{self.view_model_version} rendered in "
+                            f"{seconds:.2f} s, {100.0 * view.hit.mean():.1f} % of the pixels on a surface")
+        self.counter.count("views_rendered")
+        self.get_logger().info(response.message)
+        return response
+
+    def _render_request(self, request) -> tuple[np.ndarray, Intrinsics]:
+        """([4,4] camera-to-world, Intrinsics) of a RenderView request; ValueError naming what
+        is wrong."""
+        q = request.pose.orientation
+        norm = float(np.linalg.norm([q.x, q.y, q.z, q.w]))
+        if not abs(norm - 1.0) <= QUATERNION_NORM_TOL:
+            raise ValueError(f"pose orientation must be a unit quaternion, got norm {norm:.6g}")
+        pose = cv.pose_to_matrix(request.pose)  # ConversionError (a ValueError) for a non-finite position
+        try:
+            cam = Intrinsics(request.fx, request.fy, request.cx, request.cy, request.width, request.height)
+        except ValueError as exc:
+            raise ValueError(f"intrinsics: {exc}") from None
+        if cam.width * cam.height > self.cfg.render_max_pixels:
+            raise ValueError(f"{cam.width}x{cam.height} pixels exceed render_max_pixels "
+                             f"{self.cfg.render_max_pixels}")
+        return pose, cam
+
+    def _view_model(self) -> ImplicitMap | None:
+        """The render copy loaded with the latest published map (None before the first
+        keyframe). A new copy (new map layout) is built under the mapper's lock with the torch
+        RNG state restored, since building a map reseeds it."""
+        source = self.view_source
+        if source is None:
+            return None
+        snap, n_classes = source
+        model = self.view_model
+        if model is None or model.n_classes != n_classes:  # one slam config: the layout follows the classes
+            with self.lock, torch.random.fork_rng(devices=[]):
+                model = ImplicitMap(self.slam_cfg, snap.bounds, n_classes)
+            model.requires_grad_(False)
+            model.eval()
+            self.view_model, self.view_model_version = model, -1
+        if self.view_model_version != snap.version:
+            model.load_snapshot(snap)
+            self.view_model_version = snap.version
+        return model
+
     # ------------------------------------------------------------------ status
     def _publish_status(self) -> None:
         with self.cond:
@@ -517,7 +611,7 @@ class MappingNode(Node):
             "queued": queued, "idle": not (busy or queued), "map_version": self.published_version,
             "keyframes": len(m.frame_indices) if m is not None else 0, "last_index": self.last_index,
             "resumed_from": self.resumed_from, "checkpoint_version": self.checkpoint_version,
-            "mesh": self.mesh_info, "mapping_step": self.step_time.report(),
+            "mesh": self.mesh_info, "mapping_step": self.step_time.report(), "render": self.render_time.report(),
             "connected": self.map_pub.get_subscription_count() > 0,
         }
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
@@ -530,8 +624,18 @@ class MappingNode(Node):
                 f"map v{self.published_version}, drops {counts['drops']}, step {self.step_time.report()}")
 
 
+def _labels_image(labels: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
+    """[H,W] integer class ids (0..65535) -> 16UC1 sensor_msgs/Image."""
+    pixels = np.ascontiguousarray(labels, dtype=np.uint16)
+    h, w = pixels.shape
+    return Image(header=cv.make_header(stamp_ns, frame_id), height=h, width=w, encoding="16UC1",
+                 is_bigendian=int(sys.byteorder == "big"), step=2 * w,
+                 data=array.array("B", pixels.tobytes()))
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_node(MappingNode, argv)
+    # four executor threads: a long render, a mesh and a save can run while keyframes arrive
+    return run_node(MappingNode, argv, executor_threads=4)
 
 
 if __name__ == "__main__":

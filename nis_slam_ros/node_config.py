@@ -88,13 +88,14 @@ class Topics:
 
 @dataclass
 class Services:
-    """Service names (mapping node: save_map, reset, checkpoint; tracking node:
+    """Service names (mapping node: save_map, reset, checkpoint, render_view; tracking node:
     save_trajectory; every node: ``<status topic>/<node name>`` is its status)."""
 
     save_map: str = "/nis_slam/save_map"  # nis_slam_msgs/SaveMap: map.npz, mesh.ply, semantic_mesh.ply, keyframes.txt
     save_trajectory: str = "/nis_slam/save_trajectory"  # nis_slam_msgs/SaveMap: trajectory.txt (TUM)
     reset: str = "/nis_slam/reset"  # nis_slam_msgs/Reset
     checkpoint: str = "/nis_slam/checkpoint"  # std_srvs/Trigger: write a checkpoint now
+    render_view: str = "/nis_slam/render_view"  # nis_slam_msgs/RenderView: colour, depth, labels of any camera
 
 
 @dataclass
@@ -147,6 +148,7 @@ class MappingNodeConfig(NodeCommon):
     mesh_voxel_size: float = 0.0  # metres; 0 = slam.mapping.mesh_voxel_size
     marker_color_by: Literal["semantic", "rgb"] = "semantic"
     label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
+    render_max_pixels: int = 1920 * 1080  # largest width x height a render_view request may ask for
 
 
 NODE_CONFIGS: dict[str, type[NodeCommon]] = {
@@ -213,7 +215,7 @@ def _validate(cfg: NodeCommon) -> None:
             raise ConfigError(f"topics.{name}: needs a name and depth >= 1, got {topic}")
     checks = {
         "queue_size": 1, "sync_queue_size": 1, "frame_queue_size": 1, "path_max_length": 1,
-        "keyframe_queue_size": 1, "checkpoint_every": 1, "input_height": 0, "input_width": 0,
+        "keyframe_queue_size": 1, "checkpoint_every": 1, "render_max_pixels": 1, "input_height": 0, "input_width": 0,
     }
     for name, least in checks.items():
         if hasattr(cfg, name) and getattr(cfg, name) < least:
