@@ -96,13 +96,14 @@ class ImplicitMap(nn.Module):
         if not torch.all(bounds[1] > bounds[0]):
             raise ValueError(f"map bounds must have max > min, got {bounds.tolist()}")
         self.register_buffer("bounds", bounds)
-        torch.manual_seed(cfg.model.seed)
-        self.grid = make_grid_encoding(cfg.encoding, tuple((bounds[1] - bounds[0]).tolist()))
-        self.pe = PositionalEncoding(cfg.encoding.n_frequencies)
-        hidden, latent = cfg.model.hidden_dim, cfg.model.latent_dim
-        self.geo = _mlp(self.pe.out_dim + self.grid.out_dim, hidden, 1 + latent)
-        self.color = _mlp(self.grid.out_dim + latent, hidden, 3)
-        self.semantic = _mlp(self.pe.out_dim + latent, hidden, self.n_classes)
+        with torch.random.fork_rng(devices=[]):  # seeded decoders, the caller's RNG untouched
+            torch.manual_seed(cfg.model.seed)
+            self.grid = make_grid_encoding(cfg.encoding, tuple((bounds[1] - bounds[0]).tolist()))
+            self.pe = PositionalEncoding(cfg.encoding.n_frequencies)
+            hidden, latent = cfg.model.hidden_dim, cfg.model.latent_dim
+            self.geo = _mlp(self.pe.out_dim + self.grid.out_dim, hidden, 1 + latent)
+            self.color = _mlp(self.grid.out_dim + latent, hidden, 3)
+            self.semantic = _mlp(self.pe.out_dim + latent, hidden, self.n_classes)
 
     def normalize(self, points: torch.Tensor) -> torch.Tensor:
         """World metres [N,3] -> [0,1]^3 inside the map box."""
@@ -157,6 +158,14 @@ class ImplicitMap(nn.Module):
             data=data,
             bounds=self.bounds.cpu().numpy().astype(np.float64),
         )
+
+    def layout_matches(self, snap: MapSnapshot) -> bool:
+        """Whether ``snap`` has this map's box, tensors and shapes (they follow the config, the
+        number of classes and, through the level tables' split, the box)."""
+        state = self.state_dict()
+        same_box = np.array_equal(np.asarray(snap.bounds, np.float32), self.bounds.cpu().numpy())
+        return same_box and list(state) == list(snap.names) and all(
+            tuple(state[n].shape) == tuple(s) for n, s in zip(snap.names, snap.shapes))
 
     def load_snapshot(self, snap: MapSnapshot) -> None:
         """Overwrite parameters from a snapshot; a layout mismatch is a clear error."""

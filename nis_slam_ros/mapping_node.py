@@ -583,16 +583,15 @@ class MappingNode(Node):
 
     def _view_model(self) -> ImplicitMap | None:
         """The render copy loaded with the latest published map (None before the first
-        keyframe). A new copy (new map layout) is built under the mapper's lock with the torch
-        RNG state restored, since building a map reseeds it."""
+        keyframe); a new copy is built when the map's layout changes (e.g. a new map box after
+        a reset)."""
         source = self.view_source
         if source is None:
             return None
         snap, n_classes = source
         model = self.view_model
-        if model is None or model.n_classes != n_classes:  # one slam config: the layout follows the classes
-            with self.lock, torch.random.fork_rng(devices=[]):
-                model = ImplicitMap(self.slam_cfg, snap.bounds, n_classes)
+        if model is None or not model.layout_matches(snap):
+            model = ImplicitMap(self.slam_cfg, snap.bounds, n_classes)
             model.requires_grad_(False)
             model.eval()
             self.view_model, self.view_model_version = model, -1

@@ -88,3 +88,16 @@ def test_bad_snapshots_and_checkpoints(tmp_path):
         load_checkpoint(tmp_path / "missing.npz")
     with pytest.raises(ValueError, match="max > min"):
         ImplicitMap(cfg, BOUNDS[::-1], 5)
+
+
+def test_layout_follows_the_box_and_building_leaves_the_rng_alone():
+    cfg = _small_cfg()
+    a = ImplicitMap(cfg, BOUNDS, 5)
+    assert a.layout_matches(a.snapshot(1))
+    bigger = ImplicitMap(cfg, BOUNDS * 3, 5)
+    assert not bigger.layout_matches(a.snapshot(1)) and not ImplicitMap(cfg, BOUNDS, 6).layout_matches(a.snapshot(1))
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    ImplicitMap(cfg, BOUNDS, 5)
+    assert torch.equal(torch.rand(3), expected)
