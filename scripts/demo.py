@@ -88,6 +88,17 @@ def params(out: Path, args, scene_dir: Path) -> Path:
     return path
 
 
+def launch_command(bag_dir: Path, run: Path, params_file: Path, rate: float,
+                   domain_id: int | None = None) -> tuple[list[str], dict[str, str]]:
+    """(command, environment) of ``nis-slam-launch`` on the bag; the ROS domain defaults to one
+    derived from the process id."""
+    domain = domain_id if domain_id is not None else 1 + os.getpid() % 200
+    cmd = [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(run),
+           "--params", str(params_file), "--rate", str(rate), "--domain-id", str(domain)]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    return cmd, env
+
+
 def evaluate(run: Path, scene_dir: Path) -> dict:
     from nis_slam_core.datasets import open_sequence
     from nis_slam_core.eval.ate import Trajectory, evaluate_ate, read_tum_trajectory
@@ -146,11 +157,8 @@ def main() -> int:
     bag_dir = bag(out, scene_dir)
     params_file = params(out, args, scene_dir)
     run = out / "run"
-    domain = args.domain_id if args.domain_id is not None else 1 + os.getpid() % 200
-    cmd = [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(run),
-           "--params", str(params_file), "--rate", str(args.rate), "--domain-id", str(domain)]
+    cmd, env = launch_command(bag_dir, run, params_file, args.rate, args.domain_id)
     print(f"[demo] running the node system (logs in {run / 'logs'}):\n  {' '.join(cmd)}", flush=True)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     result = subprocess.run(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, text=True)
     if result.returncode != 0:
         print(f"[demo] the node system failed (exit {result.returncode}); see {run / 'logs'}", file=sys.stderr)
