@@ -167,6 +167,8 @@ def cmd_run(args) -> int:
     cfg = _config_for(seq.kind, args.config)
     if args.gt_poses:
         cfg.mapping.optimize_poses = False
+    if args.semantic_eval_frames < 0:
+        raise ValueError(f"--semantic-eval-frames must be >= 0 (0 = off), got {args.semantic_eval_frames}")
     if args.segmenter and (args.labels_dir or args.confidence_dir):
         raise ValueError("--segmenter and --labels-dir/--confidence-dir are mutually exclusive: "
                          "take the 2-D semantics from a model or from label images, not both")

@@ -79,4 +79,7 @@ def test_segmenter_errors(scene, tmp_path, caplog):
     few.write_text(yaml.safe_dump(["wall", "floor"]))
     assert main(base + ["--segmenter", str(MODEL), "--classes", str(few)]) == 2
     assert "model outputs 11 classes but the label map has 2" in caplog.text
+    caplog.clear()
+    assert main(base + ["--segmenter", str(MODEL), "--semantic-eval-frames", "-1"]) == 2
+    assert "--semantic-eval-frames must be >= 0" in caplog.text
     assert not (tmp_path / "o").exists()  # refused before anything was written
