@@ -108,15 +108,27 @@ class MappingConfig:
 
 @dataclass
 class TrackingConfig:
-    """Per-frame pose optimisation against the frozen map (paper Sec. Tracking)."""
+    """Per-frame pose estimation against the frozen map.
 
-    iterations: int = 40
+    ``method``: "render" is the paper's (Sec. Tracking): Adam on the rendering loss of
+    ``rays`` sampled rays for ``iterations`` steps. "sdf" aligns ``sdf_points`` back-projected
+    depth pixels to the map's zero level set by Levenberg-Marquardt on their signed distances
+    (``sdf_iterations`` steps, Huber weights). "sdf+render" follows the SDF stage by
+    ``refine_iterations`` steps of the paper's method.
+    """
+
+    method: Literal["render", "sdf", "sdf+render"] = "sdf"
+    iterations: int = 40  # "render": Adam steps
     rays: int = 1024  # M_t
     lr: float = 1e-3
     delta_max: float = 0.02  # metres, start of the sine schedule
     delta_min: float = 0.005  # metres, end of the sine schedule
     confidence_sampling: bool = True  # False: uniform pixel sampling (ablation)
     progressive_delta: bool = True  # False: fixed delta (ablation)
+    sdf_points: int = 2048  # "sdf": depth pixels aligned to the surface per frame
+    sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
+    sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
+    refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
 
 
 @dataclass

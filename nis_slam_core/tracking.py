@@ -1,14 +1,25 @@
-"""Tracking: per-frame SE(3) optimisation against a frozen, read-only map (paper Sec. Tracking).
+"""Tracking: per-frame SE(3) estimation against a frozen, read-only map (paper Sec. Tracking).
 
 The tracker holds its own :class:`~nis_slam_core.model.ImplicitMap` copy, refreshed from
 :class:`~nis_slam_core.model.MapSnapshot` objects (newest version wins), so it can live in a
-different process from the mapper. Per frame: constant-velocity initialisation, pixels drawn
-with probability proportional to segmentation confidence (uniform without one), a left SE(3)
-update ``exp(xi) @ T_init`` optimised with Adam while the bell width delta shrinks from
-delta_max to delta_min on the paper's sine schedule, semantic weight 0; the lowest-loss pose
-is kept. A frame whose depth residual or valid-pixel count is out of bounds is re-tracked from
-the last good pose without the velocity prior; if that fails too it is reported as lost and
-the motion model is reset.
+different process from the mapper. Every frame starts from the constant-velocity prediction;
+``TrackingConfig.method`` picks the estimator:
+
+- "render" (the paper's): pixels drawn with probability proportional to segmentation confidence
+  (uniform without one), a left SE(3) update ``exp(xi) @ T_init`` optimised with Adam on the
+  rendering loss while the bell width delta shrinks from delta_max to delta_min on the paper's
+  sine schedule, semantic weight 0; the lowest-loss pose is kept.
+- "sdf": a subset of the valid depth pixels (a jittered grid over the image, drawn by
+  confidence), back-projected and aligned to the map's zero level set by Levenberg-Marquardt
+  on their signed distances: residual ``r_i = sdf(T p_i)`` (metres), Jacobian
+  ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights; points
+  outside the map box or at the truncation (no gradient there) are left out.
+- "sdf+render": "sdf", then a few steps of "render" from its pose.
+
+A frame whose residual (median depth error of rendered rays for "render", median
+point-to-surface distance for the SDF modes) or valid-pixel count is out of bounds is re-tracked
+from the last good pose without the velocity prior; if that fails too it is reported as lost
+and the motion model is reset.
 """
 
 from __future__ import annotations
@@ -36,8 +47,10 @@ def progressive_delta(i: int, n: int, delta_max: float, delta_min: float) -> flo
 
 @dataclass
 class TrackResult:
-    """pose: [4,4] camera-to-world; ok: tracking succeeded; residual: median |depth error| (m)
-    at the final pose over the sampled pixels; valid_pixels: pixels with valid depth."""
+    """pose: [4,4] camera-to-world; ok: tracking succeeded; residual (metres) at the final pose:
+    median |depth error| of the rendered rays ("render") or median point-to-surface distance of
+    the aligned points, counted as one truncation where off the surface band (SDF modes);
+    valid_pixels: pixels with valid depth."""
 
     pose: np.ndarray
     ok: bool
@@ -46,13 +59,39 @@ class TrackResult:
     recovered: bool = False
 
 
+@dataclass
+class SurfaceFit:
+    """The SDF alignment at one pose: cost (sum of Huber losses of all points' distances),
+    dist [N] metres (|sdf|, one truncation outside the map box or band), and for the Jacobian
+    points [M,3] (world metres, inside the box, with autograd graph), sdf [M] (their SDF in
+    truncation units, from ``points``) and band [M] (those that carry a gradient)."""
+
+    cost: float
+    dist: torch.Tensor
+    points: torch.Tensor
+    sdf: torch.Tensor
+    band: torch.Tensor
+
+
+def huber(r: torch.Tensor, k: float) -> torch.Tensor:
+    """Huber loss of residuals r (metres) with threshold k (metres)."""
+    a = r.abs()
+    return torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
+
+
 class Tracker:
     """Camera tracking against the newest map snapshot it was given."""
 
     min_valid_pixels = 100
-    max_residual = 0.10  # metres: median depth error above this means the frame is lost
+    max_residual = 0.10  # metres: "render" median depth error above this means the frame is lost
+    max_surface_residual = 0.5  # truncations: SDF modes' median point-to-surface distance limit
+    surface_band = 0.9  # truncations: |sdf| at or above this carries no gradient (free space)
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int):
+        t = cfg.tracking
+        if t.sdf_points < 16 or t.sdf_iterations < 1 or t.refine_iterations < 0 or t.sdf_huber <= 0:
+            raise ValueError("tracking: need sdf_points >= 16, sdf_iterations >= 1, refine_iterations >= 0, "
+                             f"sdf_huber > 0; got {t.sdf_points}, {t.sdf_iterations}, {t.refine_iterations}, {t.sdf_huber}")
         self.cfg = cfg
         self.camera = camera
         self.n_classes = n_classes
@@ -91,6 +130,7 @@ class Tracker:
             return self.prev.copy()
         return self.prev @ np.linalg.inv(self.prev2) @ self.prev
 
+    # --- "render": the paper's rendering-based optimisation ----------------------------------
     def _optimise(self, init: np.ndarray, color: torch.Tensor, depth: torch.Tensor, prob: torch.Tensor,
                   iterations: int) -> tuple[np.ndarray, float]:
         cam, r, t = self.camera, self.cfg.render, self.cfg.tracking
@@ -129,13 +169,100 @@ class Tracker:
             res = render_rays(self.model, rays, z, r.delta, color=False, semantics=False)
         return float((res.depth - depth[pick]).abs().median())
 
+    # --- "sdf": point-to-surface Levenberg-Marquardt ----------------------------------------
+    def surface_points(self, depth: np.ndarray, confidence: np.ndarray | None) -> torch.Tensor:
+        """Up to ``sdf_points`` valid pixels of depth [H,W] (metres, sanitised), back-projected to
+        camera coordinates [N,3] metres: a grid of about 4N cells with a random offset, N of its
+        valid pixels drawn without replacement with probability ~ confidence (uniform without)."""
+        cam, n = self.camera, self.cfg.tracking.sdf_points
+        stride = max(1, int(math.sqrt(cam.width * cam.height / (4 * n))))
+        oy, ox = (int(o) for o in torch.randint(stride, (2,), generator=self.gen))
+        vs, us = np.arange(oy, cam.height, stride), np.arange(ox, cam.width, stride)
+        vv, uu = np.meshgrid(vs, us, indexing="ij")
+        d = depth[vv, uu].reshape(-1)
+        weight = (d > 0).astype(np.float32)
+        if confidence is not None and self.cfg.tracking.confidence_sampling:
+            conf = np.asarray(confidence, dtype=np.float32)
+            cy = np.minimum(vv * conf.shape[0] // cam.height, conf.shape[0] - 1)
+            cx = np.minimum(uu * conf.shape[1] // cam.width, conf.shape[1] - 1)
+            weight *= np.nan_to_num(conf[cy, cx], nan=0.0).clip(0, 1).reshape(-1) + 1e-3
+        valid = np.flatnonzero(weight > 0)
+        if len(valid) > n:  # weighted sampling without replacement (exponential race)
+            race = -torch.log(torch.rand(len(valid), generator=self.gen, dtype=torch.float64)).numpy() / weight[valid]
+            valid = valid[np.argpartition(race, n)[:n]]
+        z, u, v = d[valid], uu.reshape(-1)[valid], vv.reshape(-1)[valid]
+        pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
+        return torch.from_numpy(pts.astype(np.float32)).to(self.device)
+
+    def _surface_fit(self, pose: torch.Tensor, pts: torch.Tensor, graph: bool = True) -> SurfaceFit:
+        """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
+        ``graph``: keep the autograd graph for :meth:`_surface_system`."""
+        trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
+        q = pts @ pose[:3, :3].T.float() + pose[:3, 3].float()
+        lo, hi = self.model.bounds
+        inside = ((q >= lo) & (q <= hi)).all(dim=1)
+        x = q[inside].requires_grad_(graph)
+        with torch.set_grad_enabled(graph):
+            sdf = self.model.sdf(x) if len(x) else torch.zeros(0, requires_grad=graph)
+        s = sdf.detach().double()
+        band = torch.isfinite(s) & (s.abs() < self.surface_band)
+        dist = torch.full((len(pts),), trunc, dtype=torch.float64)
+        dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
+        return SurfaceFit(float(huber(dist, k).sum()), dist, x, sdf, band)
+
+    def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
+        trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
+        (grad,) = torch.autograd.grad(fit.sdf[fit.band].sum(), fit.points) if bool(fit.band.any()) else (None,)
+        if grad is None:
+            return torch.zeros(6, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
+        grad = grad[fit.band].double() * trunc  # d sdf(metres) / dx
+        q = fit.points.detach()[fit.band].double()
+        r = fit.sdf.detach()[fit.band].double() * trunc
+        ok = torch.isfinite(grad).all(dim=1)
+        grad, q, r = grad[ok], q[ok], r[ok]
+        jac = torch.cat([grad, torch.linalg.cross(q, grad)], dim=1)  # d r / d [rho, phi]
+        w = torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
+        return jac.T @ (w[:, None] * jac), jac.T @ (w * r)
+
+    def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int) -> tuple[np.ndarray, torch.Tensor]:
+        """Levenberg-Marquardt on the points' signed distances from pose ``init`` [4,4].
+        Returns (pose [4,4], the points' distances [N] metres at it, see :class:`SurfaceFit`)."""
+        pose = torch.from_numpy(np.asarray(init, dtype=np.float64)).clone()
+        fit = self._surface_fit(pose, pts)
+        lam = 1e-3
+        system = None
+        for _ in range(iterations):
+            if system is None:
+                system = self._surface_system(fit)
+            hess, g = system
+            diag = torch.diagonal(hess)
+            if not bool(diag.max() > 0):
+                break
+            damped = hess + lam * torch.diag(diag.clamp(min=1e-6 * float(diag.max())))
+            step = -torch.linalg.solve(damped, g)
+            cand = se3_exp(step) @ pose
+            new = self._surface_fit(cand, pts)
+            if new.cost < fit.cost:
+                pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
+                if float(step.abs().max()) < 1e-5:
+                    break
+            else:
+                lam *= 8
+        return pose.numpy(), fit.dist
+
+    def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
+        """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
+        return float(self._surface_fit(torch.from_numpy(np.asarray(pose, np.float64)), pts, graph=False).dist.median())
+
+    # --- one frame ----------------------------------------------------------------------
     def track(self, color: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
         """Estimate the camera-to-world pose of one frame.
 
         color: [H,W,3] uint8; depth: [H,W] metres; confidence: [h,w] in 0..1 at any resolution
         (nearest-resampled) or None. The first frame gets the identity (or ``set_pose``'s pose).
         """
-        cam = self.camera
+        cam, t = self.camera, self.cfg.tracking
         if color.shape != (cam.height, cam.width, 3) or depth.shape != (cam.height, cam.width):
             raise FrameError(f"frame size {color.shape}/{depth.shape} does not match the camera {cam.width}x{cam.height}")
         d = sanitize_depth(depth, self.cfg.render.far)
@@ -147,26 +274,41 @@ class Tracker:
             raise RuntimeError("tracking needs a map: call update_map() first")
         if n_valid < self.min_valid_pixels:
             return TrackResult(self.initial_guess(), False, math.inf, n_valid)
-        depth_t = torch.from_numpy(d.reshape(-1)).to(self.device)
-        color_t = torch.from_numpy(color.reshape(-1, 3).astype(np.float32) / 255.0).to(self.device)
-        prob = (depth_t > 0).float()
-        if confidence is not None and self.cfg.tracking.confidence_sampling:
-            conf = np.asarray(confidence, dtype=np.float32)
-            ys = np.minimum(np.arange(cam.height) * conf.shape[0] // cam.height, conf.shape[0] - 1)
-            xs = np.minimum(np.arange(cam.width) * conf.shape[1] // cam.width, conf.shape[1] - 1)
-            c = np.nan_to_num(conf[ys][:, xs], nan=0.0).clip(0, 1).reshape(-1)
-            prob = prob * (torch.from_numpy(c).to(self.device) + 1e-3)
-        valid_idx = torch.nonzero(depth_t > 0).squeeze(1)
-        iters = self.cfg.tracking.iterations
-        pose, _ = self._optimise(self.initial_guess(), color_t, depth_t, prob, iters)
-        res = self.residual(pose, depth_t, valid_idx)
+        if t.method != "sdf":  # the rendering loss needs the whole frame as tensors
+            depth_t = torch.from_numpy(d.reshape(-1)).to(self.device)
+            color_t = torch.from_numpy(color.reshape(-1, 3).astype(np.float32) / 255.0).to(self.device)
+            prob = (depth_t > 0).float()
+            if confidence is not None and t.confidence_sampling:
+                conf = np.asarray(confidence, dtype=np.float32)
+                ys = np.minimum(np.arange(cam.height) * conf.shape[0] // cam.height, conf.shape[0] - 1)
+                xs = np.minimum(np.arange(cam.width) * conf.shape[1] // cam.width, conf.shape[1] - 1)
+                c = np.nan_to_num(conf[ys][:, xs], nan=0.0).clip(0, 1).reshape(-1)
+                prob = prob * (torch.from_numpy(c).to(self.device) + 1e-3)
+        if t.method == "render":
+            valid_idx = torch.nonzero(depth_t > 0).squeeze(1)
+            limit = self.max_residual
+
+            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
+                pose, _ = self._optimise(init, color_t, depth_t, prob, scale * t.iterations)
+                return pose, self.residual(pose, depth_t, valid_idx)
+        else:
+            pts = self.surface_points(d, confidence)
+            limit = self.max_surface_residual * self.cfg.model.truncation
+
+            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
+                pose, dist = self.align_surface(init, pts, scale * t.sdf_iterations)
+                if t.method == "sdf":
+                    return pose, float(dist.median())
+                pose, _ = self._optimise(pose, color_t, depth_t, prob, scale * t.refine_iterations)
+                return pose, self.surface_residual(pose, pts)
+
+        pose, res = estimate(self.initial_guess(), 1)
         recovered = False
-        if res > self.max_residual and self.prev2 is not None:
-            pose_b, _ = self._optimise(self.prev, color_t, depth_t, prob, 2 * iters)
-            res_b = self.residual(pose_b, depth_t, valid_idx)
+        if res > limit and self.prev2 is not None:
+            pose_b, res_b = estimate(self.prev, 2)
             if res_b < res:
                 pose, res, recovered = pose_b, res_b, True
-        ok = res <= self.max_residual
+        ok = res <= limit
         if ok:
             self.set_pose(pose)
         else:  # lost: keep the last good pose, drop the velocity prior

@@ -1,4 +1,5 @@
-"""Tracking against a frozen map: recovers a displaced camera, sine delta schedule, lost frames."""
+"""Tracking against a frozen map: every mode recovers a displaced camera; the sine delta
+schedule; lost frames (no depth, nothing of the map in view) are reported without NaNs."""
 
 import math
 
@@ -6,9 +7,81 @@ import numpy as np
 import pytest
 import torch
 
-from nis_slam_core.config import config_from_dict
-from nis_slam_core.mapping import FrameError, Mapper
+from nis_slam_core.config import ConfigError, config_from_dict
+from nis_slam_core.geometry import Intrinsics
+from nis_slam_core.mapping import FrameError, KeyframeInput, Mapper
 from nis_slam_core.tracking import Tracker, progressive_delta
+
+CAM = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
+ROOM = (np.array([-1.2, -1.0, -0.4]), np.array([1.2, 1.0, 2.4]))  # box corners, metres
+BOXES = [(np.array([0.15, 0.3, 1.3]), np.array([0.65, 1.0, 1.8])),
+         (np.array([-0.8, -0.4, 1.6]), np.array([-0.35, 0.1, 2.0]))]
+
+
+def camera_pose(t, rot_deg) -> np.ndarray:
+    """Camera-to-world [4,4] at position t (metres) with rotation exp(rot_deg in degrees)."""
+    w = np.radians(np.asarray(rot_deg, dtype=np.float64))
+    theta = np.linalg.norm(w)
+    k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    rot = np.eye(3) if theta == 0 else np.eye(3) + np.sin(theta) / theta * k + (1 - np.cos(theta)) / theta**2 * k @ k
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, t
+    return pose
+
+
+def room_frame(index: int, pose: np.ndarray) -> KeyframeInput:
+    """Exact RGB-D view from ``pose`` inside a box room with two boxes on the floor (y down)."""
+    v, u = np.mgrid[0:CAM.height, 0:CAM.width].astype(np.float64)
+    dirs = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones_like(u)], -1) @ pose[:3, :3].T
+    o = pose[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(dirs > 0, (ROOM[1] - o) / dirs, (ROOM[0] - o) / dirs).min(-1)  # room walls
+        for lo, hi in BOXES:
+            t1, t2 = (lo - o) / dirs, (hi - o) / dirs
+            near, far = np.minimum(t1, t2).max(-1), np.maximum(t1, t2).min(-1)
+            depth = np.where((near <= far) & (near > 0), np.minimum(depth, near), depth)
+    p = o + depth[..., None] * dirs
+    color = np.stack([0.5 + 0.4 * np.sin(7 * p[..., 0] + 3 * p[..., 2]), 0.5 + 0.4 * np.cos(5 * p[..., 1] - 4 * p[..., 2]),
+                      0.5 + 0.3 * np.sin(6 * p[..., 0] * p[..., 1])], -1)
+    return KeyframeInput(index, (color * 255).astype(np.uint8), depth.astype(np.float32), pose)
+
+
+def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(translation metres, rotation degrees) between two camera-to-world poses."""
+    d = np.linalg.inv(a) @ b
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), math.degrees(math.acos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def room_map():
+    """(config, mapper) of the room mapped from three keyframes with known poses."""
+    torch.manual_seed(0)
+    cfg = config_from_dict({
+        "encoding": {"log2_hashmap_size": 14},
+        "mapping": {"rays": 512, "rays_per_keyframe": 1024, "first_frame_iterations": 150, "iterations": 30,
+                    "optimize_poses": False},
+        "tracking": {"rays": 512, "lr": 3e-3},
+        "render": {"far": 4.0, "n_uniform": 16},
+    })
+    mapper = Mapper(cfg, CAM, n_classes=2, bounds=np.stack([ROOM[0] - 0.3, ROOM[1] + 0.3]))
+    for i, pose in enumerate([camera_pose([0, 0, 0], [0, 0, 0]), camera_pose([0.1, 0.05, 0], [0, 8, 0]),
+                              camera_pose([-0.1, -0.05, 0.1], [5, -8, 0])]):
+        mapper.add_keyframe(room_frame(i, pose))
+        mapper.optimize()
+    return cfg, mapper
+
+
+def tracker_for(room_map, method: str) -> Tracker:
+    cfg, mapper = room_map
+    cfg = config_from_dict({"tracking": {"method": method}}, cfg)
+    tracker = Tracker(cfg, CAM, n_classes=2)
+    assert tracker.update_map(mapper.snapshot())
+    return tracker
+
+
+START = camera_pose([0.0, 0.0, 0.2], [0, 0, 0])
+# 3 cm and 2.1 degrees away from START (mostly about the optical axis)
+TARGET = START @ camera_pose([0.02, -0.02, 0.01], [0.5, -0.5, 2.0])
 
 
 def test_sine_schedule_goes_from_max_to_min():
@@ -18,47 +91,57 @@ def test_sine_schedule_goes_from_max_to_min():
     assert all(a > b for a, b in zip(vals, vals[1:]))
 
 
-@pytest.fixture(scope="module")
-def wall_map(wall):
-    """A map of the analytic wall built from three keyframes with known poses."""
-    CAM, make_wall_frame = wall
-    torch.manual_seed(0)
-    cfg = config_from_dict({
-        "encoding": {"log2_hashmap_size": 14},
-        "mapping": {"rays": 512, "rays_per_keyframe": 1024, "first_frame_iterations": 200, "iterations": 40,
-                    "optimize_poses": False, "map_half_extent": 3.0},
-        "tracking": {"iterations": 40, "rays": 512, "lr": 3e-3},
-        "render": {"far": 3.0},
-    })
-    mapper = Mapper(cfg, CAM, n_classes=2)
-    for i, tx in enumerate([0.0, 0.15, -0.15]):
-        mapper.add_keyframe(make_wall_frame(i, tx))
-        mapper.optimize()
-    return cfg, CAM, make_wall_frame, mapper
-
-
-def test_tracks_a_displaced_frame(wall_map):
-    cfg, cam, make, mapper = wall_map
-    tracker = Tracker(cfg, cam, n_classes=2)
-    assert tracker.update_map(mapper.snapshot())
-    assert not tracker.update_map(mapper.snapshot())  # same version: nothing to load
-    first = make(0, 0.0)
-    assert np.allclose(tracker.track(first.color, first.depth).pose, np.eye(4))
-    target = make(1, 0.04)  # the camera really moved 4 cm along x
+@pytest.mark.parametrize("method", ["sdf", "sdf+render", "render"])
+def test_recovers_a_known_perturbation(room_map, method):
+    tracker = tracker_for(room_map, method)
+    tracker.set_pose(START)  # no velocity prior: the search starts at START
+    before = pose_error(START, TARGET)
+    assert before[0] > 0.029 and before[1] > 2.0
+    target = room_frame(1, TARGET)
     res = tracker.track(target.color, target.depth, confidence=np.ones((12, 16)))
+    t_err, r_err = pose_error(res.pose, TARGET)
     assert res.ok and res.residual < 0.01
-    err = np.linalg.norm(res.pose[:3, 3] - target.pose[:3, 3])
-    assert err < 0.015, err
+    assert t_err < 0.01 and r_err < 0.3, (t_err, r_err)
 
 
-def test_bad_frames_are_reported(wall_map):
-    cfg, cam, make, mapper = wall_map
-    tracker = Tracker(cfg, cam, n_classes=2)
-    tracker.update_map(mapper.snapshot())
-    f = make(0, 0.0)
-    tracker.track(f.color, f.depth)
-    empty = np.zeros_like(f.depth)
-    res = tracker.track(f.color, empty)
+def test_sdf_tracking_is_deterministic(room_map):
+    poses = []
+    for _ in range(2):
+        tracker = tracker_for(room_map, "sdf")
+        tracker.set_pose(START)
+        target = room_frame(1, TARGET)
+        poses.append(tracker.track(target.color, target.depth).pose)
+    assert np.array_equal(poses[0], poses[1])
+
+
+@pytest.mark.parametrize("method", ["sdf", "sdf+render", "render"])
+def test_bad_frames_are_reported(room_map, method):
+    tracker = tracker_for(room_map, method)
+    f = room_frame(0, START)
+    assert np.allclose(tracker.track(f.color, f.depth).pose, np.eye(4))  # the first frame is fixed
+    res = tracker.track(f.color, np.zeros_like(f.depth))  # no valid depth
     assert not res.ok and res.valid_pixels == 0
     with pytest.raises(FrameError, match="does not match"):
         tracker.track(f.color[:10], f.depth[:10])
+
+
+@pytest.mark.parametrize("method", ["sdf", "sdf+render"])
+def test_frame_outside_the_map_is_lost_without_nans(room_map, method):
+    tracker = tracker_for(room_map, method)
+    far = camera_pose([20.0, 0.0, 0.0], [0, 0, 0])  # every back-projected point is outside the map box
+    tracker.set_pose(far)
+    tracker.set_pose(far)  # a velocity prior exists, so the recovery path runs too
+    f = room_frame(1, START)
+    res = tracker.track(f.color, f.depth)
+    assert not res.ok and not res.recovered
+    assert np.all(np.isfinite(res.pose)) and math.isfinite(res.residual)
+    assert res.residual == pytest.approx(room_map[0].model.truncation)  # no point on the surface
+    assert tracker.prev2 is None  # the motion model was reset
+
+
+def test_tracking_config_is_checked(room_map):
+    cfg, _ = room_map
+    with pytest.raises(ConfigError, match="method"):
+        config_from_dict({"tracking": {"method": "icp"}}, cfg)
+    with pytest.raises(ValueError, match="sdf_points"):
+        Tracker(config_from_dict({"tracking": {"sdf_points": 4}}, cfg), CAM, n_classes=2)
