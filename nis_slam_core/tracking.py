@@ -103,10 +103,11 @@ class Tracker:
         self.prev2: np.ndarray | None = None  # the one before, for constant velocity
 
     def update_map(self, snap: MapSnapshot) -> bool:
-        """Load a snapshot if it is newer than the current map. Returns whether it was loaded."""
+        """Load a snapshot if it is newer than the current map (a new map box or layout gets a
+        new model). Returns whether it was loaded."""
         if snap.version <= self.map_version:
             return False
-        if self.model is None:
+        if self.model is None or not self.model.layout_matches(snap):
             self.model = ImplicitMap(self.cfg, snap.bounds, self.n_classes).to(self.device)
             self.model.requires_grad_(False)
             self.model.eval()

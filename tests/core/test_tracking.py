@@ -145,3 +145,16 @@ def test_tracking_config_is_checked(room_map):
         config_from_dict({"tracking": {"method": "icp"}}, cfg)
     with pytest.raises(ValueError, match="sdf_points"):
         Tracker(config_from_dict({"tracking": {"sdf_points": 4}}, cfg), CAM, n_classes=2)
+
+
+def test_a_map_with_another_box_replaces_the_trackers_model(room_map):
+    """After a mapping reset the map box (and so the level tables) may change: the tracker
+    builds a new model for it instead of failing on the layout."""
+    cfg, mapper = room_map
+    tracker = tracker_for(room_map, "render")
+    other = Mapper(cfg, CAM, n_classes=2, bounds=np.stack([ROOM[0] - 1.0, ROOM[1] + 1.0]))
+    other.add_keyframe(room_frame(0, camera_pose([0, 0, 0], [0, 0, 0])))
+    snap = other.snapshot()
+    snap.version = mapper.version + 10
+    assert tracker.update_map(snap)
+    np.testing.assert_array_equal(tracker.model.bounds.numpy(), snap.bounds.astype(np.float32))
