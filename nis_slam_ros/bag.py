@@ -286,7 +286,7 @@ class PlayReport:
 
 
 def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float = 0.0,
-             loop: bool = False, topics: Sequence[str] | None = None,
+             duration: float | None = None, loop: bool = False, topics: Sequence[str] | None = None,
              wait_for_subscribers: int = 0, wait_timeout: float = 10.0, delay: float = 0.0,
              ack_timeout: float = ACK_TIMEOUT_S, stop: threading.Event | None = None,
              domain_id: int | None = None,
@@ -294,6 +294,7 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
     """Publish the bag's messages (raw CDR bytes, unchanged) on their recorded schedule.
 
     ``rate``: playback speed factor; ``start_offset``: seconds skipped from the bag start;
+    ``duration``: only the messages of the next S seconds of bag time (None: to the end);
     ``topics``: only these (each must be in the bag); ``wait_for_subscribers``: first wait until
     every topic has that many subscribers (BagError after ``wait_timeout`` s), then
     ``SUBSCRIBER_SETTLE_S``; ``delay``: seconds to sleep before the first message. Each topic is
@@ -305,10 +306,13 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
         raise BagError(f"rate must be a positive number, got {rate}")
     if start_offset < 0 or delay < 0:
         raise BagError(f"start offset and delay must be >= 0 s, got {start_offset}, {delay}")
+    if duration is not None and not (duration > 0 and math.isfinite(duration)):
+        raise BagError(f"duration must be a positive number of seconds, got {duration}")
     stop = stop or threading.Event()
     with Reader(bag) as reader:
         conns = _select(reader.connections, topics)
         start = reader.start_time + round(start_offset * _NS)
+        end = None if duration is None else start + round(duration * _NS)
         classes = {c.topic: message_class(c.msgtype) for c in conns}
         rclpy = _init_ros(domain_id)
         node = rclpy.create_node(node_name)
@@ -322,7 +326,7 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
             waited = _wait_for_subscribers(pubs, wait_for_subscribers, wait_timeout, stop)
             if _wait(stop, delay):
                 return PlayReport(dict.fromkeys(pubs, 0), 0, 0.0, True, 0.0, 0.0, waited)
-            report = _publish_loop(reader, conns, pubs, start, rate, loop, stop)
+            report = _publish_loop(reader, conns, pubs, start, end, rate, loop, stop)
             report.subscribers_waited_s = waited
             if not report.stopped:
                 _wait_for_acks(pubs.values(), ack_timeout)
@@ -374,7 +378,7 @@ def _stamp_groups(messages, limit: int = 64):
 
 
 def _publish_loop(reader: Reader, conns: list[Connection], pubs: dict, start: int,
-                  rate: float, loop: bool, stop: threading.Event) -> PlayReport:
+                  end: int | None, rate: float, loop: bool, stop: threading.Event) -> PlayReport:
     published = dict.fromkeys(pubs, 0)
     late_sum, late_max, late_n, loops = 0.0, 0.0, 0, 0
     t_begin = time.monotonic()
@@ -382,7 +386,7 @@ def _publish_loop(reader: Reader, conns: list[Connection], pubs: dict, start: in
     while not stopped:
         t0 = None
         played = 0
-        for group in _stamp_groups(reader.messages(connections=conns, start=start)):
+        for group in _stamp_groups(reader.messages(connections=conns, start=start, stop=end)):
             stamp = group[0][1]
             if t0 is None:
                 t0, first = time.monotonic(), stamp

@@ -65,6 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     p.add_argument("--start-offset", type=float, default=0.0, help="skip the first S seconds")
+    p.add_argument("--duration", type=float, help="play only the next S seconds of the bag")
     p.add_argument("--loop", action="store_true", help="play again and again until stopped")
     p.add_argument("--topics", nargs="+", help="only these topics")
     p.add_argument("--wait-for-subscribers", type=int, default=0, metavar="N",
@@ -107,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                      report.bag, report.seconds, report.frames_per_second)
         elif args.command == "play":
             bag.stop_on_signals(stop)
-            report = bag.play_bag(args.bag, rate=args.rate, start_offset=args.start_offset,
+            report = bag.play_bag(args.bag, rate=args.rate, start_offset=args.start_offset, duration=args.duration,
                                   loop=args.loop, topics=args.topics,
                                   wait_for_subscribers=args.wait_for_subscribers,
                                   wait_timeout=args.wait_timeout, delay=args.delay,

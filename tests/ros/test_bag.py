@@ -471,6 +471,8 @@ def test_play_errors(tmp_path, tum_bag):
         bag.play_bag(path, start_offset=-1.0)
     with pytest.raises(bag.BagError, match="delay"):
         bag.play_bag(path, delay=-1.0)
+    with pytest.raises(bag.BagError, match="duration must be a positive number"):
+        bag.play_bag(path, duration=0.0)
     with pytest.raises(FileNotFoundError):
         bag.play_bag(tmp_path / "missing")
     # Through the CLI: nobody subscribes, so the wait times out with exit status 1.

@@ -181,12 +181,12 @@ def node_cmd(name: str, params: Path) -> list[str]:
     return [sys.executable, "-m", f"nis_slam_ros.{name}", "--ros-args", "--params-file", str(params)]
 
 
-def player_cmd(bag: Path, rate: float) -> list[str]:
+def player_cmd(bag: Path, rate: float, *extra: str) -> list[str]:
     from nis_slam_ros.bag import CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC
 
     return [sys.executable, "-m", "nis_slam_ros.bag_cli", "play", str(bag), "--rate", str(rate), "--topics",
             COLOR_TOPIC, DEPTH_TOPIC, CAMERA_INFO_TOPIC, "--wait-for-subscribers", "1", "--wait-timeout", "60",
-            "--delay", "2"]
+            "--delay", "2", *extra]
 
 
 def probe_cmd(prefix: str, events: Path, timeout: float) -> list[str]:
@@ -350,7 +350,10 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
         kids.start("mapping", node_cmd("mapping_node", params))
         wait_for("nodes connected", lambda: all(latest_status(read_events(events), n).get("connected")
                                                 for n in ("tracking_node", "mapping_node")), 60, kids)
-        kids.start("player", player_cmd(bag_dir, 1.0))
+        # the first half of the bag, then the mapper is killed, then the second half: tracking
+        # must go on against the last map it has while the mapper is down
+        half = (stamps[N_FRAMES // 2] - stamps[0]) / 1e9 - 0.005  # seconds: frames 0 .. N/2-1
+        kids.start("player", player_cmd(bag_dir, 1.0, "--duration", str(half)))
         # kill the mapper once it checkpointed a few keyframes
         def checkpointed():
             s = latest_status(read_events(events), "mapping_node")
@@ -361,8 +364,9 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
         killed.kill()
         assert killed.wait(timeout=10) == -signal.SIGKILL
         killed_at = time.time()
+        wait_for("first half tracked", lambda: len(poses_by_stamp(read_events(events))) >= N_FRAMES // 2, 60, kids)
         poses_at_kill = len(poses_by_stamp(read_events(events)))
-        # tracking goes on against the last map it has
+        kids.start("player2", player_cmd(bag_dir, 1.0, "--start-offset", str(half)))
         wait_for("poses while the mapper is down",
                  lambda: len(poses_by_stamp(read_events(events))) >= poses_at_kill + 2, 60, kids)
         restarted_at = time.time()
