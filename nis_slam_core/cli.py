@@ -2,7 +2,8 @@
 
     nis-slam run PATH --out DIR [--dataset KIND] [--config FILE] [--intrinsics fx,fy,cx,cy]
                  [--depth-scale S] [--max-frames N] [--gt-poses]
-                 [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]]
+                 [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]
+                  | --noisy-labels]
                  [--semantic-eval-frames N]
     nis-slam eval --out DIR [--trajectory FILE --gt-trajectory FILE] [--mesh FILE --gt-mesh FILE]
     nis-slam render CHECKPOINT --poses FILE --out DIR [--intrinsics fx,fy,cx,cy] [--size WxH]
@@ -33,6 +34,7 @@ from .mesh import default_palette, read_ply, semantic_colored, write_ply
 from .model import save_checkpoint
 from .segmentation import LabelMap, OnnxSegmenter, SegmentationError, SegmenterConfig
 from .segmentation import label_map_from_names, load_label_map
+from .segmentation.noisy import NoiseConfig, NoisySegmenter
 from .slam import Semantics2D, Slam
 
 log = logging.getLogger("nis_slam")
@@ -101,9 +103,14 @@ def _open_segmenter(args, seq, cfg: SlamConfig) -> OnnxSegmenter:
     return seg
 
 
-def _frame_semantics(args, seq, frame, n_classes: int,
-                     segmenter: OnnxSegmenter | None) -> tuple[Semantics2D | None, np.ndarray | None]:
+def _frame_semantics(args, seq, frame, n_classes: int, segmenter: OnnxSegmenter | NoisySegmenter | None
+                     ) -> tuple[Semantics2D | None, np.ndarray | None]:
     """(the frame's 2-D semantics, its label map [H,W] at full resolution), or (None, None)."""
+    if isinstance(segmenter, NoisySegmenter):
+        if frame.labels_gt is None:
+            raise DatasetError(f"--noisy-labels: frame {frame.index} has no ground-truth labels")
+        res = segmenter.segment(frame.labels_gt, frame.index)
+        return Semantics2D(res.probabilities, res.confidence), res.labels
     if segmenter is not None:
         res = segmenter.segment(frame.color)
         return Semantics2D(res.probabilities, res.confidence), res.labels
@@ -122,7 +129,7 @@ def _semantic_evaluation(args, seq, classes: list[str], n: int):
     the sequence has ground-truth labels of the same classes; else None."""
     from .eval.semantic_views import SemanticEvaluation
 
-    given = bool(args.segmenter or args.labels_dir)
+    given = bool(args.segmenter or args.labels_dir or args.noisy_labels)
     if not given or args.semantic_eval_frames <= 0 or n == 0 or seq[0].labels_gt is None:
         return None
     gt = list(getattr(seq, "class_names", None) or [])
@@ -169,12 +176,17 @@ def cmd_run(args) -> int:
         cfg.mapping.optimize_poses = False
     if args.semantic_eval_frames < 0:
         raise ValueError(f"--semantic-eval-frames must be >= 0 (0 = off), got {args.semantic_eval_frames}")
-    if args.segmenter and (args.labels_dir or args.confidence_dir):
-        raise ValueError("--segmenter and --labels-dir/--confidence-dir are mutually exclusive: "
-                         "take the 2-D semantics from a model or from label images, not both")
+    if sum(bool(a) for a in (args.segmenter, args.labels_dir or args.confidence_dir, args.noisy_labels)) > 1:
+        raise ValueError("--segmenter, --labels-dir/--confidence-dir and --noisy-labels are mutually exclusive: "
+                         "take the 2-D semantics from one source")
     segmenter = _open_segmenter(args, seq, cfg) if args.segmenter else None
     if segmenter is not None:
         classes = list(segmenter.label_map.names)
+    elif args.noisy_labels:
+        classes = list(getattr(seq, "class_names", None) or [])
+        if not classes or seq[0].labels_gt is None:
+            raise ValueError("--noisy-labels needs a dataset with ground-truth labels and class names (synthetic)")
+        segmenter = NoisySegmenter(len(classes), NoiseConfig(seed=cfg.seed), cfg.semantic.downsample)
     else:
         classes = read_classes(args.classes) if args.classes else list(getattr(seq, "class_names", None) or [])
     if args.labels_dir and not classes:
@@ -244,7 +256,7 @@ def cmd_run(args) -> int:
         metrics["semantic"] = sem = sem_eval.report()
         colors = getattr(seq, "class_colors", None)
         if colors is None or len(colors) != n_classes:
-            colors = segmenter.label_map.colors if segmenter is not None else default_palette(n_classes)
+            colors = segmenter.label_map.colors if isinstance(segmenter, OnnxSegmenter) else default_palette(n_classes)
         _write_image(out / "semantic_views.png", sem_eval.picture(colors))
         log.info("semantics on %d frames at %s: 2-D input mIoU %.4f, 3-D field mIoU %.4f", len(sem["frames"]),
                  sem["resolution"], sem["input_2d"]["miou"], sem["field_3d"]["miou"])
@@ -421,6 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "default MODEL.labels.yaml or labels.yaml next to the model)")
     r.add_argument("--segmenter", help="ONNX segmentation model run on every frame (onnxruntime, CPU) "
                    "instead of --labels-dir")
+    r.add_argument("--noisy-labels", action="store_true",
+                   help="2-D semantics made from the dataset's ground-truth labels with boundary errors, per-view "
+                   "class confusions and low edge confidence (segmentation.noisy; synthetic scenes)")
     r.add_argument("--semantic-eval-frames", type=int, default=10,
                    help="frames, spread over the run, on which the 2-D input and the 3-D field's rendered "
                    "labels are scored against ground-truth labels where the dataset has them (0 = off)")

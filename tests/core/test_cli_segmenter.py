@@ -83,3 +83,24 @@ def test_segmenter_errors(scene, tmp_path, caplog):
     assert main(base + ["--segmenter", str(MODEL), "--semantic-eval-frames", "-1"]) == 2
     assert "--semantic-eval-frames must be >= 0" in caplog.text
     assert not (tmp_path / "o").exists()  # refused before anything was written
+
+
+def test_noisy_labels_run_scores_the_noisy_input(scene, tmp_path, caplog):
+    """--noisy-labels: the ground truth with NoisySegmenter's errors drives the semantics; its
+    2-D score is that of the same noise recomputed independently."""
+    from nis_slam_core.segmentation.noisy import NoiseConfig, NoisySegmenter
+
+    room, cfg = scene
+    out = tmp_path / "noisy"
+    assert main(["run", str(room), "--out", str(out), "--config", str(cfg), "--gt-poses", "--noisy-labels",
+                 "--semantic-eval-frames", "2"]) == 0
+    sem = json.loads((out / "metrics.json").read_text())["semantic"]
+    seq = open_sequence(room)
+    noisy = NoisySegmenter(len(seq.class_names), NoiseConfig(seed=0))
+    preds = [noisy.segment(seq[i].labels_gt, i).labels.astype(np.int64) for i in sem["frames"]]
+    gts = [np.where(seq[i].depth > 0, seq[i].labels_gt, 255) for i in sem["frames"]]
+    m = semantic_metrics(preds, gts, len(seq.class_names))
+    assert sem["input_2d"]["miou"] == pytest.approx(m.miou, abs=1e-4) and m.miou < 1.0
+    caplog.set_level(logging.ERROR)
+    assert main(["run", str(room), "--out", str(tmp_path / "o"), "--noisy-labels", "--segmenter", str(MODEL)]) == 2
+    assert "mutually exclusive" in caplog.text
