@@ -2,12 +2,14 @@
 """Semantics of the full offline SLAM run driven by the shipped segmenter: 2-D input vs 3-D field.
 
     .venv/bin/python benchmarks/bench_semantic_slam.py [--frames 30] [--size 320x240] [--out DIR]
+                                                       [--input onnx|noisy]
 
 The paper's semantic table (Replica, Mask2Former input: 68.20 -> 69.53 -> 70.68 mIoU) on one of
 the project's synthetic rooms, all in one run and on the same frames and pixels:
 
-* ``2d``: the shipped ONNX segmenter's labels (``models/nis_segmenter.onnx``) against the
-  ground truth (the paper's "Mask2Former" row);
+* ``2d``: the shipped ONNX segmenter's labels (``models/nis_segmenter.onnx``; with ``--input
+  noisy`` the ground truth with ``segmentation.noisy``'s errors, ``nis-slam run
+  --noisy-labels``) against the ground truth (the paper's "Mask2Former" row);
 * ``3d_no_fusion``: labels rendered from the map learnt from those labels without multi-view
   fusion (``semantic.fusion: false``; "Ours w/o Fusion");
 * ``3d_fusion``: the same with fusion ("Ours");
@@ -53,7 +55,7 @@ VARIANTS = {  # name -> (config override, 2-D input)
     "3d_uniform_weights": ({"semantic": {"fusion_weights": "uniform"}}, "segmenter"),
     "3d_gt_labels": ({}, "gt_labels"),
 }
-ROWS = (("2d", "2-D input (shipped segmenter)"), ("3d_no_fusion", "3-D field, no fusion"),
+ROWS = (("2d", "2-D input"), ("3d_no_fusion", "3-D field, no fusion"),
         ("3d_fusion", "3-D field, fusion"), ("3d_uniform_weights", "3-D field, fusion, uniform weights"),
         ("3d_gt_labels", "3-D field from GT labels (*)"))
 FIGURES = (("acc", "total_accuracy"), ("class_acc", "mean_class_accuracy"), ("miou", "miou"), ("fwiou", "fwiou"))
@@ -63,8 +65,9 @@ def _iou(value: float | None) -> str:
     return "  n/a" if value is None else f"{value:5.3f}"
 
 
-def run_variant(name: str, scene: Path, out: Path, model: Path, eval_frames: int) -> dict:
-    """One ``nis-slam run``; its metrics.json plus the seconds it took."""
+def run_variant(name: str, scene: Path, out: Path, two_d: list[str], eval_frames: int) -> dict:
+    """One ``nis-slam run`` (``two_d``: its arguments for the noisy 2-D input); its
+    metrics.json plus the seconds it took."""
     override, source = VARIANTS[name]
     cfg = {k: dict(v) for k, v in LIGHT.items()}
     for section, values in override.items():
@@ -73,7 +76,7 @@ def run_variant(name: str, scene: Path, out: Path, model: Path, eval_frames: int
     (out / "bench.yaml").write_text(yaml.safe_dump(cfg))
     args = ["run", str(scene), "--out", str(out / "run"), "--config", str(out / "bench.yaml"), "--gt-poses",
             "--semantic-eval-frames", str(eval_frames)]
-    args += ["--segmenter", str(model)] if source == "segmenter" else ["--labels-dir", str(scene / "labels")]
+    args += two_d if source == "segmenter" else ["--labels-dir", str(scene / "labels")]
     t0 = time.perf_counter()
     if cli_main(args) != 0:
         raise RuntimeError(f"nis-slam run failed for {name}: {' '.join(args)}")
@@ -90,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=10.0, help="frame rate of the scene's hand-held camera path")
     p.add_argument("--eval-frames", type=int, default=10)
     p.add_argument("--out", help="keep the scene and every run here (default: a temporary folder)")
+    p.add_argument("--input", choices=["onnx", "noisy"], default="onnx",
+                   help="the noisy 2-D input: the ONNX model, or ground truth with synthetic errors")
     a = p.parse_args(argv)
     model = Path(a.model)
     if not model.is_file():
@@ -112,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         runs = {}
         for k, name in enumerate(VARIANTS, 1):
             print(f"[{k}/{len(VARIANTS)}] {name}", flush=True)
-            runs[name] = run_variant(name, scene, root / name, model, a.eval_frames)
+            two_d = ["--segmenter", str(model)] if a.input == "onnx" else ["--noisy-labels"]
+            runs[name] = run_variant(name, scene, root / name, two_d, a.eval_frames)
     seconds = time.perf_counter() - t0
     sem = {name: r["semantic"] for name, r in runs.items()}
     inputs = {json.dumps(sem[n]["input_2d"], sort_keys=True) for n in VARIANTS if VARIANTS[n][1] == "segmenter"}
@@ -133,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     for cls, iou in scored["2d"]["class_iou"].items():
         after = scored["3d_fusion"]["class_iou"][cls]
         print(f"  {cls:10s} {_iou(iou)} -> {_iou(after)}")
-    out = {"bench": "semantic_slam", "model": model.name, "seed": a.seed, "size": f"{width}x{height}",
+    out = {"bench": "semantic_slam", "input": model.name if a.input == "onnx" else "noisy ground truth", "seed": a.seed, "size": f"{width}x{height}",
            "frames": a.frames, "fps": a.fps, "eval_frames": first["frames"], "eval_resolution": first["resolution"],
            "eval_pixels": first["pixels"], "poses": "ground truth (--gt-poses)"}
     for key, _ in ROWS:
