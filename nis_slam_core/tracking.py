@@ -12,8 +12,9 @@ different process from the mapper. Every frame starts from the constant-velocity
 - "sdf": a subset of the valid depth pixels (a jittered grid over the image, drawn by
   confidence), back-projected and aligned to the map's zero level set by Levenberg-Marquardt
   on their signed distances: residual ``r_i = sdf(T p_i)`` (metres), Jacobian
-  ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights; points
-  outside the map box or at the truncation (no gradient there) are left out.
+  ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights times
+  1/depth^2 (depth noise grows with distance); points outside the map box or at the truncation
+  (no gradient there) are left out.
 - "sdf+render": "sdf", then a few steps of "render" from its pose.
 
 A frame whose residual (median depth error of rendered rays for "render", median
@@ -61,16 +62,17 @@ class TrackResult:
 
 @dataclass
 class SurfaceFit:
-    """The SDF alignment at one pose: cost (sum of Huber losses of all points' distances),
-    dist [N] metres (|sdf|, one truncation outside the map box or band), and for the Jacobian
-    points [M,3] (world metres, inside the box, with autograd graph), sdf [M] (their SDF in
-    truncation units, from ``points``) and band [M] (those that carry a gradient)."""
+    """The SDF alignment at one pose: cost (sum of the points' weighted Huber losses), dist [N]
+    metres (|sdf|, one truncation outside the map box or band), and for the Jacobian points
+    [M,3] (world metres, inside the box, with autograd graph), sdf [M] (their SDF in truncation
+    units, from ``points``), band [M] (those that carry a gradient), weight [M] (1/depth^2)."""
 
     cost: float
     dist: torch.Tensor
     points: torch.Tensor
     sdf: torch.Tensor
     band: torch.Tensor
+    weight: torch.Tensor
 
 
 def huber(r: torch.Tensor, k: float) -> torch.Tensor:
@@ -86,6 +88,7 @@ class Tracker:
     max_residual = 0.10  # metres: "render" median depth error above this means the frame is lost
     max_surface_residual = 0.5  # truncations: SDF modes' median point-to-surface distance limit
     surface_band = 0.9  # truncations: |sdf| at or above this carries no gradient (free space)
+    converged = 3e-4  # LM stops when no twist component moves more (metres / radians)
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int):
         t = cfg.tracking
@@ -209,7 +212,9 @@ class Tracker:
         band = torch.isfinite(s) & (s.abs() < self.surface_band)
         dist = torch.full((len(pts),), trunc, dtype=torch.float64)
         dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
-        return SurfaceFit(float(huber(dist, k).sum()), dist, x, sdf, band)
+        weight = 1.0 / pts[:, 2].double() ** 2
+        cost = float((weight * huber(dist, k)).sum())
+        return SurfaceFit(cost, dist, x, sdf, band, weight[inside])
 
     def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
         """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
@@ -221,9 +226,9 @@ class Tracker:
         q = fit.points.detach()[fit.band].double()
         r = fit.sdf.detach()[fit.band].double() * trunc
         ok = torch.isfinite(grad).all(dim=1)
-        grad, q, r = grad[ok], q[ok], r[ok]
+        grad, q, r, w = grad[ok], q[ok], r[ok], fit.weight[fit.band][ok]
         jac = torch.cat([grad, torch.linalg.cross(q, grad)], dim=1)  # d r / d [rho, phi]
-        w = torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
+        w = w * torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
         return jac.T @ (w[:, None] * jac), jac.T @ (w * r)
 
     def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int) -> tuple[np.ndarray, torch.Tensor]:
@@ -246,7 +251,7 @@ class Tracker:
             new = self._surface_fit(cand, pts)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
-                if float(step.abs().max()) < 1e-5:
+                if float(step.abs().max()) < self.converged:
                     break
             else:
                 lam *= 8
