@@ -1,0 +1,288 @@
+"""Tracking accuracy and speed: NIS-SLAM (each tracking mode) vs Open3D RGB-D odometry.
+
+On a project synthetic room (generated into the work folder, or reused) and on every real
+sequence in ``../shared/data``, in one run and on the same frames: NIS-SLAM full SLAM
+(tracking + mapping, :class:`nis_slam_core.slam.Slam` as ``nis-slam run`` drives it, the
+dataset's ``configs/<kind>.yaml``) once per tracking mode, and Open3D's frame-to-frame tensor
+RGB-D odometry (multi-scale point-to-plane). Printed per sequence and method: ATE RMSE (cm,
+Horn/Umeyama alignment, over the frames with ground truth), tracking ms/frame, mapping
+ms/keyframe, whole-run wall time against the sequence's duration, Open3D ms/frame; a table,
+then one JSON line.
+
+Mapping at the paper's settings costs minutes per keyframe on a loaded 2-core CPU, so the
+default run maps with a smaller budget (``--mapping-budget``, the same for every mode) and
+says so in the JSON; ``--mapping-budget paper`` keeps the configs' settings.
+
+    .venv/bin/python benchmarks/bench_tracking.py                          # ~15 min, 2 cores
+    .venv/bin/python benchmarks/bench_tracking.py --frames 100 --modes sdf --real-frames 20
+    .venv/bin/python benchmarks/bench_tracking.py --frames 2000 --mapping-budget paper
+
+OpenMP threads wait passively (``OMP_WAIT_POLICY=PASSIVE`` unless set): PyTorch and the
+compiled encoding kernels each run their own OpenMP pool, and actively spinning pools made
+every step several times slower on a shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch / open3d load OpenMP
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import yaml  # noqa: E402
+
+from nis_slam_core.config import SlamConfig, config_from_dict, load_config  # noqa: E402
+from nis_slam_core.datasets import open_sequence  # noqa: E402
+from nis_slam_core.datasets.base import RGBDSequence  # noqa: E402
+from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
+from nis_slam_core.geometry import Intrinsics  # noqa: E402
+from nis_slam_core.slam import Slam  # noqa: E402
+from nis_slam_core.synthetic import generate_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+MODES = ("sdf", "sdf+render", "render")
+# Mapping budgets: the shipped configs' settings, or a small one that fits a loaded 2-core box.
+BUDGETS = {
+    "paper": {},
+    "small": {"mapping": {"first_frame_iterations": 100, "iterations": 15, "rays": 1024}},
+}
+REAL = {  # name -> folder under --data
+    "tum_fr2_desk": "tum_fr2_desk_first50/rgbd_dataset_freiburg2_desk",
+    "tum_fr1_desk": "tum_fr1_desk_9frames/rgbd_dataset_freiburg1_desk",
+    "7scenes_redkitchen": "7scenes_redkitchen_150-199_png",
+    "icl_livingroom1": "icl_nuim_augmented_livingroom1_micro",
+}
+
+
+class IclNuimSequence(RGBDSequence):
+    """The augmented ICL-NUIM living room 1 folder of ``../shared/data`` (Redwood layout:
+    ``image/%05d.jpg``, ``depth/%05d.png`` uint16 mm, ``camera_primesense.json``, ground truth
+    for frames 0-4 in ``gt_trajectory_frames_00000-00004.log``); 30 fps timestamps."""
+
+    kind = "icl"
+
+    def __init__(self, root: Path):
+        cam = json.loads((root / "camera_primesense.json").read_text())
+        k = np.asarray(cam["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T  # column-major
+        intr = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], int(cam["width"]), int(cam["height"]))
+        colors = sorted((root / "image").glob("*.jpg"))
+        depths = [root / "depth" / (p.stem + ".png") for p in colors]
+        lines = (root / "gt_trajectory_frames_00000-00004.log").read_text().split("\n")
+        gt: dict[int, np.ndarray] = {}
+        for i in range(0, len(lines) - 4, 5):
+            head = lines[i].split()
+            if len(head) == 3:
+                gt[int(head[0])] = np.array([[float(x) for x in lines[i + j].split()] for j in range(1, 5)])
+        super().__init__(root, name="icl_livingroom1", intrinsics=intr, depth_scale=1000.0,
+                         timestamps=np.arange(len(colors)) / 30.0, color_paths=colors, depth_paths=depths,
+                         poses_gt=[gt.get(i) for i in range(len(colors))])
+
+
+@dataclass
+class RunResult:
+    """One method on one sequence. Times in milliseconds / seconds."""
+
+    ate_cm: float | None
+    frames: int
+    wall_s: float
+    track_ms: list[float] = field(default_factory=list)
+    keyframe_ms: list[float] = field(default_factory=list)  # mapping per keyframe, the first excluded
+    first_keyframe_ms: float = 0.0
+    lost: int = 0
+
+
+def timed(store: list[float], fn):
+    """``fn`` wrapped so that each call's wall time (ms) is appended to ``store``."""
+    def call(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            store.append(1e3 * (time.perf_counter() - t))
+    return call
+
+
+def ate(seq: RGBDSequence, indices: list[int], poses: np.ndarray) -> float | None:
+    """ATE RMSE (cm) of poses [N,4,4] at frame ``indices`` against the frames with GT."""
+    gt_idx = [i for i in range(len(seq)) if seq.poses_gt[i] is not None]
+    if len(gt_idx) < 3 or len(indices) < 3:
+        return None
+    est = Trajectory(np.asarray(seq.timestamps, np.float64)[indices], poses)
+    gt = Trajectory(np.asarray(seq.timestamps, np.float64)[gt_idx], np.stack([seq.poses_gt[i] for i in gt_idx]))
+    return evaluate_ate(est, gt, max_difference=1e-3).rmse_cm
+
+
+def run_nis(seq: RGBDSequence, n: int, cfg: SlamConfig) -> RunResult:
+    """Full NIS-SLAM over the first n frames, as ``nis-slam run`` does (no semantics input)."""
+    torch.manual_seed(cfg.seed)
+    room = getattr(seq, "room_bounds", None)
+    bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
+    slam = Slam(cfg, seq.intrinsics, cfg.semantic.n_classes, bounds=bounds, initial_pose=seq.poses_gt[0])
+    track_ms: list[float] = []
+    map_ms: list[float] = []
+    slam.tracker.track = timed(track_ms, slam.tracker.track)  # timing instrumentation only
+    slam.mapper.add_keyframe = timed(map_ms, slam.mapper.add_keyframe)
+    slam.mapper.optimize = timed(map_ms, slam.mapper.optimize)
+    per_kf: list[float] = []
+    t0 = time.perf_counter()
+    for i in range(n):
+        f = seq[i]
+        before = len(map_ms)
+        slam.process(i, f.color, f.depth, None, f.pose_gt)
+        if len(map_ms) > before:
+            per_kf.append(sum(map_ms[before:]))
+    wall = time.perf_counter() - t0
+    idx, poses = slam.trajectory()
+    return RunResult(ate(seq, idx, poses), len(idx), wall, track_ms, per_kf[1:], per_kf[0] if per_kf else 0.0, slam.lost)
+
+
+def run_open3d(seq: RGBDSequence, n: int, depth_max: float) -> RunResult:
+    """Open3D tensor frame-to-frame RGB-D odometry (multi-scale point-to-plane, identity
+    initialisation, Open3D's default 3-level criteria) over the first n frames."""
+    import open3d as o3d
+
+    odo = o3d.t.pipelines.odometry
+    cam = seq.intrinsics
+    k = o3d.core.Tensor(cam.K, o3d.core.Dtype.Float64)
+
+    def rgbd(frame) -> "o3d.t.geometry.RGBDImage":
+        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(frame.color)),
+                                        o3d.t.geometry.Image(np.ascontiguousarray(frame.depth, dtype=np.float32)))
+
+    poses = [np.asarray(seq.poses_gt[0] if seq.poses_gt[0] is not None else np.eye(4), np.float64)]
+    times: list[float] = []
+    t0 = time.perf_counter()
+    prev = rgbd(seq[0])
+    for i in range(1, n):
+        f = seq[i]
+        t = time.perf_counter()
+        cur = rgbd(f)
+        res = odo.rgbd_odometry_multi_scale(prev, cur, k, depth_scale=1.0, depth_max=depth_max,
+                                            method=odo.Method.PointToPlane)
+        rel = res.transformation.numpy()  # source (previous) camera -> target (current) camera
+        times.append(1e3 * (time.perf_counter() - t))
+        poses.append(poses[-1] @ np.linalg.inv(rel))
+        prev = cur
+    wall = time.perf_counter() - t0
+    return RunResult(ate(seq, list(range(n)), np.stack(poses)), n, wall, times)
+
+
+def config_for(kind: str, mode: str, budget: str, overrides: list[str]) -> SlamConfig:
+    """configs/<kind>.yaml, the mapping budget, the tracking mode, then --set overrides."""
+    cfg = SlamConfig()
+    path = ROOT / "configs" / f"{kind}.yaml"
+    if path.is_file():
+        cfg = load_config(path, cfg)
+    cfg = config_from_dict(BUDGETS[budget], cfg)
+    cfg.tracking.method = mode
+    for item in overrides:  # "section.key=value", value parsed as YAML
+        key, value = item.split("=", 1)
+        section, name = key.split(".")
+        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+    return cfg
+
+
+def mean(xs: list[float]) -> float | None:
+    return round(float(np.mean(xs)), 1) if xs else None
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=150, help="synthetic scene frames (0: no synthetic scene)")
+    p.add_argument("--size", default="640x480", help="synthetic scene image size WxH")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--real-frames", type=int, default=50,
+                   help="at most this many frames per real sequence (never past its last GT pose)")
+    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated tracking modes of {MODES}")
+    p.add_argument("--render-frames", type=int, default=10,
+                   help="frames per sequence for the slow 'render' mode (0: all the others use)")
+    p.add_argument("--mapping-budget", choices=sorted(BUDGETS), default="small")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value for every NIS-SLAM run, e.g. tracking.sdf_points=1024")
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
+    p.add_argument("--sequences", default=",".join(["synthetic", *REAL]), help="comma-separated subset to run")
+    p.add_argument("--work", default=str(ROOT / "out" / "bench_tracking"))
+    args = p.parse_args()
+    modes = [m for m in args.modes.split(",") if m]
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise SystemExit(f"--modes: unknown {bad}; choose from {MODES}")
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    torch.set_num_threads(SlamConfig().threads)
+    t_start = time.perf_counter()
+
+    sequences: list[tuple[str, RGBDSequence, int]] = []
+    wanted = set(args.sequences.split(","))
+    if args.frames > 0 and "synthetic" in wanted:
+        scene = Path(args.work) / f"scene_s{args.seed}_{args.frames}_{width}x{height}"
+        if not (scene / "scene.yaml").is_file():
+            generate_scene(scene, seed=args.seed, n_frames=args.frames, width=width, height=height, overwrite=True)
+        sequences.append(("synthetic", open_sequence(scene, kind="synthetic"), args.frames))
+    data = Path(args.data)
+    for name, rel in REAL.items():
+        if name not in wanted:
+            continue
+        path = data / rel
+        if not path.is_dir():
+            raise SystemExit(f"{path}: real sequence missing (--data points at ../shared/data)")
+        seq = IclNuimSequence(path) if name.startswith("icl") else open_sequence(path)
+        last_gt = max(i for i in range(len(seq)) if seq.poses_gt[i] is not None)
+        sequences.append((name, seq, min(last_gt + 1, args.real_frames)))  # frames after the last GT pose add no ATE
+
+    rows: dict[str, dict] = {}
+    for name, seq, n in sequences:
+        kind = seq.kind if seq.kind != "icl" else "replica"  # ICL-NUIM: clean synthetic depth, like Replica
+        cfg0 = config_for(kind, MODES[0], args.mapping_budget, args.set)
+        duration = float(seq.timestamps[n - 1] - seq.timestamps[0]) + 1.0 / 30.0
+        row: dict = {"frames": n, "size": f"{seq.intrinsics.width}x{seq.intrinsics.height}",
+                     "gt_frames": sum(seq.poses_gt[i] is not None for i in range(n)),
+                     "duration_s": round(duration, 2), "config": kind}
+        o3d_res = run_open3d(seq, n, cfg0.render.far)
+        row["open3d"] = {"ate_cm": o3d_res.ate_cm, "ms_per_frame": mean(o3d_res.track_ms)}
+        for mode in modes:
+            m = n if mode != "render" or args.render_frames <= 0 else min(n, args.render_frames)
+            res = run_nis(seq, m, config_for(kind, mode, args.mapping_budget, args.set))
+            entry = {"ate_cm": res.ate_cm, "frames": m, "track_ms_per_frame": mean(res.track_ms),
+                     "mapping_ms_per_keyframe": mean(res.keyframe_ms), "first_keyframe_ms": round(res.first_keyframe_ms),
+                     "wall_s": round(res.wall_s, 1), "lost": res.lost}
+            seq_s = float(seq.timestamps[m - 1] - seq.timestamps[0]) + 1.0 / 30.0
+            entry["wall_over_duration"] = round(res.wall_s / seq_s, 2)
+            if m < n:  # Open3D on the same frames as this shorter run
+                short = run_open3d(seq, m, cfg0.render.far)
+                entry["open3d_same_frames_ate_cm"] = short.ate_cm
+            row[mode] = entry
+            print(f"[{name}] {mode}: {json.dumps(entry)}", flush=True)
+        rows[name] = row
+
+    def fmt(x) -> str:
+        return "-" if x is None else f"{x:.2f}" if isinstance(x, float) else str(x)
+
+    print()
+    head = f"{'sequence':<20}{'method':<12}{'frames':>7}{'ATE cm':>9}{'track ms':>10}{'map ms/kf':>11}{'wall/dur':>10}{'lost':>6}"
+    print(head)
+    print("-" * len(head))
+    for name, row in rows.items():
+        o = row["open3d"]
+        print(f"{name:<20}{'open3d':<12}{row['frames']:>7}{fmt(o['ate_cm']):>9}{fmt(o['ms_per_frame']):>10}{'-':>11}{'-':>10}{'-':>6}")
+        for mode in modes:
+            e = row[mode]
+            print(f"{'':<20}{mode:<12}{e['frames']:>7}{fmt(e['ate_cm']):>9}{fmt(e['track_ms_per_frame']):>10}"
+                  f"{fmt(e['mapping_ms_per_keyframe']):>11}{fmt(e['wall_over_duration']):>10}{e['lost']:>6}")
+    result = {
+        "sequences": rows, "modes": modes, "mapping_budget": args.mapping_budget,
+        "mapping_overrides": BUDGETS[args.mapping_budget], "set": args.set, "threads": SlamConfig().threads,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "load_average_1min": round(os.getloadavg()[0], 2),
+        "total_s": round(time.perf_counter() - t_start, 1),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
