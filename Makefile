@@ -14,6 +14,7 @@ demo: setup
 	$(PY) scripts/demo.py --out out/demo
 
 bench: setup
+	$(PY) -m pip install -q -r requirements-bench.txt
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
