@@ -19,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from tqdm import tqdm
 
-from nis_slam_core.config import SlamConfig, config_from_dict, load_config
+from nis_slam_core.config import SlamConfig, apply_overrides, load_config
 from nis_slam_core.datasets import open_sequence
 from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics
 from nis_slam_core.mesh import read_ply, semantic_colored, write_ply
@@ -51,10 +50,7 @@ def main() -> None:
     seq = open_sequence(scene_dir, kind="synthetic")
 
     cfg = load_config(args.config, SlamConfig())
-    for item in args.set:  # "section.key=value", value parsed as YAML
-        key, value = item.split("=", 1)
-        section, name = key.split(".")
-        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+    cfg = apply_overrides(cfg, args.set)
     cfg.mapping.optimize_poses = False
     cfg.semantic.n_classes = len(seq.class_names)
     torch.set_num_threads(cfg.threads)

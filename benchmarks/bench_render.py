@@ -32,12 +32,11 @@ import cv2
 import numpy as np
 import torch
 import trimesh
-import yaml
 from tqdm import tqdm
 
 from nis_slam_core.ar import VirtualObject, load_virtual_object, rasterize_object
 from nis_slam_core.cli import main as cli_main
-from nis_slam_core.config import SlamConfig, config_from_dict, load_config
+from nis_slam_core.config import SlamConfig, apply_overrides, config_from_dict, load_config
 from nis_slam_core.datasets import open_sequence
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.eval.semantic import ConfusionMatrix
@@ -136,10 +135,7 @@ def main() -> None:
     n_classes = len(seq.class_names)
 
     cfg = config_from_dict(LIGHT, load_config(args.config, SlamConfig()))
-    for item in args.set:  # "section.key=value", value parsed as YAML
-        key, value = item.split("=", 1)
-        section, name = key.split(".")
-        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+    cfg = apply_overrides(cfg, args.set)
     cfg.semantic.n_classes = n_classes
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -224,3 +224,15 @@ def config_to_dict(cfg: SlamConfig) -> dict[str, Any]:
 def save_config(cfg: SlamConfig, path: str | Path) -> None:
     """Write the config as YAML (loadable by :func:`load_config`)."""
     Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def apply_overrides(cfg: SlamConfig, items: list[str]) -> SlamConfig:
+    """``cfg`` with "section.key=value" overrides applied (values parsed as YAML), e.g. from a
+    benchmark's ``--set mapping.iterations=20``; a malformed item is a ConfigError."""
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not (sep and dot and section and name):
+            raise ConfigError(f"override {item!r}: expected SECTION.KEY=VALUE")
+        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+    return cfg

@@ -134,9 +134,9 @@ class Mapper:
 
     @last_keyframe.setter
     def last_keyframe(self, kf: KeyframeInput) -> None:
-        depth = sanitize_depth(kf.depth, self.cfg.render.far)
-        self._last_keyframe = KeyframeInput(kf.index, kf.color, depth, kf.pose, kf.sem_prob, kf.sem_fused)
-        vv, uu = np.nonzero(depth > 0)
+        """``kf.depth`` must be sanitised (0 = invalid), as add_keyframe and saved states have it."""
+        self._last_keyframe = kf
+        vv, uu = np.nonzero(kf.depth > 0)
         self._last_valid = (uu, vv)  # its valid-depth pixels, found once rather than per BA iteration
 
     def _check(self, kf: KeyframeInput) -> tuple[np.ndarray, np.ndarray]:

@@ -181,6 +181,11 @@ def _image_msg(pixels: np.ndarray, stamp_ns: int, frame_id: str, encoding: str) 
                  data=_to_array("B", pixels.view(np.uint8), np.uint8))
 
 
+def labels_to_image(labels: np.ndarray, stamp_ns: int = 0, frame_id: str = "") -> Image:
+    """[H,W] integer class ids (0..65535) -> 16UC1 sensor_msgs/Image."""
+    return _image_msg(np.ascontiguousarray(labels, dtype=np.uint16), stamp_ns, frame_id, "16UC1")
+
+
 def image_to_depth(msg: Image) -> np.ndarray:
     """16UC1 (millimetres) or 32FC1 (metres) sensor_msgs/Image -> new [H, W] float32 metres,
     invalid pixels (0, NaN, inf, negative) 0."""

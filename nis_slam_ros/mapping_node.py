@@ -39,7 +39,6 @@ so services and timers are answered while the worker optimises.
 
 from __future__ import annotations
 
-import array
 import io
 import json
 import os
@@ -556,7 +555,7 @@ class MappingNode(Node):
         color = np.clip(np.round(view.color * 255.0), 0, 255).astype(np.uint8)
         response.color = cv.rgb_to_image(color, stamp, cv.MAP_FRAME)
         response.depth = cv.depth_to_image(view.depth, stamp, cv.MAP_FRAME)
-        response.labels = _labels_image(view.labels, stamp, cv.MAP_FRAME)
+        response.labels = cv.labels_to_image(view.labels, stamp, cv.MAP_FRAME)
         response.success = True
         response.message = (f"{cam.width}x{cam.height} view of map v{self.view_model_version} rendered in "
                             f"{seconds:.2f} s, {100.0 * view.hit.mean():.1f} % of the pixels on a surface")
@@ -621,15 +620,6 @@ class MappingNode(Node):
             self.get_logger().info(
                 f"{e.get('keyframes_mapped', 0)} keyframes mapped of {e.get('received', 0)} messages, {queued} queued, "
                 f"map v{self.published_version}, drops {counts['drops']}, step {self.step_time.report()}")
-
-
-def _labels_image(labels: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
-    """[H,W] integer class ids (0..65535) -> 16UC1 sensor_msgs/Image."""
-    pixels = np.ascontiguousarray(labels, dtype=np.uint16)
-    h, w = pixels.shape
-    return Image(header=cv.make_header(stamp_ns, frame_id), height=h, width=w, encoding="16UC1",
-                 is_bigendian=int(sys.byteorder == "big"), step=2 * w,
-                 data=array.array("B", pixels.tobytes()))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,3 +54,13 @@ def test_missing_and_invalid_files(tmp_path):
     bad.write_text("tracking: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+def test_apply_overrides():
+    from nis_slam_core.config import ConfigError, SlamConfig, apply_overrides
+
+    cfg = apply_overrides(SlamConfig(), ["mapping.iterations=20", "render.far=6.5"])
+    assert (cfg.mapping.iterations, cfg.render.far) == (20, 6.5)
+    for bad in ("mapping.iterations", "iterations=3", "mapping.nope=1"):
+        with pytest.raises(ConfigError):
+            apply_overrides(SlamConfig(), [bad])
