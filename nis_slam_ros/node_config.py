@@ -129,7 +129,12 @@ class TrackingNodeConfig(NodeCommon):
     initial_pose: str = ""  # first frame's camera-to-world pose "tx ty tz qx qy qz qw" (m); "" = identity
     sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
     sync_queue_size: int = 10  # messages per input topic waiting for their partners
-    frame_queue_size: int = 30  # synchronised frames waiting for tracking (or the first map)
+    frame_queue_size: int = 30  # synchronised frames waiting for tracking (or for the map)
+    # Keyframes this node sent that the map it tracks against may still lack. 0 = like the
+    # offline Slam (and NICE-SLAM's strict sync): the frame after a keyframe waits for the map
+    # that contains it, so tracking never runs ahead into space the map has not seen; -1 = no limit.
+    max_keyframes_ahead: int = 0
+    map_wait_timeout: float = 10.0  # seconds a frame waits for that map before tracking goes on without it
     path_period: float = 1.0  # seconds between /nis_slam/path messages
     path_max_length: int = 10000  # poses in /nis_slam/path (the newest)
 
@@ -214,7 +219,7 @@ def _validate(cfg: NodeCommon) -> None:
         if not topic.name or topic.depth < 1:
             raise ConfigError(f"topics.{name}: needs a name and depth >= 1, got {topic}")
     checks = {
-        "queue_size": 1, "sync_queue_size": 1, "frame_queue_size": 1, "path_max_length": 1,
+        "queue_size": 1, "sync_queue_size": 1, "frame_queue_size": 1, "path_max_length": 1, "max_keyframes_ahead": -1,
         "keyframe_queue_size": 1, "checkpoint_every": 1, "render_max_pixels": 1, "input_height": 0, "input_width": 0,
     }
     for name, least in checks.items():
@@ -223,7 +228,7 @@ def _validate(cfg: NodeCommon) -> None:
     for name in ("sync_slop", "mesh_voxel_size"):
         if hasattr(cfg, name) and getattr(cfg, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
-    for name in ("path_period", "mesh_period"):
+    for name in ("path_period", "mesh_period", "map_wait_timeout"):
         if hasattr(cfg, name) and not getattr(cfg, name) > 0:
             raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
     if isinstance(cfg, TrackingNodeConfig):

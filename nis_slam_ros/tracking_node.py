@@ -10,6 +10,12 @@ the worker thread, which does what :class:`nis_slam_core.slam.Slam` does on the 
 
 * the first frame gets the start pose (``initial_pose``, default identity) and becomes the first keyframe; until the
   mapping node's first map arrives later frames wait in the queue (never blocking a callback);
+* tracking never runs more than ``max_keyframes_ahead`` keyframes ahead of the map it tracks
+  against (default 0: the frame after a keyframe waits for the map that contains it, as the
+  offline Slam does). A map contains the keyframes its /nis_slam/keyframe_poses lists (or any
+  keyframe older than those: the mapper maps in order, so one it dropped never holds tracking
+  up). After ``map_wait_timeout`` s without that map (mapping node down or stuck) tracking goes
+  on against the map it has, until a newer map catches up;
 * every later frame is tracked (:class:`~nis_slam_core.tracking.Tracker`) against the newest
   map received on /nis_slam/map_update (newest version wins), and every
   ``slam.mapping.keyframe_every``-th tracked frame is published on /nis_slam/keyframe
@@ -111,6 +117,9 @@ class TrackingNode(Node):
         self.keyframe_sent = False
         self.last_kf: int | None = None
         self.last_keyframe_index = -1
+        self.unmapped: deque[int] = deque()  # keyframes sent that no applied map contains yet
+        self.poses_newest_kf: tuple[int, int] | None = None  # (map version, its newest keyframe)
+        self.map_stalled = False  # map_wait_timeout passed: track without waiting for the map
         self.next_index = 0
         self.start_pose = initial_pose(cfg)
         self.last_pose: np.ndarray | None = None
@@ -174,8 +183,9 @@ class TrackingNode(Node):
         with self.cond:
             if len(self.frames) >= self.cfg.frame_queue_size:
                 _, old = self.frames.popleft()
-                if self._waiting_for_map():
-                    self.counter.drop("waiting_for_map", f"no map from the mapping node yet and {len(self.frames) + 1} "
+                if self._map_behind():
+                    self.counter.drop("waiting_for_map", f"waiting for the mapping node's map of keyframe "
+                                      f"{self.unmapped[-1] if self.unmapped else 0} and {len(self.frames) + 1} "
                                       f"frames queued: frame @ {old.stamp_ns} ns dropped")
                 else:
                     self.counter.drop("queue_overflow", f"tracking slower than the input: {len(self.frames) + 1} "
@@ -197,8 +207,15 @@ class TrackingNode(Node):
             self.cond.notify()
 
     # ------------------------------------------------------------------ worker
-    def _waiting_for_map(self) -> bool:
-        return self.keyframe_sent and not self.have_map
+    def _map_behind(self) -> bool:
+        """Whether the next frame must wait for a newer map (the first, or one containing
+        enough of the keyframes sent; see the module docstring)."""
+        if not self.keyframe_sent:
+            return False
+        if not self.have_map:
+            return True
+        limit = self.cfg.max_keyframes_ahead
+        return not self.map_stalled and 0 <= limit < len(self.unmapped)
 
     def _step(self) -> None:
         with self.cond:
@@ -219,12 +236,14 @@ class TrackingNode(Node):
                     if len(msg.frame_indices):
                         self._apply_poses(msg)
         with self.cond:
-            idle = not self.frames or self._waiting_for_map()
+            behind = self._map_behind()
+            if behind and self.frames:
+                behind = not self._map_wait_expired()
+            idle = not self.frames or behind
             if idle:
-                if self._waiting_for_map() and self.waiting_since is None:
-                    self.waiting_since = time.monotonic()
                 self.cond.wait(0.1)
             else:
+                self.waiting_since = None
                 received, frame = self.frames.popleft()
             self.busy = not idle
         if idle:
@@ -241,6 +260,36 @@ class TrackingNode(Node):
                 self.counter.drop(drop.reason, str(drop))
             self._maybe_publish_path()
 
+    def _map_wait_expired(self) -> bool:
+        """A frame is waiting for the map: start the clock, or give up waiting after
+        ``map_wait_timeout`` s (not for the first map: there is nothing to track against)."""
+        now = time.monotonic()
+        if self.waiting_since is None:
+            self.waiting_since = now
+        if not self.have_map or now - self.waiting_since < self.cfg.map_wait_timeout:
+            return False
+        self.map_stalled = True
+        self.counter.note("map_wait_timeout", f"no map with keyframe {self.unmapped[-1]} after "
+                          f"{self.cfg.map_wait_timeout:.1f} s (mapping node down or slow): tracking goes on against "
+                          f"map v{self.tracker.map_version}")
+        return True
+
+    def _confirm_mapped(self) -> None:
+        """Drop the keyframes the applied map contains from ``unmapped``."""
+        if self.poses_newest_kf is None or self.tracker is None:
+            return
+        version, newest = self.poses_newest_kf
+        if self.tracker.map_version < version:
+            return  # the poses of a map that has not been applied yet
+        with self.cond:  # _enqueue reads it
+            n = len(self.unmapped)
+            while self.unmapped and self.unmapped[0] <= newest:
+                self.unmapped.popleft()
+            caught_up = len(self.unmapped) < n
+        if caught_up and self.map_stalled:
+            self.map_stalled = False
+            self.get_logger().info(f"map v{version} caught up with keyframe {newest}: tracking waits for the map again")
+
     def _apply_map(self, msg: MapUpdate) -> None:
         if msg.version <= max(self.tracker.map_version, self.map_floor):
             self.counter.count("map_updates_stale")
@@ -252,6 +301,7 @@ class TrackingNode(Node):
             self.counter.drop("bad_map_update", f"map v{msg.version}: {exc} (same slam.* config on every node?)")
             return
         self.counter.count("map_updates_applied")
+        self._confirm_mapped()
         if not self.have_map:
             waited = time.monotonic() - self.waiting_since if self.waiting_since is not None else 0.0
             self.get_logger().info(f"map v{msg.version} received (waited {waited:.1f} s, {len(self.frames)} frames "
@@ -275,6 +325,9 @@ class TrackingNode(Node):
                 self.tracker.correct_last_pose(delta @ self.tracker.prev)
             self.path.set_keyframe(index, pose)
         self.keyframe_poses_version = msg.map_version
+        if poses:
+            self.poses_newest_kf = (msg.map_version, max(poses))
+            self._confirm_mapped()
         self.path_dirty = True
 
     def _reset(self, version: int) -> None:
@@ -293,6 +346,10 @@ class TrackingNode(Node):
         self.known_keyframes.clear()
         self.keyframe_sent = False
         self.last_kf = None
+        with self.cond:
+            self.unmapped.clear()
+        self.poses_newest_kf = None
+        self.map_stalled = False
         self.path_dirty = True
         self.counter.count("resets")
         self.get_logger().info(f"map reset by the mapping node (v{version}): the next frame starts a new map")
@@ -384,6 +441,8 @@ class TrackingNode(Node):
             except FrameError as exc:
                 raise Drop("bad_frame", f"frame @ {frame.stamp_ns} ns: {exc}") from None
             pose, tracked = res.pose, res.ok
+            if 0 <= self.cfg.max_keyframes_ahead < len(self.unmapped):  # only after map_wait_timeout
+                self.counter.count("tracked_ahead_of_map")
             if not tracked:
                 self.counter.note("lost", f"tracking lost at frame {index} @ {frame.stamp_ns} ns: residual "
                                   f"{res.residual:.3f} m over {res.valid_pixels} valid pixels (pose still published)")
@@ -394,6 +453,8 @@ class TrackingNode(Node):
             self.path.set_keyframe(index, pose)
             self.last_kf = index
             self.keyframe_sent = True
+            with self.cond:
+                self.unmapped.append(index)
             self.counter.count("keyframes_sent")
             self.last_keyframe_index = index
         elif sem is not None and tracked and self.slam_cfg.semantic.fusion:
@@ -461,7 +522,8 @@ class TrackingNode(Node):
 
     def _publish_status(self) -> None:
         with self.cond:
-            queued, busy, waiting = len(self.frames), self.busy, self._waiting_for_map()
+            queued, busy, waiting = len(self.frames), self.busy, self._map_behind()
+            unmapped = len(self.unmapped)
             pending = (self.pending_map is not None and self.tracker is not None) or bool(self.pending_poses)
         with self.sync_lock:
             sync = self.sync.stats()
@@ -470,7 +532,7 @@ class TrackingNode(Node):
             "queued": queued, "waiting_for_map": waiting, "idle": not (busy or queued or pending),
             "map_version": self.tracker.map_version if self.have_map else -1,
             "keyframe_poses_version": self.keyframe_poses_version,
-            "last_keyframe_index": self.last_keyframe_index,
+            "last_keyframe_index": self.last_keyframe_index, "unmapped_keyframes": unmapped,
             "latency": self.latency.report(), "tracking_step": self.step_time.report(),
             "sync": {k: sync[k] for k in ("received", "matched", "queued")},
             # the mapping node listens and, with segmentation, the segmentation node is matched

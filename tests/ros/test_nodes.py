@@ -268,7 +268,8 @@ def segmenter(tmp_path_factory):
 def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     seq, bag_dir, stamps = scene_bag
     prefix = f"/nis_test_{os.getpid()}_a"
-    params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4)
+    params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4,
+                          tracking={"map_wait_timeout": 60.0})  # never gives up on a slow (loaded) mapper
     out = tmp_path / "run"
     events = tmp_path / "events.jsonl"
     t0 = time.monotonic()
@@ -311,6 +312,8 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     assert summary["ok"] is True and set(summary["exit_codes"].values()) == {0}
     trk, seg, mp = summary["tracking_node"], summary["segmentation_node"], summary["mapping_node"]
     assert trk["events"]["poses"] == N_FRAMES and trk["drops"] == {}, trk
+    # max_keyframes_ahead 0: every frame was tracked against a map holding its keyframe
+    assert "tracked_ahead_of_map" not in trk["events"] and "map_wait_timeout" not in trk["events"], trk
     assert seg["events"]["published"] == N_FRAMES and seg["drops"] == {}, seg
     assert mp["keyframes"] == trk["events"]["keyframes_sent"] >= 2
     assert mp["events"]["semantic_frames"] == trk["events"]["semantic_frames_sent"] > 0
@@ -342,7 +345,8 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
     prefix = f"/nis_test_{os.getpid()}_b"
     ckpt = tmp_path / "checkpoints"
     params = write_params(tmp_path / "params.yaml", prefix, segmentation=None, queue=N_FRAMES + 4,
-                          mapping={"checkpoint_dir": str(ckpt)}, slam={"mapping": {"keyframe_every": 2}})
+                          mapping={"checkpoint_dir": str(ckpt)}, slam={"mapping": {"keyframe_every": 2}},
+                          tracking={"map_wait_timeout": 3.0})
     events = tmp_path / "events.jsonl"
     with Children(tmp_path, env_for(domain_id(2))) as kids:
         kids.start("probe", probe_cmd(prefix, events, 170))
@@ -398,6 +402,8 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
     assert resumed["map_version"] > before["map_version"]
     trk = latest_status(got, "tracking_node")
     assert trk["drops"] == {} and trk["events"]["poses"] == N_FRAMES
+    # while the mapper was down tracking stopped waiting for its map (after map_wait_timeout)
+    assert trk["events"]["map_wait_timeout"] >= 1 and trk["events"]["tracked_ahead_of_map"] >= 2, trk
     err = ate_cm(poses, seq)
     assert err < ATE_BOUND_CM, err
     print(json.dumps({"poses_while_mapper_down": len(during), "resumed_from_version": resumed["resumed_from"],
