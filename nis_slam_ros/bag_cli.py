@@ -27,6 +27,7 @@ import threading
 from rosbags.rosbag2 import ReaderError, WriterError
 
 from . import bag
+from .node_runtime import exit_with_parent
 
 log = logging.getLogger("nis_slam_bag")
 
@@ -108,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                      report.bag, report.seconds, report.frames_per_second)
         elif args.command == "play":
             bag.stop_on_signals(stop)
+            exit_with_parent()
             report = bag.play_bag(args.bag, rate=args.rate, start_offset=args.start_offset, duration=args.duration,
                                   loop=args.loop, topics=args.topics,
                                   wait_for_subscribers=args.wait_for_subscribers,
@@ -118,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                      report.lateness_ms_max)
         elif args.command == "record":
             bag.stop_on_signals(stop)
+            exit_with_parent()
             report = bag.record_bag(
                 args.bag, args.topics, duration=args.duration, storage=args.storage,
                 max_messages=args.max_messages, stop=stop,

@@ -11,6 +11,8 @@ subscribers), waits for the nodes to work off their queues, then calls the save 
 ``DIR`` receives ``trajectory.txt`` (TUM), ``keyframes.txt``, ``mesh.ply``,
 ``semantic_mesh.ply`` and ``map.npz``, and stops every process (SIGINT, then SIGTERM and
 SIGKILL after deadlines). Prints one JSON summary line on stdout (also ``DIR/summary.json``).
+Should the launcher itself be killed (even SIGKILL), its children get SIGTERM from the kernel
+(:func:`nis_slam_ros.node_runtime.exit_with_parent`) and stop too.
 
 The params file is a standard ROS 2 params file (``launch_scripts/params.yaml``); the
 launcher adds one of its own after it (``DIR/launch_overrides.yaml``) that points the mapping
@@ -45,6 +47,7 @@ from .node_config import (
     read_params_file,
     write_params_file,
 )
+from .node_runtime import PARENT_PID_ENV
 
 log = logging.getLogger("nis_slam_launch")
 
@@ -101,6 +104,7 @@ class Launcher:
         self.env = dds.dds_environ(domain_id=args.domain_id)
         self.env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), self.env.get("PYTHONPATH", "")) if p)
         self.env["PYTHONUNBUFFERED"] = "1"
+        self.env[PARENT_PID_ENV] = str(os.getpid())  # children stop if this process dies (even SIGKILL)
         self.rclpy = None
         self.node = None
 

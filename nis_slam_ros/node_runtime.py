@@ -8,8 +8,10 @@ thread per node, so the executor keeps servicing subscriptions, services and tim
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -128,6 +130,25 @@ class Worker:
         return not self.thread.is_alive()
 
 
+PARENT_PID_ENV = "NIS_SLAM_PARENT_PID"  # set by nis-slam-launch for the processes it starts
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def exit_with_parent() -> None:
+    """When started by ``nis-slam-launch`` (``NIS_SLAM_PARENT_PID`` set): have the kernel send
+    this process SIGTERM when the launcher dies, even by SIGKILL, so no node is orphaned.
+    Call after the SIGTERM handler is installed. Linux only; elsewhere a no-op."""
+    parent = os.environ.get(PARENT_PID_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+        log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d): this process outlives its launcher", ctypes.get_errno())
+        return
+    if str(os.getppid()) != parent:  # the launcher died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def set_threads(n: int) -> None:
     """torch intra-op threads (and inter-op where still allowed) of this process."""
     import torch
@@ -163,6 +184,7 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    exit_with_parent()
     node = None
     status = 0
     try:

@@ -8,6 +8,7 @@ and a subscriber, each its own OS process, on a tiny synthetic scene (80x60 pixe
 * ``test_mapping_node_killed_and_resumed``: the mapping node is SIGKILLed mid-run; the
   tracking node keeps publishing poses against its last map; a new mapping node resumes from
   the checkpoint and the run finishes with a pose for every frame.
+* ``test_launcher_killed_leaves_no_orphans``: a SIGKILLed launcher takes its nodes with it.
 * ``nis_slam.launch.py`` (for ``ros2 launch``) builds the same processes (stub ``launch``
   modules: there is no ROS launch install here).
 
@@ -430,6 +431,29 @@ def test_launcher_fails_clearly(tmp_path, scene_bag):
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["ok"] is False and summary["exit_codes"] == {"tracking_node": 0, "mapping_node": 2}
     assert "label map file not found" in (tmp_path / "b" / "logs" / "mapping_node.log").read_text()
+
+
+def test_launcher_killed_leaves_no_orphans(tmp_path, scene_bag):
+    """SIGKILL the launcher mid-run: the kernel stops the nodes and the player it started
+    (PR_SET_PDEATHSIG via NIS_SLAM_PARENT_PID), so nothing keeps running."""
+    import psutil
+
+    _, bag_dir, _ = scene_bag
+    params = write_params(tmp_path / "params.yaml", f"/nis_test_{os.getpid()}_k", segmentation=None, queue=4)
+    with Children(tmp_path, env_for(domain_id(5))) as kids:
+        launcher = kids.start("launcher", [
+            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(tmp_path / "run"),
+            "--params", str(params), "--rate", "0.1", "--domain-id", str(domain_id(5))])
+        wait_for("player started", lambda: "started player" in kids.log("launcher"), 90, kids)
+        children = psutil.Process(launcher.pid).children()
+        names = sorted(" ".join(c.cmdline()[2:3]) for c in children)
+        assert names == ["nis_slam_ros.bag_cli", "nis_slam_ros.mapping_node", "nis_slam_ros.tracking_node"], names
+        launcher.kill()
+        assert launcher.wait(timeout=10) == -signal.SIGKILL
+        gone, alive = psutil.wait_procs(children, timeout=30)
+        for orphan in alive:  # do not leave them running when the test fails
+            orphan.kill()
+        assert not alive, [(p.pid, p.cmdline()) for p in alive]
 
 
 def test_params_files_map_onto_the_typed_configs(tmp_path):
