@@ -130,6 +130,9 @@ class TrackingNodeConfig(NodeCommon):
     sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
     sync_queue_size: int = 10  # messages per input topic waiting for their partners
     frame_queue_size: int = 30  # synchronised frames waiting for tracking (or for the map)
+    # A full frame queue drops every other frame ("thin": what is tracked stays evenly spaced,
+    # never a long run of missing frames) or the oldest one ("oldest").
+    queue_overflow: Literal["thin", "oldest"] = "thin"
     # Keyframes this node sent that the map it tracks against may still lack. 0 = like the
     # offline Slam (and NICE-SLAM's strict sync): the frame after a keyframe waits for the map
     # that contains it, so tracking never runs ahead into space the map has not seen; -1 = no limit.

@@ -5,8 +5,9 @@
 Inputs (names and QoS in ``topics.*``): colour and registered depth images (16UC1 mm or 32FC1
 m), the colour camera info and, with ``use_segmentation``, /nis_slam/segmentation. They are
 matched by stamp (:class:`~nis_slam_ros.sync.ApproximateTimeSync`, bounded queues); every
-matched frame is queued (at most ``frame_queue_size``, the oldest dropped and counted) for
-the worker thread, which does what :class:`nis_slam_core.slam.Slam` does on the tracking side:
+matched frame is queued (at most ``frame_queue_size``; when full, every other queued frame is
+dropped and counted, see ``queue_overflow``) for the worker thread, which does what
+:class:`nis_slam_core.slam.Slam` does on the tracking side:
 
 * the first frame gets the start pose (``initial_pose``, default identity) and becomes the first keyframe; until the
   mapping node's first map arrives later frames wait in the queue (never blocking a callback);
@@ -182,16 +183,29 @@ class TrackingNode(Node):
         self.counter.count("frames_synced")
         with self.cond:
             if len(self.frames) >= self.cfg.frame_queue_size:
-                _, old = self.frames.popleft()
-                if self._map_behind():
-                    self.counter.drop("waiting_for_map", f"waiting for the mapping node's map of keyframe "
-                                      f"{self.unmapped[-1] if self.unmapped else 0} and {len(self.frames) + 1} "
-                                      f"frames queued: frame @ {old.stamp_ns} ns dropped")
-                else:
-                    self.counter.drop("queue_overflow", f"tracking slower than the input: {len(self.frames) + 1} "
-                                      f"frames queued, frame @ {old.stamp_ns} ns dropped")
+                self._overflow()
             self.frames.append((time.monotonic(), frame))
             self.cond.notify()
+
+    def _overflow(self) -> None:
+        """The frame queue is full (lock: cond). "thin": drop every other queued frame, so the
+        frames tracked stay evenly spaced (a run of consecutive drops is a jump that can take
+        the camera out of the tracker's reach); "oldest": drop the oldest one."""
+        queued = len(self.frames)
+        if self.cfg.queue_overflow == "thin" and queued >= 2:
+            frames = list(self.frames)
+            self.frames = deque(frames[1::2])
+            dropped = frames[0::2]
+        else:
+            dropped = [self.frames.popleft()]
+        what = (f"{len(dropped)} of {queued} queued frames dropped ({self.cfg.queue_overflow}), "
+                f"{dropped[0][1].stamp_ns} .. {dropped[-1][1].stamp_ns} ns")
+        if self._map_behind():
+            keyframe = self.unmapped[-1] if self.unmapped else 0
+            self.counter.drop("waiting_for_map", f"waiting for the mapping node's map of keyframe {keyframe}: {what}",
+                              len(dropped))
+        else:
+            self.counter.drop("queue_overflow", f"tracking slower than the input: {what}", len(dropped))
 
     def _on_map(self, msg: MapUpdate) -> None:
         self.counter.count("map_updates_received")

@@ -495,6 +495,27 @@ def test_params_files_map_onto_the_typed_configs(tmp_path):
         config_from_params_file(tmp_path / "bad.yaml", "mapping_node")
 
 
+@pytest.mark.parametrize("policy", ["thin", "oldest"])
+def test_full_frame_queue_drops_evenly(policy):
+    """The tracking node's full frame queue: "thin" drops every other frame (what is tracked
+    stays evenly spaced), "oldest" the oldest; each drop counted under its reason."""
+    import logging
+    from collections import deque
+
+    from nis_slam_ros.node_config import TrackingNodeConfig
+    from nis_slam_ros.node_runtime import DropCounter
+    from nis_slam_ros.sync import SyncedFrame
+    from nis_slam_ros.tracking_node import TrackingNode
+
+    node = types.SimpleNamespace(cfg=TrackingNodeConfig(queue_overflow=policy), unmapped=deque([5]),
+                                 counter=DropCounter(logging.getLogger("test")), _map_behind=lambda: True,
+                                 frames=deque((0.0, SyncedFrame(stamp, {}, {})) for stamp in range(10)))
+    TrackingNode._overflow(node)
+    left = [f.stamp_ns for _, f in node.frames]
+    assert left == ([1, 3, 5, 7, 9] if policy == "thin" else list(range(1, 10)))
+    assert node.counter.snapshot()["drops"] == {"waiting_for_map": 10 - len(left)}
+
+
 def test_mapper_state_round_trip(tmp_path, scene_bag):
     """The mapping node's checkpoint restores the map, Adam moments, ray database and poses;
     a broken file or another map layout is refused with a clear error."""
