@@ -207,6 +207,7 @@ class Slam:
         self.semantic_size = semantic_size(camera, cfg.semantic.downsample)
         self.dropped = 0
         self.lost = 0
+        self.relocalised = 0
 
     def process(self, index: int, color: np.ndarray, depth: np.ndarray, semantics: Semantics2D | None = None,
                 gt_pose: np.ndarray | None = None) -> FrameResult | None:
@@ -231,6 +232,9 @@ class Slam:
                 log.warning("%s; dropped (%d dropped)", exc, self.dropped)
                 return None
             pose, tracked = res.pose, res.ok
+            if res.relocalised:
+                self.relocalised += 1
+                log.info("frame %d: re-localised (residual %.3f m)", index, res.residual)
             if not tracked:
                 self.lost += 1
                 log.warning("frame %d: tracking lost (residual %.3f m, %d valid px); %d lost so far",

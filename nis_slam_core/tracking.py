@@ -19,8 +19,11 @@ different process from the mapper. Every frame starts from the constant-velocity
 
 A frame whose residual (median depth error of rendered rays for "render", median
 point-to-surface distance for the SDF modes) or valid-pixel count is out of bounds is re-tracked
-from the last good pose without the velocity prior; if that fails too it is reported as lost
-and the motion model is reset.
+from the last good pose without the velocity prior; if that fails too the camera is searched
+for around the last good pose (:meth:`Tracker.relocalise`: a grid of positions scored by the
+SDF fit, the best refined; a jump or a gap in the input moves it far outside the
+Levenberg-Marquardt basin of about one truncation), and only then reported as lost, with the
+motion model reset.
 """
 
 from __future__ import annotations
@@ -57,7 +60,8 @@ class TrackResult:
     ok: bool
     residual: float
     valid_pixels: int
-    recovered: bool = False
+    recovered: bool = False  # tracked only from the last good pose (no velocity prior)
+    relocalised: bool = False  # tracked only after the search around the last good pose
 
 
 @dataclass
@@ -257,6 +261,43 @@ class Tracker:
                 lam *= 8
         return pose.numpy(), fit.dist
 
+    def relocalise(self, pts: torch.Tensor, iterations: int) -> tuple[np.ndarray, float] | None:
+        """Search for the camera around the last good pose (its orientation kept): positions on
+        a cubic grid of ``relocalise_step`` m within ``relocalise_radius`` m, each scored by the
+        robust SDF cost of up to 128 of the points pts [N,3] (one batched forward), the
+        ``relocalise_candidates`` cheapest refined by ``iterations`` Levenberg-Marquardt steps
+        on all points. Returns (pose [4,4], median point-to-surface distance m) of the best
+        refined candidate, or None when the search is off."""
+        t, trunc = self.cfg.tracking, self.cfg.model.truncation
+        if t.relocalise_radius <= 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1:
+            return None
+        k = int(t.relocalise_radius / t.relocalise_step)
+        axis = torch.arange(-k, k + 1, dtype=torch.float64) * t.relocalise_step
+        grid = torch.cartesian_prod(axis, axis, axis)
+        offsets = grid[grid.norm(dim=1) <= t.relocalise_radius + 1e-9]  # [K,3] world metres
+        sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].double()
+        base = torch.from_numpy(np.asarray(self.prev, np.float64))
+        q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets[:, None]  # [K,m,3]
+        lo, hi = self.model.bounds
+        flat = q.reshape(-1, 3).float()
+        inside = ((flat >= lo) & (flat <= hi)).all(dim=1)
+        dist = torch.full((len(flat),), trunc, dtype=torch.float64)
+        with torch.no_grad():
+            s = self.model.sdf(flat[inside]).double() if bool(inside.any()) else torch.zeros(0, dtype=torch.float64)
+        band = torch.isfinite(s) & (s.abs() < self.surface_band)
+        dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
+        weight = (1.0 / sub[:, 2] ** 2)[None]
+        cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(dim=1)  # [K]
+        best: tuple[np.ndarray, float] | None = None
+        for i in torch.argsort(cost)[: t.relocalise_candidates].tolist():
+            init = self.prev.copy()
+            init[:3, 3] += offsets[i].numpy()
+            pose, d = self.align_surface(init, pts, iterations)
+            res = float(d.median())
+            if best is None or res < best[1]:
+                best = (pose, res)
+        return best
+
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
         return float(self._surface_fit(torch.from_numpy(np.asarray(pose, np.float64)), pts, graph=False).dist.median())
@@ -309,14 +350,27 @@ class Tracker:
                 return pose, self.surface_residual(pose, pts)
 
         pose, res = estimate(self.initial_guess(), 1)
-        recovered = False
+        recovered = relocalised = False
         if res > limit and self.prev2 is not None:
             pose_b, res_b = estimate(self.prev, 2)
             if res_b < res:
                 pose, res, recovered = pose_b, res_b, True
+        if res > limit:
+            pts_r = pts if t.method != "render" else self.surface_points(d, confidence)
+            found = self.relocalise(pts_r, 2 * t.sdf_iterations)
+            if found is not None and found[1] <= self.max_surface_residual * self.cfg.model.truncation:
+                pose_c = found[0]
+                if t.method != "sdf":  # the mode's own estimate and residual from there
+                    pose_c, res_c = estimate(pose_c, 1)
+                else:
+                    res_c = found[1]
+                if res_c < res:
+                    pose, res, relocalised = pose_c, res_c, True
         ok = res <= limit
         if ok:
             self.set_pose(pose)
+            if relocalised:
+                self.prev2 = None  # the velocity across a jump means nothing
         else:  # lost: keep the last good pose, drop the velocity prior
             self.prev2 = None
-        return TrackResult(pose, ok, res, n_valid, recovered)
+        return TrackResult(pose, ok, res, n_valid, recovered, relocalised)

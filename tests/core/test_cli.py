@@ -64,3 +64,41 @@ def test_eval_and_errors(scene, tmp_path, capsys):
     assert main(["eval"]) == 2
     assert main(["run", str(room), "--out", str(tmp_path / "o"), "--labels-dir", str(room / "labels"),
                  "--dataset", "tum"]) == 2
+
+
+def test_ctrl_c_still_writes_the_results(scene, tmp_path):
+    """SIGINT mid-run (Ctrl-C): exit 130 and the trajectory so far, checkpoint and meshes are
+    written, with ``interrupted`` in metrics.json."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    room, cfg = scene
+    out = tmp_path / "out"
+    log = tmp_path / "run.log"
+    repo = Path(__file__).resolve().parents[2]
+    env = os.environ | {"PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    with log.open("w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "nis_slam_core", "run", str(room), "--out", str(out),
+                                 "--config", str(cfg)], cwd=repo, env=env, stdout=f, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 240
+        def done() -> int:  # frames done, from tqdm's "| k/12 [" (it may skip counts)
+            return max((int(k) for k in re.findall(r"\| (\d+)/12 \[", log.read_text())), default=0)
+
+        while done() < 4:  # keyframes 0 and 4 mapped
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=120) == 130, log.read_text()
+    finally:
+        proc.kill()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interrupted"] is True and 4 <= metrics["frames"] < 12, metrics
+    assert len(read_tum_trajectory(out / "trajectory.txt")) == metrics["frames"]
+    for name in ("mesh.ply", "semantic_mesh.ply", "map.npz"):
+        assert (out / name).is_file(), name

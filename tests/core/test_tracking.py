@@ -104,6 +104,29 @@ def test_recovers_a_known_perturbation(room_map, method):
     assert t_err < 0.01 and r_err < 0.3, (t_err, r_err)
 
 
+@pytest.mark.parametrize("method", ["sdf", "sdf+render"])
+def test_relocalises_after_a_20cm_jump(room_map, method):
+    """A sudden 20 cm jump is far outside the local fits' reach (about one truncation, 5 cm):
+    the search around the last good pose finds the camera; without it the frame is lost."""
+    jumped = START @ camera_pose([0.12, -0.06, 0.15], [1.0, 2.0, -1.0])
+    assert pose_error(START, jumped)[0] > 0.19
+    f = room_frame(1, jumped)
+    tracker = tracker_for(room_map, method)
+    tracker.set_pose(START)
+    tracker.set_pose(START)  # a (zero) velocity prior: the recovery from the last pose runs first
+    res = tracker.track(f.color, f.depth)
+    assert res.ok and res.relocalised
+    t_err, r_err = pose_error(res.pose, jumped)
+    assert t_err < 0.01 and r_err < 0.5, (t_err, r_err)
+    assert tracker.prev2 is None  # no velocity across the jump
+    cfg, _ = room_map
+    off = Tracker(config_from_dict({"tracking": {"method": method, "relocalise_radius": 0.0}}, cfg), CAM, 2)
+    off.update_map(room_map[1].snapshot())
+    off.set_pose(START)
+    lost = off.track(f.color, f.depth)
+    assert not lost.ok and not lost.relocalised
+
+
 def test_sdf_tracking_is_deterministic(room_map):
     poses = []
     for _ in range(2):
