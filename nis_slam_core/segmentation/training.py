@@ -34,14 +34,14 @@ VOID = 255
 
 @dataclass
 class TrainConfig:
-    """Optimisation settings. Training stops at ``steps``, at ``cpu_budget_s`` seconds of this
-    process's CPU time (all threads together) or at ``wall_budget_s``, whichever comes first;
-    the cosine learning-rate schedule follows whichever is furthest along. CPU time, unlike
-    wall time, does not stretch when other processes share the cores."""
+    """Optimisation settings. Training stops at ``steps``, or earlier at ``cpu_budget_s`` seconds
+    of this process's CPU time (all threads together) or at ``wall_budget_s`` where these are
+    set; the cosine learning-rate schedule follows whichever is furthest along. Without budgets
+    (the default) a run is a fixed number of steps and so the same on any machine."""
 
     steps: int = 4000
-    cpu_budget_s: float = 840.0
-    wall_budget_s: float = 2400.0
+    cpu_budget_s: float | None = None
+    wall_budget_s: float | None = None
     batch_size: int = 8
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -248,7 +248,9 @@ def train(model: TinyMask2Former, images: np.ndarray, labels: np.ndarray, cfg: T
     step = 0
     for step in range(cfg.steps):
         wall, cpu = time.monotonic() - start, time.process_time() - cpu_start
-        progress = max(step / cfg.steps, cpu / cfg.cpu_budget_s, wall / cfg.wall_budget_s)
+        progress = max(
+            step / cfg.steps, cpu / (cfg.cpu_budget_s or math.inf), wall / (cfg.wall_budget_s or math.inf)
+        )
         if progress >= 1.0:
             break
         lr = cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * progress))

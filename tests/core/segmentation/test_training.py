@@ -112,3 +112,18 @@ def test_few_steps_lower_the_loss_and_export_runs(tmp_path):
     np.testing.assert_allclose(got_c, ref_c.numpy(), atol=1e-4)
     np.testing.assert_allclose(got_m, ref_m.numpy(), atol=1e-4)
     assert seg.segment(images[0]).labels.shape == (64, 64)
+
+
+def test_training_is_deterministic_without_budgets():
+    """No time budget by default: the same seed gives the same weights (the shipped model can be rerun)."""
+    torch.set_num_threads(1)
+    images, labels = toy_frames()
+    cfg = TrainConfig(steps=4, batch_size=2, warmup_steps=2, crop=(32, 32))
+    assert cfg.cpu_budget_s is None and cfg.wall_budget_s is None
+    weights = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        m = TinyMask2Former(SMALL)
+        assert train(m, images, labels, cfg).steps == 4
+        weights.append(m.state_dict())
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
