@@ -3,12 +3,12 @@
 
     .venv/bin/python benchmarks/bench_segmentation.py [--model models/nis_segmenter.onnx]
 
-Accuracy: mIoU and pixel accuracy on frames of synthetic scenes whose seeds the model never
-saw (generated into --scenes-dir if missing; checked against the training seeds in the
-model's scores JSON). Latency: ``OnnxSegmenter.segment`` (pre-processing, network,
-post-processing) on 320x240 and 640x480 images, network input at the model's default size.
-Wall-clock figures stretch when other processes share the cores (the load average is
-printed with them); ``cpu_ms`` is the process CPU time per frame, summed over threads.
+Accuracy: mIoU, pixel accuracy and per-class IoU against chance on frames of synthetic scenes
+whose seeds the model never saw (generated into --scenes-dir if missing; checked against the
+training seeds in the model's scores JSON). Latency: ``OnnxSegmenter.segment``
+(pre-processing, network, post-processing) on 320x240 and 640x480 images, network input at the
+model's default size. Wall-clock figures stretch when other processes share the cores (the load
+average is printed with them); ``cpu_ms`` is the process CPU time per frame, summed over threads.
 Prints its figures last as one JSON line.
 """
 
@@ -84,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     acc = evaluate(seg, frames)
     for name, c in acc["per_class"].items():
         print(f"  {name:10s} IoU {c['iou']:.3f}  (chance {c['chance_iou']:.3f}, {c['frequency'] * 100:.1f}% of pixels)")
+    ratio = {n: c["iou"] / c["chance_iou"] if c["chance_iou"] > 0 else float("inf") for n, c in acc["per_class"].items()}
     print(f"held-out: mIoU {acc['miou']:.3f}, pixel accuracy {acc['pixel_accuracy']:.3f} on {acc['frames']} frames")
 
     img320 = frames.images[0]
@@ -110,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
         "miou": round(acc["miou"], 4),
         "pixel_accuracy": round(acc["pixel_accuracy"], 4),
         "mean_class_accuracy": round(acc["mean_class_accuracy"], 4),
+        "per_class_iou": {n: c["iou"] for n, c in acc["per_class"].items()},
+        "per_class_chance_iou": {n: c["chance_iou"] for n, c in acc["per_class"].items()},
+        "min_iou_over_chance": round(min(ratio.values()), 2),
+        "classes_below_3x_chance": [n for n, r in ratio.items() if r < 3.0],
         "threads": a.threads,
         "latency_ms_320x240": lat["320x240"]["median_ms"],
         "latency_ms_640x480": lat["640x480"]["median_ms"],
