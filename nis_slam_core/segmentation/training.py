@@ -39,7 +39,7 @@ class TrainConfig:
     set; the cosine learning-rate schedule follows whichever is furthest along. Without budgets
     (the default) a run is a fixed number of steps and so the same on any machine."""
 
-    steps: int = 4000
+    steps: int = 3600
     cpu_budget_s: float | None = None
     wall_budget_s: float | None = None
     batch_size: int = 8
