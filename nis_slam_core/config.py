@@ -129,13 +129,17 @@ class TrackingConfig:
     sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
-    # Re-localisation when a frame cannot be tracked from the prediction nor the last good pose
-    # (a jump, a gap in the input): camera positions on a grid of relocalise_step metres within
-    # relocalise_radius metres of the last good one are scored by the SDF fit of a point subset,
-    # the relocalise_candidates best are refined by Levenberg-Marquardt. Radius 0 = off.
+    # Re-localisation when a frame cannot be tracked from the prediction nor the last good pose,
+    # or its residual is relocalise_factor x that of the recent good frames (a jump, a gap in the
+    # input): the ORB + PnP pose against the last well-tracked frame and, failing that, camera
+    # positions on a grid of relocalise_step metres within relocalise_radius metres of the last
+    # good one (scored by the SDF fit of a point subset, the relocalise_candidates best kept) are
+    # refined by Levenberg-Marquardt. Radius 0 and no features = off.
     relocalise_radius: float = 0.3
     relocalise_step: float = 0.04
     relocalise_candidates: int = 4
+    relocalise_factor: float = 3.0
+    relocalise_features: bool = True  # first try ORB + PnP against the last well-tracked frame
 
 
 @dataclass

@@ -231,6 +231,11 @@ class Slam:
                 self.dropped += 1
                 log.warning("%s; dropped (%d dropped)", exc, self.dropped)
                 return None
+            if res.valid_pixels < self.tracker.min_valid_pixels:
+                self.dropped += 1
+                log.warning("frame %d: %d valid depth pixels, dropped (%d dropped)", index, res.valid_pixels,
+                            self.dropped)
+                return None
             pose, tracked = res.pose, res.ok
             if res.relocalised:
                 self.relocalised += 1

@@ -19,11 +19,13 @@ different process from the mapper. Every frame starts from the constant-velocity
 
 A frame whose residual (median depth error of rendered rays for "render", median
 point-to-surface distance for the SDF modes) or valid-pixel count is out of bounds is re-tracked
-from the last good pose without the velocity prior; if that fails too the camera is searched
-for around the last good pose (:meth:`Tracker.relocalise`: a grid of positions scored by the
-SDF fit, the best refined; a jump or a gap in the input moves it far outside the
-Levenberg-Marquardt basin of about one truncation), and only then reported as lost, with the
-motion model reset.
+from the last good pose without the velocity prior. If the residual is still out of bounds, or
+``relocalise_factor`` times the typical residual of the recent good frames (a fit that slid
+along the walls into a wrong minimum: a jump or a gap in the input moves the camera far
+outside the Levenberg-Marquardt basin of about one truncation), the camera is searched for
+around the last good pose (:meth:`Tracker.relocalise`: a grid of positions scored by the SDF
+fit, the best refined), whose result replaces the fit when clearly better. Still out of
+bounds: reported as lost, with the motion model reset.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from .datasets.base import sanitize_depth
 from .geometry import Intrinsics
 from .mapping import FrameError
 from .model import ImplicitMap, MapSnapshot
+from .relocalisation import FeatureRelocaliser
 from .render import pixel_rays, render_rays, sample_depths
 
 
@@ -93,12 +96,18 @@ class Tracker:
     max_surface_residual = 0.5  # truncations: SDF modes' median point-to-surface distance limit
     surface_band = 0.9  # truncations: |sdf| at or above this carries no gradient (free space)
     converged = 3e-4  # LM stops when no twist component moves more (metres / radians)
+    relocalise_floor = 0.1  # truncations: residuals below this never trigger a re-localisation
+    relocalise_gain = 0.7  # a re-localised pose replaces the fit when its residual is this much smaller
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int):
         t = cfg.tracking
         if t.sdf_points < 16 or t.sdf_iterations < 1 or t.refine_iterations < 0 or t.sdf_huber <= 0:
             raise ValueError("tracking: need sdf_points >= 16, sdf_iterations >= 1, refine_iterations >= 0, "
                              f"sdf_huber > 0; got {t.sdf_points}, {t.sdf_iterations}, {t.refine_iterations}, {t.sdf_huber}")
+        if t.relocalise_radius < 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1 or t.relocalise_factor <= 1:
+            raise ValueError("tracking: need relocalise_radius >= 0, relocalise_step > 0, relocalise_candidates >= 1, "
+                             f"relocalise_factor > 1; got {t.relocalise_radius}, {t.relocalise_step}, "
+                             f"{t.relocalise_candidates}, {t.relocalise_factor}")
         self.cfg = cfg
         self.camera = camera
         self.n_classes = n_classes
@@ -108,6 +117,8 @@ class Tracker:
         self.map_version = -1
         self.prev: np.ndarray | None = None  # last good pose
         self.prev2: np.ndarray | None = None  # the one before, for constant velocity
+        self.typical_residual: float | None = None  # running mean over good frames (metres)
+        self.features = FeatureRelocaliser(camera) if t.relocalise_features else None
 
     def update_map(self, snap: MapSnapshot) -> bool:
         """Load a snapshot if it is newer than the current map (a new map box or layout gets a
@@ -261,16 +272,39 @@ class Tracker:
                 lam *= 8
         return pose.numpy(), fit.dist
 
-    def relocalise(self, pts: torch.Tensor, iterations: int) -> tuple[np.ndarray, float] | None:
-        """Search for the camera around the last good pose (its orientation kept): positions on
-        a cubic grid of ``relocalise_step`` m within ``relocalise_radius`` m, each scored by the
-        robust SDF cost of up to 128 of the points pts [N,3] (one batched forward), the
-        ``relocalise_candidates`` cheapest refined by ``iterations`` Levenberg-Marquardt steps
-        on all points. Returns (pose [4,4], median point-to-surface distance m) of the best
-        refined candidate, or None when the search is off."""
+    def relocalise(self, color: np.ndarray, pts: torch.Tensor, iterations: int,
+                   good: float) -> tuple[np.ndarray, float] | None:
+        """Find the camera far from where the local fits looked. First the ORB + PnP pose
+        against the last well-tracked frame (:class:`FeatureRelocaliser`); if that is missing
+        or its fit's residual is above ``good`` (metres), a search around the last good pose
+        (its orientation kept): positions on a cubic grid of ``relocalise_step`` m within
+        ``relocalise_radius`` m, each scored by the robust SDF cost of up to 128 of the points
+        pts [N,3] (one batched forward), the ``relocalise_candidates`` cheapest kept. Every
+        candidate is refined by ``iterations`` Levenberg-Marquardt steps on all points.
+        Returns (pose [4,4], median point-to-surface distance m) of the best, or None when
+        re-localisation is off or found nothing."""
+        t = self.cfg.tracking
+        best: tuple[np.ndarray, float] | None = None
+
+        def refine(init: np.ndarray) -> None:
+            nonlocal best
+            pose, d = self.align_surface(init, pts, iterations)
+            res = float(d.median())
+            if best is None or res < best[1]:
+                best = (pose, res)
+
+        located = self.features.locate(color) if self.features is not None else None
+        if located is not None:
+            refine(located[0])
+        if (best is None or best[1] > good) and t.relocalise_radius > 0:
+            for init in self._grid_candidates(pts):
+                refine(init)
+        return best
+
+    def _grid_candidates(self, pts: torch.Tensor) -> list[np.ndarray]:
+        """The ``relocalise_candidates`` best poses of the position grid around the last good
+        pose, by the robust SDF cost of up to 128 of the camera points pts [N,3]."""
         t, trunc = self.cfg.tracking, self.cfg.model.truncation
-        if t.relocalise_radius <= 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1:
-            return None
         k = int(t.relocalise_radius / t.relocalise_step)
         axis = torch.arange(-k, k + 1, dtype=torch.float64) * t.relocalise_step
         grid = torch.cartesian_prod(axis, axis, axis)
@@ -288,15 +322,12 @@ class Tracker:
         dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
         weight = (1.0 / sub[:, 2] ** 2)[None]
         cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(dim=1)  # [K]
-        best: tuple[np.ndarray, float] | None = None
+        out = []
         for i in torch.argsort(cost)[: t.relocalise_candidates].tolist():
             init = self.prev.copy()
             init[:3, 3] += offsets[i].numpy()
-            pose, d = self.align_surface(init, pts, iterations)
-            res = float(d.median())
-            if best is None or res < best[1]:
-                best = (pose, res)
-        return best
+            out.append(init)
+        return out
 
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
@@ -355,20 +386,27 @@ class Tracker:
             pose_b, res_b = estimate(self.prev, 2)
             if res_b < res:
                 pose, res, recovered = pose_b, res_b, True
-        if res > limit:
+        trunc = self.cfg.model.truncation
+        suspicious = (self.typical_residual is not None and res > self.relocalise_floor * trunc
+                      and res > t.relocalise_factor * self.typical_residual)
+        if res > limit or suspicious:
             pts_r = pts if t.method != "render" else self.surface_points(d, confidence)
-            found = self.relocalise(pts_r, 2 * t.sdf_iterations)
-            if found is not None and found[1] <= self.max_surface_residual * self.cfg.model.truncation:
+            typical = self.typical_residual if self.typical_residual is not None else limit
+            found = self.relocalise(color, pts_r, 2 * t.sdf_iterations, good=t.relocalise_factor * typical)
+            if found is not None and found[1] <= self.max_surface_residual * trunc:
                 pose_c = found[0]
                 if t.method != "sdf":  # the mode's own estimate and residual from there
                     pose_c, res_c = estimate(pose_c, 1)
                 else:
                     res_c = found[1]
-                if res_c < res:
+                if res_c < self.relocalise_gain * res:
                     pose, res, relocalised = pose_c, res_c, True
         ok = res <= limit
         if ok:
             self.set_pose(pose)
+            self.typical_residual = res if self.typical_residual is None else 0.9 * self.typical_residual + 0.1 * res
+            if self.features is not None:
+                self.features.remember(color, d, pose)
             if relocalised:
                 self.prev2 = None  # the velocity across a jump means nothing
         else:  # lost: keep the last good pose, drop the velocity prior

@@ -454,6 +454,8 @@ class TrackingNode(Node):
                 res = self.tracker.track(color, depth, None if sem is None else sem.confidence)
             except FrameError as exc:
                 raise Drop("bad_frame", f"frame @ {frame.stamp_ns} ns: {exc}") from None
+            if res.valid_pixels < self.tracker.min_valid_pixels:
+                raise Drop("no_valid_depth", f"frame @ {frame.stamp_ns} ns: {res.valid_pixels} valid depth pixels")
             pose, tracked = res.pose, res.ok
             if 0 <= self.cfg.max_keyframes_ahead < len(self.unmapped):  # only after map_wait_timeout
                 self.counter.count("tracked_ahead_of_map")

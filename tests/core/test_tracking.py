@@ -120,7 +120,8 @@ def test_relocalises_after_a_20cm_jump(room_map, method):
     assert t_err < 0.01 and r_err < 0.5, (t_err, r_err)
     assert tracker.prev2 is None  # no velocity across the jump
     cfg, _ = room_map
-    off = Tracker(config_from_dict({"tracking": {"method": method, "relocalise_radius": 0.0}}, cfg), CAM, 2)
+    off = Tracker(config_from_dict({"tracking": {"method": method, "relocalise_radius": 0.0,
+                                                 "relocalise_features": False}}, cfg), CAM, 2)
     off.update_map(room_map[1].snapshot())
     off.set_pose(START)
     lost = off.track(f.color, f.depth)
@@ -168,6 +169,8 @@ def test_tracking_config_is_checked(room_map):
         config_from_dict({"tracking": {"method": "icp"}}, cfg)
     with pytest.raises(ValueError, match="sdf_points"):
         Tracker(config_from_dict({"tracking": {"sdf_points": 4}}, cfg), CAM, n_classes=2)
+    with pytest.raises(ValueError, match="relocalise_step"):
+        Tracker(config_from_dict({"tracking": {"relocalise_step": 0.0}}, cfg), CAM, n_classes=2)
 
 
 def test_a_map_with_another_box_replaces_the_trackers_model(room_map):
