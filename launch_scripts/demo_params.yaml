@@ -1,6 +1,7 @@
 # CPU-light parameters for `make demo` (scripts/demo.py): a 160x120 synthetic sequence on a
 # 2-core machine in a few minutes. Smaller hash tables, fewer samples and iterations than the
-# paper; every frame is kept (large queues) so the run is as accurate as the machine allows.
+# paper; every frame is kept (queues larger than the bag: 600 frames of 160x120 are ~80 MB) so
+# the run is as accurate as the machine allows, however far behind real time it falls.
 /**:
   ros__parameters:
     threads: 1
@@ -9,7 +10,7 @@
       color: {reliability: reliable, depth: 100}
       depth: {reliability: reliable, depth: 100}
       camera_info: {reliability: reliable, depth: 100}
-      segmentation: {depth: 100}
+      segmentation: {depth: 600}
     slam:
       seed: 0
       threads: 1
@@ -31,13 +32,13 @@
 
 segmentation_node:
   ros__parameters:
-    queue_size: 100
+    queue_size: 600
 
 tracking_node:
   ros__parameters:
     use_segmentation: true
-    sync_queue_size: 100
-    frame_queue_size: 100
+    sync_queue_size: 600
+    frame_queue_size: 600
 
 mapping_node:
   ros__parameters:

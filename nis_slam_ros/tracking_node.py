@@ -321,6 +321,7 @@ class TrackingNode(Node):
             self.get_logger().info(f"map v{msg.version} received (waited {waited:.1f} s, {len(self.frames)} frames "
                                    "queued): tracking")
         self.have_map = True
+        self.waiting_since = None  # map_wait_timeout counts from the newest map
 
     def _apply_poses(self, msg: KeyframePoses) -> None:
         if msg.map_version <= self.keyframe_poses_version:
