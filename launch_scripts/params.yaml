@@ -40,6 +40,9 @@ tracking_node:
     sync_slop: 0.02            # s
     sync_queue_size: 10
     frame_queue_size: 30       # frames waiting for tracking / the first map
+    queue_overflow: thin       # full queue: drop every other frame (thin) or the oldest (oldest)
+    max_keyframes_ahead: 0     # keyframes the map tracked against may lack; -1 = no limit
+    map_wait_timeout: 10.0     # s a frame waits for that map before tracking goes on without it
     path_period: 1.0           # s between /nis_slam/path messages
     path_max_length: 10000
 
