@@ -472,7 +472,7 @@ def test_params_files_map_onto_the_typed_configs(tmp_path):
             config_from_params_file(REPO / "launch_scripts" / shipped, name)
     demo = REPO / "launch_scripts" / "demo_params.yaml"
     trk, slam = config_from_params_file(demo, "tracking_node")
-    assert (trk.frame_queue_size, trk.threads, trk.topics.color.reliability) == (100, 1, "reliable")
+    assert (trk.frame_queue_size, trk.threads, trk.topics.color.reliability) == (600, 1, "reliable")
     assert (slam.tracking.iterations, slam.encoding.log2_hashmap_size, slam.optim.lr) == (15, 14, 0.01)
     path = write_params(tmp_path / "p.yaml", "/x", segmentation=None, queue=7,
                         tracking={"initial_pose": "1 2 3 0 0 0 1"}, mapping={"map_bounds": "-1 -2 -3 1 2 3"})
