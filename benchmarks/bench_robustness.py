@@ -11,7 +11,8 @@ with a small mapping budget) runs once per scenario on the same frames:
 * ``jump_20cm``: after frame ``--at`` the input skips ahead to the first frame whose camera is
   at least 20 cm from it (a sudden jump; the handheld path also turns on the way).
 
-Per scenario: frames fed, dropped, lost, re-localised, ATE RMSE and largest
+Per scenario: frames fed, the largest camera move between consecutive fed frames (ground
+truth), dropped, lost, re-localised, ATE RMSE and largest
 position error (cm, after Horn alignment, over the frames that got a pose), and
 ``derailed``: ATE above ``--derail-factor`` x the baseline's + 1 cm. A table, then one JSON line.
 
@@ -89,7 +90,8 @@ def run(name: str, seq, cfg, frames: list[int], corruption: dict[int, str]) -> d
     stamps = np.asarray([seq.timestamps[i] for i in used], np.float64)
     gt = Trajectory(np.asarray(seq.timestamps, np.float64), np.stack(seq.poses_gt))
     ate = evaluate_ate(Trajectory(stamps, poses), gt)
-    return {"frames_fed": len(frames), "poses": len(used), "dropped": slam.dropped, "lost": slam.lost,
+    steps = [np.linalg.norm(seq.poses_gt[j][:3, 3] - seq.poses_gt[i][:3, 3]) for i, j in zip(frames, frames[1:])]
+    return {"frames_fed": len(frames), "largest_step_cm": round(100 * float(max(steps)), 1), "poses": len(used), "dropped": slam.dropped, "lost": slam.lost,
             "relocalised": slam.relocalised, "ate_cm": round(ate.rmse_cm, 3), "max_error_cm": round(float(ate.errors.max()) * 100, 3),
             "wall_s": round(wall, 1)}
 
@@ -125,10 +127,10 @@ def main() -> int:
     base = results.get("baseline", {}).get("ate_cm")
     for name, r in results.items():
         r["derailed"] = None if base is None else bool(r["ate_cm"] > a.derail_factor * base + 1.0)
-    print(f"\n{'scenario':<14}{'fed':>5}{'poses':>7}{'dropped':>9}{'lost':>6}{'reloc':>7}{'ATE cm':>9}"
+    print(f"\n{'scenario':<14}{'fed':>5}{'step cm':>9}{'poses':>7}{'dropped':>9}{'lost':>6}{'reloc':>7}{'ATE cm':>9}"
           f"{'max cm':>9}{'derailed':>10}")
     for name, r in results.items():
-        print(f"{name:<14}{r['frames_fed']:>5}{r['poses']:>7}{r['dropped']:>9}{r['lost']:>6}{r['relocalised']:>7}"
+        print(f"{name:<14}{r['frames_fed']:>5}{r['largest_step_cm']:>9.1f}{r['poses']:>7}{r['dropped']:>9}{r['lost']:>6}{r['relocalised']:>7}"
               f"{r['ate_cm']:>9.2f}{r['max_error_cm']:>9.2f}{str(r['derailed']):>10}")
     print(json.dumps({"scene": str(scene), "size": [a.width, a.height], "frames": a.frames, "at": a.at,
                       "config": "configs/synthetic.yaml + " + ", ".join(SMALL_BUDGET + a.set),
