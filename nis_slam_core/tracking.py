@@ -23,9 +23,10 @@ from the last good pose without the velocity prior. If the residual is still out
 ``relocalise_factor`` times the typical residual of the recent good frames (a fit that slid
 along the walls into a wrong minimum: a jump or a gap in the input moves the camera far
 outside the Levenberg-Marquardt basin of about one truncation), the camera is searched for
-around the last good pose (:meth:`Tracker.relocalise`: a grid of positions scored by the SDF
-fit, the best refined), whose result replaces the fit when clearly better. Still out of
-bounds: reported as lost, with the motion model reset.
+far from the prediction (:meth:`Tracker.relocalise`: the ORB + PnP pose against the last
+well-tracked frame, else a grid of positions around the last good pose scored by the SDF fit;
+each refined), whose result replaces the fit when clearly better. Still out of bounds:
+reported as lost, with the motion model reset.
 """
 
 from __future__ import annotations
@@ -405,7 +406,7 @@ class Tracker:
         if ok:
             self.set_pose(pose)
             self.typical_residual = res if self.typical_residual is None else 0.9 * self.typical_residual + 0.1 * res
-            if self.features is not None:
+            if self.features is not None and (relocalised or not suspicious):  # a trusted reference
                 self.features.remember(color, d, pose)
             if relocalised:
                 self.prev2 = None  # the velocity across a jump means nothing
