@@ -173,7 +173,7 @@ def load_mapper_state(path: str | Path, cfg: SlamConfig) -> tuple[Mapper, dict[i
             m, v = torch.from_numpy(a[f"adam_{i}_exp_avg"]), torch.from_numpy(a[f"adam_{i}_exp_avg_sq"])
             if m.shape != p.shape or v.shape != p.shape:
                 raise ValueError(f"{path}: optimiser state {i} has shape {tuple(m.shape)}, parameter {tuple(p.shape)}")
-            mapper.optimizer.state[p] = {"step": torch.tensor(step), "exp_avg": m.to(p.device),
+            mapper.optimizer.state[p] = {"step": torch.tensor(float(step), device=p.device), "exp_avg": m.to(p.device),
                                          "exp_avg_sq": v.to(p.device)}
     ends = np.cumsum(a["db_len"])
     starts = ends - a["db_len"]
