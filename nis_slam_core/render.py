@@ -103,18 +103,34 @@ def render_rays(
     delta: float,
     color: bool = True,
     semantics: bool = True,
+    min_weight: float = 1e-4,
 ) -> RenderResult:
-    """Render R rays at sample depths z [R,M]: colour, depth, semantic probabilities."""
+    """Render R rays at sample depths z [R,M]: colour, depth, semantic probabilities.
+
+    The colour and semantic decoders only run on samples whose (normalised) weight exceeds
+    ``min_weight``: free-space and hidden samples (most of the M_c uniform ones) contribute
+    nothing, and skipping them halves the decoders' cost. 0 decodes every sample."""
     r, m = z.shape
-    points = rays.origins[:, None, :] + z[..., None] * rays.directions[:, None, :]
-    q = model.query(points.reshape(-1, 3), color=color, semantics=semantics)
-    sdf = q.sdf.reshape(r, m)
+    points = (rays.origins[:, None, :] + z[..., None] * rays.directions[:, None, :]).reshape(-1, 3)
+    sdf_flat, latent, feats, pe = model.geometry(points)
+    sdf = sdf_flat.reshape(r, m)
     weights = bell_weights(sdf, z, model.cfg.model.truncation, delta)
-    rgb = (weights[..., None] * q.rgb.reshape(r, m, 3)).sum(dim=1) if color else None
+    used = torch.nonzero(weights.detach().reshape(-1) > min_weight).squeeze(1) if min_weight > 0 else None
+
+    def decoded(decode, *inputs: torch.Tensor) -> torch.Tensor:
+        """decode(*inputs) at every sample [R*M,K], zeros where skipped."""
+        if used is None:
+            return decode(*inputs)
+        out = decode(*(x[used] for x in inputs))
+        return out.new_zeros(r * m, out.shape[1]).index_copy(0, used, out)
+
+    rgb = None
+    if color:
+        rgb = (weights[..., None] * decoded(model.decode_color, feats, latent).reshape(r, m, 3)).sum(dim=1)
     sem = None
     if semantics:
-        probs = torch.softmax(q.sem_logits.reshape(r, m, -1), dim=-1)
+        probs = decoded(lambda p, lat: torch.softmax(model.decode_semantics(p, lat), dim=-1), pe, latent)
         # detached weights: the semantic loss must not move the geometry (paper: stop-gradient)
-        sem = (weights.detach()[..., None] * probs).sum(dim=1)
+        sem = (weights.detach()[..., None] * probs.reshape(r, m, -1)).sum(dim=1)
     depth = (weights * z).sum(dim=1)
     return RenderResult(rgb=rgb, depth=depth, sem_prob=sem, z=z, sdf=sdf, weights=weights)
