@@ -79,6 +79,19 @@ class LossConfig:
     fusion_alpha: float = 1.0  # alpha: weight of the multi-view fused target in L_sem
     smoothness_points: int = 512  # points in the small random regions of L_reg
     smoothness_epsilon: float = 0.02  # metres: perturbation of L_reg
+    # The distance s of a ray sample to the surface in L_sdf (target s / tr within |s| <= tr)
+    # and L_fs (s > tr): "projective" is the paper's D - z along the optical axis; "normal"
+    # multiplies it by k = |n . (x, y, 1)| (n the depth map's surface normal at the pixel),
+    # the distance to the surface's tangent plane. The projective distance is an upper bound
+    # of the true one (1 / cos too long at oblique incidence, and blind to other surfaces
+    # near the ray), which leaves the zero level slightly behind observed surfaces: +2.0 mm
+    # vs +0.1 mm mean SDF at observed points in tests/core/test_sdf_bias.py's box, +0.4 vs
+    # -0.1 mm (3 seeds) and 22% less mean |SDF| on a synthetic room
+    # (benchmarks/bench_sdf_bias.py). It did not turn into better tracking or meshes there
+    # (ATE 0.28 vs 0.33 cm synthetic, 0.92 vs 0.96 cm TUM fr2/desk; mesh accuracy 1.09 vs
+    # 1.11 cm), so the paper's stays the default.
+    sdf_distance: Literal["projective", "normal"] = "projective"
+    sdf_min_scale: float = 0.2  # "normal": lower clamp of k (grazing rays, noisy normals)
 
 
 @dataclass
