@@ -3,11 +3,14 @@
 Maps the first frames of a sequence (a project synthetic room by default, generated into the
 work folder or reused; or ``--sequence PATH`` with ground-truth poses) with the GT poses, as
 the SLAM loop does (a keyframe and one mapping step every ``mapping.keyframe_every`` frames;
-no pose refinement unless ``--optimize-poses``), then evaluates the map's signed distance (metres) at the back-projected
-depth pixels of every frame up to the last keyframe. On exact depth the true value there is 0,
-so the mean / median is the bias the SDF tracker (``tracking.method: sdf``) aligns to.
-Figures are binned by depth and by the cosine of the incidence angle (from the depth map's
-normals); points with |sdf| >= 0.99 truncation (unmapped space) are counted, not averaged.
+no pose refinement unless ``--optimize-poses``), then evaluates the map's signed distance
+(metres) at the back-projected depth pixels of every frame up to the last keyframe (at GT
+poses). On exact depth the true value there is 0, so the mean / median is the offset the SDF
+tracker (``tracking.method: sdf``) aligns to. Figures are binned by depth and by the cosine of
+the incidence angle (from the depth map's normals); points with |sdf| >= 0.99 truncation
+(unmapped space) are counted, not averaged. ``online`` is the same for the frames after each
+keyframe, evaluated against the map as it was right after that keyframe's mapping step (the
+map the tracker sees for them).
 
 The default mapping budget is ``bench_tracking.py``'s "small" one, so the figures describe
 the map that benchmark's SDF tracker sees. Last line: one JSON object (SDF values in metres).
@@ -142,34 +145,42 @@ def main() -> None:
     room = getattr(seq, "room_bounds", None)
     bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
     mapper = Mapper(cfg, seq.intrinsics, cfg.semantic.n_classes, bounds=bounds)
-    t0 = time.perf_counter()
-    for i in keyframes:
+    trunc = cfg.model.truncation
+
+    def evaluate(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(SDF m, depth m, |cos|) at frame i's depth points, GT pose, the current map."""
+        depth = sanitize_depth(seq[i].depth, cfg.render.far)
+        pts, d, cos = surface_points(depth, seq.intrinsics, np.asarray(seq.poses_gt[i], np.float64), args.stride)
+        with torch.no_grad():
+            sdf = torch.cat([mapper.model.sdf(c) for c in torch.from_numpy(pts.astype(np.float32)).split(65536)])
+        return sdf.numpy().astype(np.float64) * trunc, d, cos
+
+    online = []  # the frames after each keyframe against the map the tracker would see then
+    map_s = 0.0
+    for j, i in enumerate(keyframes):
         f = seq[i]
+        t0 = time.perf_counter()
         mapper.add_keyframe(KeyframeInput(i, f.color, f.depth, np.asarray(seq.poses_gt[i], np.float64)))
         mapper.optimize()
-    map_s = time.perf_counter() - t0
+        map_s += time.perf_counter() - t0
+        following = keyframes[j + 1] if j + 1 < len(keyframes) else i + every
+        online += [evaluate(k) for k in frames if i < k < following]
     drift_t, drift_r = [], []  # bundle adjustment's departure from the GT poses it was given
     for i, est in zip(keyframes, mapper.keyframe_poses()):
         rel = np.linalg.inv(np.asarray(seq.poses_gt[i], np.float64)) @ est
         drift_t.append(float(np.linalg.norm(rel[:3, 3])))
         drift_r.append(float(np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1)))))
 
-    trunc = cfg.model.truncation
     groups: dict[str, list] = {"keyframes": [], "other_frames": []}
     evaluated = [i for i in frames if i <= keyframes[-1]]
     for i in evaluated:
-        f = seq[i]
-        depth = sanitize_depth(f.depth, cfg.render.far)
-        pts, d, cos = surface_points(depth, seq.intrinsics, np.asarray(seq.poses_gt[i], np.float64), args.stride)
-        with torch.no_grad():
-            sdf = torch.cat([mapper.model.sdf(c) for c in torch.from_numpy(pts.astype(np.float32)).split(65536)])
-        groups["keyframes" if i in keyframes else "other_frames"].append((sdf.numpy().astype(np.float64) * trunc, d, cos))
+        groups["keyframes" if i in keyframes else "other_frames"].append(evaluate(i))
     result: dict = {"sequence": seq.name if hasattr(seq, "name") else str(args.sequence), "frames": len(evaluated),
                     "keyframes": len(keyframes), "config": cfg_path.name, "mapping_budget": args.mapping_budget,
                     "set": args.set, "truncation_m": trunc}
     all_parts = [x for g in groups.values() for x in g]
     result["all"] = summary(*(np.concatenate([x[k] for x in all_parts]) for k in range(3)), trunc)
-    for name, parts in groups.items():
+    for name, parts in [*groups.items(), ("online", online)]:
         if parts:
             result[name] = summary(*(np.concatenate([x[k] for x in parts]) for k in range(3)), trunc)
     result.update(optimize_poses=args.optimize_poses, keyframe_drift_mean_m=round(float(np.mean(drift_t)), 5),
@@ -184,6 +195,10 @@ def main() -> None:
           f"mean {mm(a, 'mean_m')}  median {mm(a, 'median_m')}  mean|.| {mm(a, 'mean_abs_m')}")
     print(f"keyframe poses after mapping vs GT: mean {1e3 * result['keyframe_drift_mean_m']:.2f} mm, "
           f"max {1e3 * result['keyframe_drift_max_m']:.2f} mm / {result['keyframe_drift_max_deg']:.3f} deg")
+    if "online" in result:
+        o = result["online"]
+        print(f"online (each keyframe's following frames, map as tracked then): mean {mm(o, 'mean_m')}  "
+              f"median {mm(o, 'median_m')}  mean|.| {mm(o, 'mean_abs_m')}  ({o['unmapped']} unmapped)")
     for title, rows in (("depth m", a["by_depth"]), ("|cos|", a["by_cos"])):
         print(f"{title:>12} {'n':>8} {'mean':>8} {'median':>8}")
         for row in rows:

@@ -182,10 +182,11 @@ def config_for(kind: str, mode: str, budget: str, overrides: list[str]) -> SlamC
         cfg = load_config(path, cfg)
     cfg = config_from_dict(BUDGETS[budget], cfg)
     cfg.tracking.method = mode
-    for item in overrides:  # "section.key=value", value parsed as YAML
+    for item in overrides:  # "section.key=value" or a top-level "key=value" (e.g. seed=1), value parsed as YAML
         key, value = item.split("=", 1)
-        section, name = key.split(".")
-        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+        section, _, name = key.partition(".")
+        data = {section: {name: yaml.safe_load(value)}} if name else {section: yaml.safe_load(value)}
+        cfg = config_from_dict(data, cfg)
     return cfg
 
 
@@ -205,7 +206,7 @@ def main() -> None:
                    help="frames per sequence for the slow 'render' mode (0: all the others use)")
     p.add_argument("--mapping-budget", choices=sorted(BUDGETS), default="small")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a config value for every NIS-SLAM run, e.g. tracking.sdf_points=1024")
+                   help="override a config value for every NIS-SLAM run, e.g. tracking.sdf_points=1024 or seed=1")
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
     p.add_argument("--sequences", default=",".join(["synthetic", *REAL]), help="comma-separated subset to run")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_tracking"))

@@ -54,7 +54,17 @@ class RenderConfig:
 
     n_uniform: int = 32  # M_c samples between near and far
     n_surface: int = 11  # M_f samples around the measured depth
-    surface_range: float = 0.05  # metres: half-width of the near-surface sample interval
+    # metres: half-width of the near-surface sample interval (the paper gives none). Samples
+    # out to one truncation (0.05) reach where single-ray targets overstate the distance most
+    # (another surface near the ray, oblique incidence) and leave the zero level behind
+    # observed surfaces; half of them within +- surface_inner_range keeps the band covered
+    # and the level in place. Mean SDF at observed points of tests/core/test_sdf_bias.py's box:
+    # +2.6 mm (0.05 alone), +0.5 mm (0.02 alone), +1.0 mm (0.05 with inner 0.015; BA drift
+    # 0.9 vs 1.4 mm). ATE cm (bench_tracking.py, small budget; 0.05 alone -> 0.02 alone ->
+    # 0.05 with inner 0.015): synthetic room 0.29 -> 0.40 -> 0.20, TUM fr2/desk (3 seeds)
+    # 0.94 -> 0.84 -> 0.87, ICL-NUIM 0.15 -> 0.31 -> 0.17.
+    surface_range: float = 0.05
+    surface_inner_range: float = 0.015  # metres; > 0: half of the M_f samples from +- this (sample_depths)
     near: float = 0.1  # metres
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
@@ -84,12 +94,12 @@ class LossConfig:
     # multiplies it by k = |n . (x, y, 1)| (n the depth map's surface normal at the pixel),
     # the distance to the surface's tangent plane. The projective distance is an upper bound
     # of the true one (1 / cos too long at oblique incidence, and blind to other surfaces
-    # near the ray), which leaves the zero level slightly behind observed surfaces: +2.0 mm
-    # vs +0.1 mm mean SDF at observed points in tests/core/test_sdf_bias.py's box, +0.4 vs
-    # -0.1 mm (3 seeds) and 22% less mean |SDF| on a synthetic room
+    # near the ray), which leaves the zero level slightly behind observed surfaces: +2.6 vs
+    # +1.2 mm mean SDF at observed points in tests/core/test_sdf_bias.py's box (+0.5 vs
+    # +0.1 mm with render.surface_range 0.02), 22% less mean |SDF| on a synthetic room
     # (benchmarks/bench_sdf_bias.py). It did not turn into better tracking or meshes there
-    # (ATE 0.28 vs 0.33 cm synthetic, 0.92 vs 0.96 cm TUM fr2/desk; mesh accuracy 1.09 vs
-    # 1.11 cm), so the paper's stays the default.
+    # (surface_range 0.05, pose_lr 1e-4: ATE 0.28 vs 0.33 cm synthetic, 0.92 vs 0.96 cm TUM
+    # fr2/desk; mesh accuracy 1.09 vs 1.11 cm), so the paper's stays the default.
     sdf_distance: Literal["projective", "normal"] = "projective"
     sdf_min_scale: float = 0.2  # "normal": lower clamp of k (grazing rays, noisy normals)
 
@@ -114,7 +124,12 @@ class MappingConfig:
     keyframe_every: int = 5  # k: a keyframe and a BA step every k frames
     rays_per_keyframe: int = 2048  # ray subset stored per keyframe (Co-SLAM style)
     optimize_poses: bool = True
-    pose_lr: float = 1e-3
+    # Adam learning rate of the keyframe pose corrections (the paper gives none). Each mapping
+    # step starts a fresh pose optimiser, whose first steps move every pose by about this much
+    # per iteration whatever the gradient; at 1e-3 (rad, m) BA walked GT keyframe poses of the
+    # synthetic room 7 mm / 0.3 deg off in 30 steps (benchmarks/bench_sdf_bias.py
+    # --optimize-poses), a misregistered map whose SDF at observed points grows with depth.
+    pose_lr: float = 1e-4
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
 

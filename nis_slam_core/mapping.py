@@ -21,7 +21,7 @@ from .config import SlamConfig
 from .datasets.base import sanitize_depth
 from .geometry import Intrinsics
 from .lie import se3_exp
-from .losses import LossTerms, smoothness_loss, total_loss
+from .losses import LossTerms, distance_scale, smoothness_loss, total_loss
 from .model import ImplicitMap, MapSnapshot
 from .render import pixel_rays, render_rays, sample_depths
 
@@ -58,7 +58,9 @@ def _sem_at(sem: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, height: i
 
 
 class RayDatabase:
-    """Per-keyframe ray subsets: pixel coordinates, colour, depth and semantic targets."""
+    """Per-keyframe ray subsets: pixel coordinates, colour, depth, semantic targets and the
+    factor from projective to tangent-plane distance (:func:`~nis_slam_core.losses.distance_scale`;
+    None = 1, the projective distance)."""
 
     def __init__(self, n_classes: int):
         self.n_classes = n_classes
@@ -68,18 +70,20 @@ class RayDatabase:
         self.depth: list[torch.Tensor] = []
         self.sem: list[torch.Tensor | None] = []
         self.fused: list[torch.Tensor | None] = []
+        self.scale: list[torch.Tensor | None] = []
         self._cat: dict[str, torch.Tensor] | None = None
 
     def __len__(self) -> int:
         return sum(len(x) for x in self.u)
 
-    def add(self, u, v, color, depth, sem, fused) -> None:
+    def add(self, u, v, color, depth, sem, fused, scale=None) -> None:
         self.u.append(u)
         self.v.append(v)
         self.color.append(color)
         self.depth.append(depth)
         self.sem.append(sem)
         self.fused.append(fused)
+        self.scale.append(scale)
         self._cat = None
 
     def replace_fused(self, slot: int, fused: torch.Tensor | None) -> None:
@@ -99,6 +103,7 @@ class RayDatabase:
                 "has_sem": torch.cat([torch.full((len(u),), s is not None) for s, u in zip(self.sem, self.u)]),
                 "fused": torch.cat([f if f is not None else z for f, z in zip(self.fused, zeros)]),
                 "has_fused": torch.cat([torch.full((len(u),), f is not None) for f, u in zip(self.fused, self.u)]),
+                "scale": torch.cat([s if s is not None else torch.ones(len(u)) for s, u in zip(self.scale, self.u)]),
             }
         return self._cat
 
@@ -123,6 +128,7 @@ class Mapper:
         self.version = 0
         self._last_keyframe: KeyframeInput | None = None
         self._last_valid: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self._last_scale: np.ndarray | None = None
         self.observed_min = np.full(3, np.inf)
         self.observed_max = np.full(3, -np.inf)
 
@@ -138,6 +144,15 @@ class Mapper:
         self._last_keyframe = kf
         vv, uu = np.nonzero(kf.depth > 0)
         self._last_valid = (uu, vv)  # its valid-depth pixels, found once rather than per BA iteration
+        self._last_scale = self._distance_scale(kf.depth)
+
+    def _distance_scale(self, depth: np.ndarray) -> np.ndarray | None:
+        """Projective -> tangent-plane distance factor [H,W] of a sanitised depth map, or None
+        with ``loss.sdf_distance: projective`` (the paper's)."""
+        lc, cam = self.cfg.loss, self.camera
+        if lc.sdf_distance != "normal":
+            return None
+        return distance_scale(depth, cam.fx, cam.fy, cam.cx, cam.cy, lc.sdf_min_scale)
 
     def _check(self, kf: KeyframeInput) -> tuple[np.ndarray, np.ndarray]:
         cam = self.camera
@@ -181,15 +196,16 @@ class Mapper:
         self._observe(u, v, depth[v, u], pose)
         sem = None if kf.sem_prob is None else torch.from_numpy(_sem_at(kf.sem_prob, u, v, cam.width, cam.height).astype(np.float32))
         fused = None if kf.sem_fused is None else torch.from_numpy(_sem_at(kf.sem_fused, u, v, cam.width, cam.height).astype(np.float32))
+        self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
+        scale = None if self._last_scale is None else torch.from_numpy(self._last_scale[v, u])
         self.db.add(
             torch.from_numpy(u.astype(np.float32)), torch.from_numpy(v.astype(np.float32)),
             torch.from_numpy(kf.color[v, u].astype(np.float32) / 255.0), torch.from_numpy(depth[v, u]),
-            sem, fused,
+            sem, fused, scale,
         )
         self.frame_indices.append(kf.index)
         self.poses0.append(torch.from_numpy(pose).float())
         self.pose_delta = torch.cat([self.pose_delta, torch.zeros(1, 6)])
-        self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
         if len(self.frame_indices) == 1:
             self.optimize(self.cfg.mapping.first_frame_iterations, optimize_poses=False)
 
@@ -225,6 +241,8 @@ class Mapper:
                 "depth": torch.from_numpy(kf.depth[v, u]),
                 "sem": torch.zeros(n_new, self.n_classes), "has_sem": torch.zeros(n_new, dtype=torch.bool),
                 "fused": torch.zeros(n_new, self.n_classes), "has_fused": torch.zeros(n_new, dtype=torch.bool),
+                "scale": (torch.ones(n_new) if self._last_scale is None
+                          else torch.from_numpy(self._last_scale[v, u])),
             }
             for name, key in (("sem_prob", "sem"), ("sem_fused", "fused")):
                 s = getattr(kf, name)
@@ -253,10 +271,12 @@ class Mapper:
             b = self._batch(m.rays)
             c2w = se3_exp(delta[b["kf"]]) @ poses0[b["kf"]]
             rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
-            z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen)
-            res = render_rays(self.model, rays, z, r.delta)
+            z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
+                              inner_range=r.surface_inner_range)
+            has_sem = bool(b["has_sem"].any())
+            res = render_rays(self.model, rays, z, r.delta, semantics=has_sem)  # no targets: no semantic pass
             sem_target = sem_fused = None
-            if bool(b["has_sem"].any()):
+            if has_sem:
                 sem_target = b["sem"]
                 if self.cfg.semantic.fusion and bool(b["has_fused"].any()):
                     sem_fused = b["fused"]
@@ -264,7 +284,8 @@ class Mapper:
             if lc.smoothness > 0:
                 smooth = smoothness_loss(self.model, lc.smoothness_points, lc.smoothness_epsilon, 4 * lc.smoothness_epsilon, self.gen)
             terms = total_loss(lc, res, b["color"], b["depth"], trunc, sem_target, sem_fused,
-                               sem_valid=b["has_sem"], smoothness=smooth)
+                               sem_valid=b["has_sem"], smoothness=smooth,
+                               sdf_scale=b["scale"] if lc.sdf_distance == "normal" else None)
             self.optimizer.zero_grad(set_to_none=True)
             if pose_opt is not None:
                 pose_opt.zero_grad(set_to_none=True)

@@ -56,11 +56,14 @@ def sample_depths(
     surface_range: float,
     generator: torch.Generator | None = None,
     perturb: bool = True,
+    inner_range: float = 0.0,
 ) -> torch.Tensor:
     """Depth-guided sample depths [R, M_c + M_f], sorted, in metres.
 
     depth: [R] measured depth (metres, 0 = unknown). Rays with unknown depth get their M_f
-    samples spread uniformly over [near, far] too.
+    samples spread uniformly over [near, far] too. ``inner_range`` > 0 (metres) draws the
+    first half of the M_f samples from ``depth +- inner_range`` instead of
+    ``depth +- surface_range``: denser near the surface, the band still covered.
     """
     r = depth.shape[0]
     dev = depth.device
@@ -71,9 +74,13 @@ def sample_depths(
         return z_uniform
     valid = depth > 0
     t = torch.rand(r, n_surface, device=dev, generator=generator) if perturb else torch.linspace(0, 1, n_surface, device=dev).expand(r, -1)
-    lo = torch.where(valid, (depth - surface_range).clamp(min=near), torch.full_like(depth, near))
-    hi = torch.where(valid, depth + surface_range, torch.full_like(depth, far))
-    z_surface = lo[:, None] + (hi - lo)[:, None] * t
+    half = torch.full((n_surface,), float(surface_range), device=dev)
+    if inner_range > 0:
+        half[: n_surface // 2] = float(inner_range)
+    d = depth[:, None]
+    lo = torch.where(valid[:, None], (d - half).clamp(min=near), torch.full_like(d, near))
+    hi = torch.where(valid[:, None], d + half, torch.full_like(d, far))
+    z_surface = lo + (hi - lo) * t
     return torch.sort(torch.cat([z_uniform, z_surface], dim=1), dim=1).values
 
 

@@ -45,6 +45,20 @@ def test_sample_depths_guided_by_depth():
     assert torch.equal(bins, torch.arange(16.0).expand(3, -1))
 
 
+
+def test_sample_depths_inner_range_splits_the_surface_samples():
+    g = torch.Generator().manual_seed(0)
+    depth = torch.full((2000,), 2.0)
+    z = sample_depths(depth, 0, 8, near=0.1, far=4.0, surface_range=0.05, generator=g, inner_range=0.01)
+    off = (z - 2.0).abs()
+    assert torch.all(off <= 0.05)
+    # half of the 8 samples per ray within +- 1 cm, the other half spread over +- 5 cm
+    # (of which a fifth land within 1 cm too)
+    inner = (off <= 0.01).sum(1).float()
+    assert torch.all(inner >= 4)
+    assert abs(float(inner.mean()) - (4 + 4 * 0.2)) < 0.1
+    assert float(off.max()) > 0.045
+
 def test_bell_weights_render_the_first_surface():
     tr, delta = 0.05, 0.01
     z = torch.linspace(0.5, 3.0, 400)[None]
