@@ -11,22 +11,26 @@ the map size reported by the code, wall time and peak RSS. Last line: one JSON o
 
 from __future__ import annotations
 
-import argparse
-import json
-import resource
-import time
-from pathlib import Path
+import os
 
-import numpy as np
-import torch
-from tqdm import tqdm
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP (see bench_tracking.py)
 
-from nis_slam_core.config import SlamConfig, apply_overrides, load_config
-from nis_slam_core.datasets import open_sequence
-from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics
-from nis_slam_core.mesh import read_ply, semantic_colored, write_ply
-from nis_slam_core.slam import Semantics2D, Slam
-from nis_slam_core.synthetic import generate_scene
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from nis_slam_core.config import SlamConfig, apply_overrides, load_config  # noqa: E402
+from nis_slam_core.datasets import open_sequence  # noqa: E402
+from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics  # noqa: E402
+from nis_slam_core.mesh import read_ply, semantic_colored, write_ply  # noqa: E402
+from nis_slam_core.slam import Semantics2D, Slam  # noqa: E402
+from nis_slam_core.synthetic import generate_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,7 +64,7 @@ def main() -> None:
     slam = Slam(cfg, seq.intrinsics, len(seq.class_names), bounds=np.stack([room[0] - 0.5, room[1] + 0.5]),
                 use_gt_poses=True)
     t0 = time.perf_counter()
-    for i in tqdm(range(len(seq)), desc="mapping (GT poses)", unit="frame"):
+    for i in tqdm(range(len(seq)), desc="mapping (GT poses)", unit="frame", mininterval=10):
         f = seq[i]
         slam.process(i, f.color, f.depth, Semantics2D.from_labels(f.labels_gt, len(seq.class_names)), f.pose_gt)
     map_s = time.perf_counter() - t0
@@ -88,7 +92,8 @@ def main() -> None:
         "mapping_s": round(map_s, 1), "ms_per_keyframe": round(1000 * map_s / max(n_kf, 1), 1),
         "mesh_s": round(mesh_s, 1), "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "mapping_iterations": cfg.mapping.iterations, "rays": cfg.mapping.rays, "threads": cfg.threads,
-        "encoding_backend": slam.mapper.model.grid.backend,
+        "encoding_backend": slam.mapper.model.grid.backend, "set": args.set,
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))

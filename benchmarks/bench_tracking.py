@@ -30,15 +30,16 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch / open3d loa
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import resource  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import yaml  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
-from nis_slam_core.config import SlamConfig, config_from_dict, load_config  # noqa: E402
+from nis_slam_core.config import SlamConfig, apply_overrides, config_from_dict, load_config  # noqa: E402
 from nis_slam_core.datasets import open_sequence  # noqa: E402
 from nis_slam_core.datasets.base import RGBDSequence  # noqa: E402
 from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
@@ -122,6 +123,7 @@ def ate(seq: RGBDSequence, indices: list[int], poses: np.ndarray) -> float | Non
 def run_nis(seq: RGBDSequence, n: int, cfg: SlamConfig) -> RunResult:
     """Full NIS-SLAM over the first n frames, as ``nis-slam run`` does (no semantics input)."""
     torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
     room = getattr(seq, "room_bounds", None)
     bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
     slam = Slam(cfg, seq.intrinsics, cfg.semantic.n_classes, bounds=bounds, initial_pose=seq.poses_gt[0])
@@ -132,7 +134,7 @@ def run_nis(seq: RGBDSequence, n: int, cfg: SlamConfig) -> RunResult:
     slam.mapper.optimize = timed(map_ms, slam.mapper.optimize)
     per_kf: list[float] = []
     t0 = time.perf_counter()
-    for i in range(n):
+    for i in tqdm(range(n), desc=f"NIS-SLAM {cfg.tracking.method}", unit="frame", mininterval=10):
         f = seq[i]
         before = len(map_ms)
         slam.process(i, f.color, f.depth, None, f.pose_gt)
@@ -182,12 +184,7 @@ def config_for(kind: str, mode: str, budget: str, overrides: list[str]) -> SlamC
         cfg = load_config(path, cfg)
     cfg = config_from_dict(BUDGETS[budget], cfg)
     cfg.tracking.method = mode
-    for item in overrides:  # "section.key=value" or a top-level "key=value" (e.g. seed=1), value parsed as YAML
-        key, value = item.split("=", 1)
-        section, _, name = key.partition(".")
-        data = {section: {name: yaml.safe_load(value)}} if name else {section: yaml.safe_load(value)}
-        cfg = config_from_dict(data, cfg)
-    return cfg
+    return apply_overrides(cfg, overrides)
 
 
 def mean(xs: list[float]) -> float | None:
@@ -281,6 +278,7 @@ def main() -> None:
         "mapping_overrides": BUDGETS[args.mapping_budget], "set": args.set, "threads": SlamConfig().threads,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "load_average_1min": round(os.getloadavg()[0], 2),
         "total_s": round(time.perf_counter() - t_start, 1),
+        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),  # whole process
     }
     print(json.dumps(result))
 

@@ -266,12 +266,14 @@ def save_config(cfg: SlamConfig, path: str | Path) -> None:
 
 
 def apply_overrides(cfg: SlamConfig, items: list[str]) -> SlamConfig:
-    """``cfg`` with "section.key=value" overrides applied (values parsed as YAML), e.g. from a
-    benchmark's ``--set mapping.iterations=20``; a malformed item is a ConfigError."""
+    """``cfg`` with "section.key=value" or top-level "key=value" overrides applied (values
+    parsed as YAML), e.g. from a benchmark's ``--set mapping.iterations=20`` or ``--set
+    seed=1``; returns a new config. A malformed item is a ConfigError."""
     for item in items:
         key, sep, value = item.partition("=")
         section, dot, name = key.partition(".")
-        if not (sep and dot and section and name):
-            raise ConfigError(f"override {item!r}: expected SECTION.KEY=VALUE")
-        cfg = config_from_dict({section: {name: yaml.safe_load(value)}}, cfg)
+        if not (sep and section and (name or not dot)):
+            raise ConfigError(f"override {item!r}: expected SECTION.KEY=VALUE or KEY=VALUE")
+        data = {section: {name: yaml.safe_load(value)}} if dot else {section: yaml.safe_load(value)}
+        cfg = config_from_dict(data, cfg)
     return cfg

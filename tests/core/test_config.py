@@ -59,8 +59,8 @@ def test_missing_and_invalid_files(tmp_path):
 def test_apply_overrides():
     from nis_slam_core.config import ConfigError, SlamConfig, apply_overrides
 
-    cfg = apply_overrides(SlamConfig(), ["mapping.iterations=20", "render.far=6.5"])
-    assert (cfg.mapping.iterations, cfg.render.far) == (20, 6.5)
-    for bad in ("mapping.iterations", "iterations=3", "mapping.nope=1"):
+    cfg = apply_overrides(SlamConfig(), ["mapping.iterations=20", "render.far=6.5", "seed=3"])
+    assert (cfg.mapping.iterations, cfg.render.far, cfg.seed) == (20, 6.5, 3)
+    for bad in ("mapping.iterations", "iterations=3", "mapping.nope=1", "mapping.=1", "=2"):
         with pytest.raises(ConfigError):
             apply_overrides(SlamConfig(), [bad])
