@@ -172,7 +172,10 @@ class Mapper:
                 raise FrameError(f"frame {kf.index}: {name} must be finite [h,w,{self.n_classes}], got {s.shape}")
         return depth, pose
 
-    def _create_model(self, pose: np.ndarray) -> None:
+    def create_model(self, pose: np.ndarray) -> None:
+        """A fresh map (over the bounds given, else ``map_half_extent`` around the camera
+        position of ``pose`` [4,4]) and its Adam optimiser; add_keyframe calls it for the first
+        keyframe, a restore before loading saved parameters."""
         if self._bounds is None:
             half = self.cfg.mapping.map_half_extent
             centre = pose[:3, 3]
@@ -187,7 +190,7 @@ class Mapper:
         """Store a keyframe's ray subset; the first one creates and initialises the map."""
         depth, pose = self._check(kf)
         if self.model is None:
-            self._create_model(pose)
+            self.create_model(pose)
         cam = self.camera
         vv, uu = np.nonzero(depth > 0)
         n = min(self.cfg.mapping.rays_per_keyframe, len(uu))

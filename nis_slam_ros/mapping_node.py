@@ -118,6 +118,8 @@ def save_mapper_state(path: str | Path, mapper: Mapper, stamps: dict[int, int]) 
         "db_color": torch.cat(db.color).numpy(), "db_depth": torch.cat(db.depth).numpy(),
         "db_has_sem": np.array([s is not None for s in db.sem]), "db_sem": _cat(db.sem, c),
         "db_has_fused": np.array([f is not None for f in db.fused]), "db_fused": _cat(db.fused, c),
+        "db_has_scale": np.array([k is not None for k in db.scale]),
+        "db_scale": np.concatenate([k.numpy() for k in db.scale if k is not None] or [np.zeros(0)]).astype(np.float32),
         "poses0": torch.stack(mapper.poses0).numpy(), "pose_delta": mapper.pose_delta.numpy(),
         "observed_min": mapper.observed_min, "observed_max": mapper.observed_max,
     }
@@ -162,7 +164,7 @@ def load_mapper_state(path: str | Path, cfg: SlamConfig) -> tuple[Mapper, dict[i
     camera = Intrinsics(*meta["camera"][:4], int(meta["camera"][4]), int(meta["camera"][5]))
     n_classes = int(meta["n_classes"])
     mapper = Mapper(cfg, camera, n_classes, a["bounds"])
-    mapper._create_model(a["poses0"][0])  # noqa: SLF001 - the mapper's own model/optimiser set-up
+    mapper.create_model(a["poses0"][0])
     mapper.model.load_snapshot(MapSnapshot(meta["version"], meta["names"], [tuple(s) for s in meta["shapes"]],
                                            a["model_data"].astype(np.float32), a["bounds"]))
     params = mapper.optimizer.param_groups[0]["params"]
@@ -179,10 +181,14 @@ def load_mapper_state(path: str | Path, cfg: SlamConfig) -> tuple[Mapper, dict[i
     starts = ends - a["db_len"]
     sem_rows = np.concatenate([[0], np.cumsum(np.where(a["db_has_sem"], a["db_len"], 0))])
     fused_rows = np.concatenate([[0], np.cumsum(np.where(a["db_has_fused"], a["db_len"], 0))])
+    has_scale = a.get("db_has_scale", np.zeros(len(a["db_len"]), bool))  # absent: a state from before loss.sdf_distance
+    scale_rows = np.concatenate([[0], np.cumsum(np.where(has_scale, a["db_len"], 0))])
     for k, (s, e) in enumerate(zip(starts, ends)):
         sem = torch.from_numpy(a["db_sem"][sem_rows[k]:sem_rows[k + 1]]) if a["db_has_sem"][k] else None
         fused = torch.from_numpy(a["db_fused"][fused_rows[k]:fused_rows[k + 1]]) if a["db_has_fused"][k] else None
-        mapper.db.add(*(torch.from_numpy(a[n][s:e]) for n in ("db_u", "db_v", "db_color", "db_depth")), sem, fused)
+        scale = torch.from_numpy(a["db_scale"][scale_rows[k]:scale_rows[k + 1]]) if has_scale[k] else None
+        mapper.db.add(*(torch.from_numpy(a[n][s:e]) for n in ("db_u", "db_v", "db_color", "db_depth")), sem, fused,
+                      scale)
     mapper.frame_indices = [int(i) for i in meta["frame_indices"]]
     mapper.poses0 = [torch.from_numpy(p).float() for p in a["poses0"]]
     mapper.pose_delta = torch.from_numpy(a["pose_delta"]).float()

@@ -527,7 +527,8 @@ def test_mapper_state_round_trip(tmp_path, scene_bag):
 
     seq, _, stamps = scene_bag
     cfg = config_from_dict(tiny_slam() | {"mapping": tiny_slam()["mapping"] | {"first_frame_iterations": 5,
-                                                                               "iterations": 3}})
+                                                                               "iterations": 3},
+                                          "loss": tiny_slam()["loss"] | {"sdf_distance": "normal"}})  # + distance factors
     mapper = Mapper(cfg, seq.intrinsics, N_CLASSES)
     sem = np.full((15, 20, N_CLASSES), 1.0 / N_CLASSES, np.float32)
     for i in (0, 3, 6):
@@ -542,7 +543,7 @@ def test_mapper_state_round_trip(tmp_path, scene_bag):
     np.testing.assert_array_equal(restored.snapshot().data, mapper.snapshot().data)
     np.testing.assert_allclose(restored.keyframe_poses(), mapper.keyframe_poses(), atol=1e-12)
     np.testing.assert_array_equal(restored.mesh_bounds(), mapper.mesh_bounds())
-    for name in ("u", "v", "color", "depth"):
+    for name in ("u", "v", "color", "depth", "scale"):
         for a, b in zip(getattr(restored.db, name), getattr(mapper.db, name)):
             assert torch.equal(a, b)
     assert [s is None for s in restored.db.sem] == [True, False, False]
