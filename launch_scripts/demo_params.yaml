@@ -25,10 +25,6 @@
         keyframe_every: 5
         mesh_voxel_size: 0.05
       semantic: {n_classes: 11}
-      # The paper's semantic weight is 1.0, but nis_slam_core/render.py composites semantics
-      # with the geometry's (non-detached) bell weights, so L_sem pulls the SDF: with 1.0 this
-      # sequence loses tracking (ATE 11 cm over 30 frames vs 1.6 cm at 0.1; offline Slam alike).
-      loss: {semantic: 0.1}
 
 segmentation_node:
   ros__parameters:

@@ -121,8 +121,9 @@ class ImplicitMap(nn.Module):
         return torch.sigmoid(self.color(torch.cat([feats, latent], dim=-1)))
 
     def decode_semantics(self, pe: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
-        """Class logits [N,C] from PE and the latent, which is detached (stop-gradient)."""
-        return self.semantic(torch.cat([pe, latent.detach()], dim=-1))
+        """Class logits [N,C] from PE and the latent, both detached (stop-gradient: the
+        semantic loss moves neither the geometry nor, through the sample positions, the poses)."""
+        return self.semantic(torch.cat([pe.detach(), latent.detach()], dim=-1))
 
     def query(self, points: torch.Tensor, color: bool = True, semantics: bool = True) -> MapQuery:
         """Decode points [N,3] (world metres). Colour and semantics are skipped when not needed."""

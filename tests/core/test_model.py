@@ -30,6 +30,10 @@ def test_semantic_loss_does_not_reach_geometry():
     assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in model.geo.parameters())
     assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in model.grid.parameters())
     assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in model.semantic.parameters())
+    # nor the sample positions, through which bundle adjustment would move the poses
+    x = torch.rand(128, 3, requires_grad=True)
+    model.query(x, color=False).sem_logits.sum().backward()
+    assert x.grad is None or torch.count_nonzero(x.grad) == 0
 
 
 def test_default_map_size_matches_the_paper():

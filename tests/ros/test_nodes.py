@@ -96,9 +96,6 @@ def tiny_slam() -> dict:
         "mapping": {"iterations": 10, "first_frame_iterations": 60, "rays": 512, "rays_per_keyframe": 512,
                     "keyframe_every": 4, "mesh_voxel_size": 0.1},
         "semantic": {"n_classes": N_CLASSES},
-        # 0.1, not the paper's 1.0: the core's semantic rendering does not detach the bell
-        # weights, so L_sem pulls the geometry (see launch_scripts/demo_params.yaml)
-        "loss": {"semantic": 0.1},
     }
 
 
@@ -528,7 +525,7 @@ def test_mapper_state_round_trip(tmp_path, scene_bag):
     seq, _, stamps = scene_bag
     cfg = config_from_dict(tiny_slam() | {"mapping": tiny_slam()["mapping"] | {"first_frame_iterations": 5,
                                                                                "iterations": 3},
-                                          "loss": tiny_slam()["loss"] | {"sdf_distance": "normal"}})  # + distance factors
+                                          "loss": {"sdf_distance": "normal"}})  # + distance factors
     mapper = Mapper(cfg, seq.intrinsics, N_CLASSES)
     sem = np.full((15, 20, N_CLASSES), 1.0 / N_CLASSES, np.float32)
     for i in (0, 3, 6):
