@@ -157,6 +157,11 @@ class TrackingConfig:
     sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
+    # SDF modes: weight of point-to-plane residuals against the last well-tracked frame's depth
+    # (projective association, pairs within icp_max_distance metres) relative to the SDF
+    # residuals; 0 = off (the map alone, as the paper).
+    icp_weight: float = 0.0
+    icp_max_distance: float = 0.05
     # Re-localisation when a frame cannot be tracked from the prediction nor the last good pose,
     # or its residual is relocalise_factor x that of the recent good frames (a jump, a gap in the
     # input): the ORB + PnP pose against the last well-tracked frame and, failing that, camera

@@ -15,6 +15,9 @@ different process from the mapper. Every frame starts from the constant-velocity
   ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights times
   1/depth^2 (depth noise grows with distance); points outside the map box or at the truncation
   (no gradient there) are left out.
+  With ``icp_weight`` > 0 the same Levenberg-Marquardt also minimises the points'
+  point-to-plane distances to the last well-tracked frame's depth (projective association,
+  :class:`~nis_slam_core.plane_target.PlaneTarget`), weighted alike times ``icp_weight``.
 - "sdf+render": "sdf", then a few steps of "render" from its pose.
 
 A frame whose residual (median depth error of rendered rays for "render", median
@@ -44,6 +47,7 @@ from .datasets.base import sanitize_depth
 from .geometry import Intrinsics
 from .mapping import FrameError
 from .model import ImplicitMap, MapSnapshot
+from .plane_target import PlaneMatch, PlaneTarget
 from .relocalisation import FeatureRelocaliser
 from .render import pixel_rays, render_rays, sample_depths
 
@@ -73,7 +77,9 @@ class SurfaceFit:
     """The SDF alignment at one pose: cost (sum of the points' weighted Huber losses), dist [N]
     metres (|sdf|, one truncation outside the map box or band), and for the Jacobian points
     [M,3] (world metres, inside the box, with autograd graph), sdf [M] (their SDF in truncation
-    units, from ``points``), band [M] (those that carry a gradient), weight [M] (1/depth^2)."""
+    units, from ``points``), band [M] (those that carry a gradient), weight [M] (1/depth^2);
+    with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
+    (world, the matched ones, float64) and plane_weight [P] (1/depth^2 times icp_weight)."""
 
     cost: float
     dist: torch.Tensor
@@ -81,6 +87,9 @@ class SurfaceFit:
     sdf: torch.Tensor
     band: torch.Tensor
     weight: torch.Tensor
+    plane: PlaneMatch | None = None
+    plane_points: torch.Tensor | None = None
+    plane_weight: torch.Tensor | None = None
 
 
 def huber(r: torch.Tensor, k: float) -> torch.Tensor:
@@ -105,6 +114,8 @@ class Tracker:
         if t.sdf_points < 16 or t.sdf_iterations < 1 or t.refine_iterations < 0 or t.sdf_huber <= 0:
             raise ValueError("tracking: need sdf_points >= 16, sdf_iterations >= 1, refine_iterations >= 0, "
                              f"sdf_huber > 0; got {t.sdf_points}, {t.sdf_iterations}, {t.refine_iterations}, {t.sdf_huber}")
+        if not (t.icp_weight >= 0 and t.icp_max_distance > 0):
+            raise ValueError(f"tracking: need icp_weight >= 0, icp_max_distance > 0; got {t.icp_weight}, {t.icp_max_distance}")
         if t.relocalise_radius < 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1 or t.relocalise_factor <= 1:
             raise ValueError("tracking: need relocalise_radius >= 0, relocalise_step > 0, relocalise_candidates >= 1, "
                              f"relocalise_factor > 1; got {t.relocalise_radius}, {t.relocalise_step}, "
@@ -120,6 +131,7 @@ class Tracker:
         self.prev2: np.ndarray | None = None  # the one before, for constant velocity
         self.typical_residual: float | None = None  # running mean over good frames (metres)
         self.features = FeatureRelocaliser(camera) if t.relocalise_features else None
+        self.plane: PlaneTarget | None = None  # the last well-tracked frame ("sdf" modes, icp_weight > 0)
 
     def update_map(self, snap: MapSnapshot) -> bool:
         """Load a snapshot if it is newer than the current map (a new map box or layout gets a
@@ -214,10 +226,13 @@ class Tracker:
         pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
-    def _surface_fit(self, pose: torch.Tensor, pts: torch.Tensor, graph: bool = True) -> SurfaceFit:
+    def _surface_fit(self, pose: torch.Tensor, pts: torch.Tensor, graph: bool = True, plane: bool = True) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
-        ``graph``: keep the autograd graph for :meth:`_surface_system`."""
-        trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
+        ``graph``: keep the autograd graph for :meth:`_surface_system`; ``plane``: add the
+        point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
+        points off the SDF band cost one truncation, so dropping matches never pays)."""
+        t = self.cfg.tracking
+        trunc, k = self.cfg.model.truncation, t.sdf_huber
         q = pts @ pose[:3, :3].T.float() + pose[:3, 3].float()
         lo, hi = self.model.bounds
         inside = ((q >= lo) & (q <= hi)).all(dim=1)
@@ -230,28 +245,47 @@ class Tracker:
         dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
         weight = 1.0 / pts[:, 2].double() ** 2
         cost = float((weight * huber(dist, k)).sum())
-        return SurfaceFit(cost, dist, x, sdf, band, weight[inside])
+        fit = SurfaceFit(cost, dist, x, sdf, band, weight[inside])
+        if plane and self.plane is not None and t.icp_weight > 0:
+            qw = pts.double() @ pose[:3, :3].T + pose[:3, 3]
+            m = self.plane.match(qw, t.icp_max_distance)
+            r = torch.full((len(pts),), t.icp_max_distance, dtype=torch.float64)
+            r[m.ok] = m.r.abs()
+            fit.cost += t.icp_weight * float((weight * huber(r, k)).sum())
+            fit.plane, fit.plane_points, fit.plane_weight = m, qw[m.ok], t.icp_weight * weight[m.ok]
+        return fit
 
     def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
         """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
         trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
-        (grad,) = torch.autograd.grad(fit.sdf[fit.band].sum(), fit.points) if bool(fit.band.any()) else (None,)
-        if grad is None:
-            return torch.zeros(6, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
-        grad = grad[fit.band].double() * trunc  # d sdf(metres) / dx
-        q = fit.points.detach()[fit.band].double()
-        r = fit.sdf.detach()[fit.band].double() * trunc
-        ok = torch.isfinite(grad).all(dim=1)
-        grad, q, r, w = grad[ok], q[ok], r[ok], fit.weight[fit.band][ok]
-        jac = torch.cat([grad, torch.linalg.cross(q, grad)], dim=1)  # d r / d [rho, phi]
-        w = w * torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
-        return jac.T @ (w[:, None] * jac), jac.T @ (w * r)
+        hess, g = torch.zeros(6, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
 
-    def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int) -> tuple[np.ndarray, torch.Tensor]:
-        """Levenberg-Marquardt on the points' signed distances from pose ``init`` [4,4].
-        Returns (pose [4,4], the points' distances [N] metres at it, see :class:`SurfaceFit`)."""
+        def add(normal: torch.Tensor, q: torch.Tensor, r: torch.Tensor, w: torch.Tensor) -> None:
+            """Residuals r [M] with d r / d q = normal [M,3] at world points q [M,3]."""
+            nonlocal hess, g
+            jac = torch.cat([normal, torch.linalg.cross(q, normal)], dim=1)  # d r / d [rho, phi]
+            w = w * torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
+            hess = hess + jac.T @ (w[:, None] * jac)
+            g = g + jac.T @ (w * r)
+
+        if bool(fit.band.any()):
+            (grad,) = torch.autograd.grad(fit.sdf[fit.band].sum(), fit.points)
+            grad = grad[fit.band].double() * trunc  # d sdf(metres) / dx
+            q = fit.points.detach()[fit.band].double()
+            r = fit.sdf.detach()[fit.band].double() * trunc
+            ok = torch.isfinite(grad).all(dim=1)
+            add(grad[ok], q[ok], r[ok], fit.weight[fit.band][ok])
+        if fit.plane is not None and len(fit.plane.r):
+            add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
+        return hess, g
+
+    def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int,
+                      plane: bool = True) -> tuple[np.ndarray, torch.Tensor]:
+        """Levenberg-Marquardt on the points' signed distances (and, with ``plane`` and a
+        reference frame, point-to-plane distances) from pose ``init`` [4,4]. Returns (pose
+        [4,4], the points' SDF distances [N] metres at it, see :class:`SurfaceFit`)."""
         pose = torch.from_numpy(np.asarray(init, dtype=np.float64)).clone()
-        fit = self._surface_fit(pose, pts)
+        fit = self._surface_fit(pose, pts, plane=plane)
         lam = 1e-3
         system = None
         for _ in range(iterations):
@@ -264,7 +298,7 @@ class Tracker:
             damped = hess + lam * torch.diag(diag.clamp(min=1e-6 * float(diag.max())))
             step = -torch.linalg.solve(damped, g)
             cand = se3_exp(step) @ pose
-            new = self._surface_fit(cand, pts)
+            new = self._surface_fit(cand, pts, plane=plane)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
                 if float(step.abs().max()) < self.converged:
@@ -287,9 +321,9 @@ class Tracker:
         t = self.cfg.tracking
         best: tuple[np.ndarray, float] | None = None
 
-        def refine(init: np.ndarray) -> None:
+        def refine(init: np.ndarray) -> None:  # SDF only: the last frame's planes are far away now
             nonlocal best
-            pose, d = self.align_surface(init, pts, iterations)
+            pose, d = self.align_surface(init, pts, iterations, plane=False)
             res = float(d.median())
             if best is None or res < best[1]:
                 best = (pose, res)
@@ -332,7 +366,8 @@ class Tracker:
 
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
-        return float(self._surface_fit(torch.from_numpy(np.asarray(pose, np.float64)), pts, graph=False).dist.median())
+        fit = self._surface_fit(torch.from_numpy(np.asarray(pose, np.float64)), pts, graph=False, plane=False)
+        return float(fit.dist.median())
 
     # --- one frame ----------------------------------------------------------------------
     def track(self, color: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
@@ -408,6 +443,8 @@ class Tracker:
             self.typical_residual = res if self.typical_residual is None else 0.9 * self.typical_residual + 0.1 * res
             if self.features is not None and (relocalised or not suspicious):  # a trusted reference
                 self.features.remember(color, d, pose)
+            if t.icp_weight > 0 and t.method != "render":
+                self.plane = PlaneTarget(d, pose, cam)
             if relocalised:
                 self.prev2 = None  # the velocity across a jump means nothing
         else:  # lost: keep the last good pose, drop the velocity prior

@@ -130,6 +130,25 @@ def test_relocalises_after_a_20cm_jump(room_map, method):
     assert not lost.ok and not lost.relocalised
 
 
+
+def test_point_to_plane_term_tracks_consecutive_frames(room_map):
+    """With icp_weight the SDF fit also aligns to the last tracked frame's planes: the frame
+    after START is found as exactly as with the map alone, and the reference is kept."""
+    cfg, mapper = room_map
+    errors = {}
+    for weight in (0.0, 1.0):
+        tracker = Tracker(config_from_dict({"tracking": {"method": "sdf", "icp_weight": weight}}, cfg), CAM, 2)
+        tracker.update_map(mapper.snapshot())
+        tracker.set_pose(START)
+        first = room_frame(0, START)
+        assert tracker.track(first.color, first.depth).ok  # tracked from START itself
+        nxt = room_frame(1, TARGET)
+        res = tracker.track(nxt.color, nxt.depth)
+        assert res.ok
+        errors[weight] = pose_error(res.pose, TARGET)
+        assert (tracker.plane is not None) == (weight > 0)
+    assert errors[1.0][0] < 0.01 and errors[1.0][1] < 0.3, errors
+
 def test_sdf_tracking_is_deterministic(room_map):
     poses = []
     for _ in range(2):

@@ -1,0 +1,83 @@
+"""Point-to-plane residuals against one depth frame (projective data association).
+
+The SDF tracker's optional second term (``tracking.icp_weight``): world points of the current
+frame are projected into a reference frame (the last well-tracked one), associated with the
+pixel they land on, and measured along that pixel's surface normal, as in KinectFusion's ICP.
+The map's SDF carries small offsets where it is coarse (2 cm lattice) or still learning; the
+measured depth of the previous frame has none, and its pose error is held in check by the SDF
+term, which ties every frame to the one map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .geometry import Intrinsics
+
+
+@dataclass
+class PlaneMatch:
+    """Associations of N query points: ok [N] (a usable reference pixel), and for those, in
+    the order of ``ok``'s True entries, r [M] signed point-to-plane distances (metres) and n
+    [M,3] the reference normals (world, unit)."""
+
+    ok: torch.Tensor
+    r: torch.Tensor
+    n: torch.Tensor
+
+
+class PlaneTarget:
+    """A depth frame [H,W] (metres, 0 = invalid) at camera-to-world ``pose`` [4,4] as a set of
+    tangent planes. Normals come from central differences of the back-projected neighbours
+    (+-1 pixel); pixels next to invalid depth or a jump of more than ``edge_jump`` (a fraction
+    of the depth: occlusion edges) have none."""
+
+    edge_jump = 0.05
+
+    def __init__(self, depth: np.ndarray, pose: np.ndarray, camera: Intrinsics):
+        self.depth = torch.from_numpy(np.asarray(depth, np.float64))
+        self.pose = torch.from_numpy(np.asarray(pose, np.float64))
+        self.w2c = torch.linalg.inv(self.pose)
+        self.camera = camera
+
+    def _backproject(self, u: torch.Tensor, v: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        c = self.camera
+        return torch.stack([(u - c.cx) / c.fx * d, (v - c.cy) / c.fy * d, d], dim=-1)
+
+    def match(self, q: torch.Tensor, max_distance: float) -> PlaneMatch:
+        """Associate world points q [N,3] (float64): projection into the reference camera,
+        nearest pixel, its tangent plane. Pairs farther apart than ``max_distance`` metres (in
+        3-D) are not matched."""
+        c = self.camera
+        h, w = self.depth.shape
+        p = q @ self.w2c[:3, :3].T + self.w2c[:3, 3]
+        z = p[:, 2]
+        zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+        u = torch.round(c.fx * p[:, 0] / zs + c.cx)
+        v = torch.round(c.fy * p[:, 1] / zs + c.cy)
+        ok = (z > 1e-6) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+        iu, iv = u[ok].long(), v[ok].long()
+        dep = self.depth
+        d0 = dep[iv, iu]
+        nb = torch.stack([dep[iv, iu - 1], dep[iv, iu + 1], dep[iv - 1, iu], dep[iv + 1, iu]])
+        good = (d0 > 0) & (nb > 0).all(0) & ((nb - d0).abs() <= self.edge_jump * d0).all(0)
+        uf, vf = iu.double(), iv.double()
+        x0 = self._backproject(uf, vf, d0)
+        tu = self._backproject(uf + 1, vf, nb[1]) - self._backproject(uf - 1, vf, nb[0])
+        tv = self._backproject(uf, vf + 1, nb[3]) - self._backproject(uf, vf - 1, nb[2])
+        n = torch.linalg.cross(tu, tv)
+        norm = n.norm(dim=1)
+        good &= norm > 1e-12
+        n = n / norm.clamp(min=1e-12)[:, None]
+        n = torch.where(((n * x0).sum(1) > 0)[:, None], -n, n)  # facing the reference camera
+        xw = x0 @ self.pose[:3, :3].T + self.pose[:3, 3]
+        nw = n @ self.pose[:3, :3].T
+        diff = q[ok] - xw
+        good &= diff.norm(dim=1) <= max_distance
+        idx = torch.nonzero(ok).squeeze(1)
+        ok_all = torch.zeros_like(ok)
+        ok_all[idx[good]] = True
+        return PlaneMatch(ok_all, (nw[good] * diff[good]).sum(1), nw[good])
