@@ -159,7 +159,9 @@ class TrackingConfig:
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
     # SDF modes: weight of point-to-plane residuals against the last well-tracked frame's depth
     # (projective association, pairs within icp_max_distance metres) relative to the SDF
-    # residuals; 0 = off (the map alone, as the paper).
+    # residuals; 0 = off (the map alone, as the paper). ATE cm at 0 -> 1 (bench_tracking.py,
+    # small budget, 2048 points, one run each): TUM fr2/desk 0.91 -> 0.96, fr1/desk 0.35 ->
+    # 0.29, 7-Scenes 0.71 -> 0.72, ICL-NUIM 0.17 -> 0.11: no consistent gain, so off.
     icp_weight: float = 0.0
     icp_max_distance: float = 0.05
     # Re-localisation when a frame cannot be tracked from the prediction nor the last good pose,
