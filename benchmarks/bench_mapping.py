@@ -27,8 +27,10 @@ from tqdm import tqdm  # noqa: E402
 
 from nis_slam_core.config import SlamConfig, apply_overrides, load_config  # noqa: E402
 from nis_slam_core.datasets import open_sequence  # noqa: E402
+from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory  # noqa: E402
 from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics  # noqa: E402
 from nis_slam_core.mesh import read_ply, semantic_colored, write_ply  # noqa: E402
+from nis_slam_core.model import save_checkpoint  # noqa: E402
 from nis_slam_core.slam import Semantics2D, Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
 
@@ -44,6 +46,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value, e.g. mapping.iterations=20")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_mapping"))
+    p.add_argument("--out", default=None, help="result folder (default: WORK/result)")
     p.add_argument("--eval-views", type=int, default=40, help="views used for occlusion culling")
     args = p.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -71,10 +74,13 @@ def main() -> None:
     t1 = time.perf_counter()
     mesh = slam.mesh(class_names=list(seq.class_names))
     mesh_s = time.perf_counter() - t1
-    out = work / "result"
+    out = Path(args.out) if args.out else work / "result"
     out.mkdir(parents=True, exist_ok=True)
     write_ply(out / "mesh.ply", mesh)
     write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
+    save_checkpoint(out / "map.npz", slam.mapper.model, slam.mapper.version)  # for nis-slam render / a closer look
+    # the poses it was mapped with, so scripts/mesh_picture.py can show the mesh from any frame
+    write_tum_trajectory(out / "trajectory.txt", Trajectory(np.asarray(seq.timestamps), np.stack(seq.poses_gt)))
 
     views = np.linspace(0, len(seq) - 1, min(args.eval_views, len(seq))).astype(int)
     poses = np.stack([seq.poses_gt[i] for i in views])

@@ -310,5 +310,12 @@ class Mapper:
         return self.model.snapshot(self.version)
 
     def mesh_bounds(self) -> np.ndarray:
-        """[2,3] metres: the box of all observed surface points (for marching cubes)."""
-        return np.stack([self.observed_min, self.observed_max])
+        """[2,3] metres: the box of all observed surface points padded by one truncation
+        (inside the map box), for marching cubes. Without the pad the outermost surfaces
+        (floor, walls, ceiling of a room) lie on the grid's first layer, with no sample behind
+        them, and come out full of holes wherever the SDF there is slightly positive."""
+        pad = self.cfg.model.truncation
+        lo, hi = self.observed_min - pad, self.observed_max + pad
+        if self._bounds is not None:
+            lo, hi = np.maximum(lo, self._bounds[0]), np.minimum(hi, self._bounds[1])
+        return np.stack([lo, hi])

@@ -81,3 +81,21 @@ def test_bundle_adjustment_keeps_exact_poses():
     drift = np.linalg.norm(mapper.keyframe_poses()[:, :3, 3] - np.array(POSITIONS), axis=1)
     assert float(drift.max()) < 2.5e-3, drift
     assert abs(float(np.median(sdf))) < 1.5e-3, float(np.median(sdf))
+
+
+def test_outermost_walls_mesh_without_holes():
+    """The box's walls are its outermost observed surfaces: marching cubes must sample behind
+    them too (Mapper.mesh_bounds pads the observed box), or the mesh is full of holes there."""
+    import trimesh
+
+    from nis_slam_core.slam import map_mesh
+
+    mapper, _ = map_box(False)
+    mesh = map_mesh(mapper, voxel_size=0.04)
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    view = box_frame(9, (0.03, 0.02, 0.05))
+    v, u = np.mgrid[1:CAM.height:2, 1:CAM.width:2].reshape(2, -1)
+    dirs = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones(len(u))], 1)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    _, hit, _ = tm.ray.intersects_location(np.tile(view.pose[:3, 3], (len(dirs), 1)), dirs, multiple_hits=False)
+    assert len(np.unique(hit)) / len(dirs) > 0.99  # measured 1.0; 0.875 without the pad
