@@ -192,14 +192,14 @@ class Mapper:
         if self.model is None:
             self.create_model(pose)
         cam = self.camera
-        vv, uu = np.nonzero(depth > 0)
+        self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
+        uu, vv = self._last_valid
         n = min(self.cfg.mapping.rays_per_keyframe, len(uu))
         pick = self.rng.choice(len(uu), size=n, replace=False)
         u, v = uu[pick], vv[pick]
         self._observe(u, v, depth[v, u], pose)
         sem = None if kf.sem_prob is None else torch.from_numpy(_sem_at(kf.sem_prob, u, v, cam.width, cam.height).astype(np.float32))
         fused = None if kf.sem_fused is None else torch.from_numpy(_sem_at(kf.sem_fused, u, v, cam.width, cam.height).astype(np.float32))
-        self.last_keyframe = KeyframeInput(kf.index, kf.color, depth, pose, kf.sem_prob, kf.sem_fused)
         scale = None if self._last_scale is None else torch.from_numpy(self._last_scale[v, u])
         self.db.add(
             torch.from_numpy(u.astype(np.float32)), torch.from_numpy(v.astype(np.float32)),

@@ -98,9 +98,10 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _cat(parts: list[torch.Tensor | None], width: int) -> np.ndarray:
+def _cat(parts: list[torch.Tensor | None], *tail: int) -> np.ndarray:
+    """The present parts concatenated (float32), or an empty [0, *tail] array."""
     present = [p.numpy() for p in parts if p is not None]
-    return np.concatenate(present).astype(np.float32) if present else np.zeros((0, width), np.float32)
+    return np.concatenate(present).astype(np.float32) if present else np.zeros((0, *tail), np.float32)
 
 
 def save_mapper_state(path: str | Path, mapper: Mapper, stamps: dict[int, int]) -> None:
@@ -119,7 +120,7 @@ def save_mapper_state(path: str | Path, mapper: Mapper, stamps: dict[int, int]) 
         "db_has_sem": np.array([s is not None for s in db.sem]), "db_sem": _cat(db.sem, c),
         "db_has_fused": np.array([f is not None for f in db.fused]), "db_fused": _cat(db.fused, c),
         "db_has_scale": np.array([k is not None for k in db.scale]),
-        "db_scale": np.concatenate([k.numpy() for k in db.scale if k is not None] or [np.zeros(0)]).astype(np.float32),
+        "db_scale": _cat(db.scale),
         "poses0": torch.stack(mapper.poses0).numpy(), "pose_delta": mapper.pose_delta.numpy(),
         "observed_min": mapper.observed_min, "observed_max": mapper.observed_max,
     }

@@ -7,7 +7,6 @@ points to its zero level), and bundle adjustment must not walk the exact poses a
 """
 
 import numpy as np
-import pytest
 import torch
 
 from nis_slam_core.config import config_from_dict
@@ -56,14 +55,6 @@ def map_box(optimize_poses: bool, **render) -> tuple[Mapper, np.ndarray]:
     with torch.no_grad():
         sdf = mapper.model.sdf(torch.tensor(pts, dtype=torch.float32)).numpy() * TRUNC
     return mapper, sdf
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # same sums, same figures on every machine
-    yield
-    torch.set_num_threads(n)
 
 
 def test_sdf_is_unbiased_at_observed_points():
