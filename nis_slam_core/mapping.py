@@ -226,9 +226,12 @@ class Mapper:
             return (se3_exp(self.pose_delta) @ torch.stack(self.poses0)).double().numpy()
 
     def _batch(self, n_rays: int) -> dict[str, torch.Tensor]:
-        """Rays from the whole database plus a quarter from the newest keyframe's full image."""
+        """Rays from the whole database plus a quarter from the newest keyframe's full image;
+        the first keyframe's batches come all from its full image (Co-SLAM's first-frame
+        initialisation: the database holds only ``rays_per_keyframe`` of its pixels, and a map
+        fitted to those alone sat ~1 cm behind the surface everywhere else)."""
         db = self.db.tensors()
-        n_new = n_rays // 4 if len(self.frame_indices) > 1 else 0
+        n_new = n_rays // 4 if len(self.frame_indices) > 1 else n_rays
         idx = torch.randint(len(db["u"]), (n_rays - n_new,), generator=self.gen)
         batch = {k: t[idx] for k, t in db.items()}
         if n_new:

@@ -90,3 +90,26 @@ def test_outermost_walls_mesh_without_holes():
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     _, hit, _ = tm.ray.intersects_location(np.tile(view.pose[:3, 3], (len(dirs), 1)), dirs, multiple_hits=False)
     assert len(np.unique(hit)) / len(dirs) > 0.99  # measured 1.0; 0.875 without the pad
+
+
+def test_first_keyframe_map_fits_its_whole_image():
+    """The first keyframe initialises the map from rays drawn over its whole image, not only
+    from the few it keeps in the ray database (with those alone the SDF is smooth guesswork
+    between them: it sat ~1 cm behind the surface on the demo scene and biased the first
+    tracked frames by ~2 cm)."""
+    cfg = config_from_dict({
+        "seed": 0,
+        "encoding": {"log2_hashmap_size": 14},
+        "mapping": {"rays": 256, "rays_per_keyframe": 64, "first_frame_iterations": 100, "map_half_extent": 3.0},
+        "render": {"far": 4.0, "n_uniform": 16, "n_surface": 8},
+    })
+    torch.manual_seed(0)
+    mapper = Mapper(cfg, CAM, n_classes=2)
+    frame = box_frame(0, POSITIONS[0])
+    mapper.add_keyframe(frame)
+    v, u = np.mgrid[0:CAM.height, 0:CAM.width].reshape(2, -1)
+    d = frame.depth[v, u]
+    pts = np.stack([(u - CAM.cx) / CAM.fx * d, (v - CAM.cy) / CAM.fy * d, d], 1) + frame.pose[:3, 3]
+    with torch.no_grad():
+        sdf = mapper.model.sdf(torch.tensor(pts, dtype=torch.float32)).numpy() * TRUNC
+    assert float(np.median(np.abs(sdf))) < 3e-3, float(np.median(np.abs(sdf)))  # measured 1.65 mm; 20.7 from the database alone
