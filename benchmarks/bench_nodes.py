@@ -3,6 +3,7 @@ latency, per-node CPU and memory, and its ATE next to ``nis-slam run`` on the sa
 
     .venv/bin/python benchmarks/bench_nodes.py [--frames 80] [--width 160 --height 120] [--rate 1.0]
                                                [--params launch_scripts/demo_params.yaml] [--out out/bench_nodes]
+                                               [--slam-seeds 0,1,2]
 
 Prepares the scene, bag and anchored params exactly as ``make demo`` does (the functions of
 ``scripts/demo.py``; default params the demo's CPU-light ``launch_scripts/demo_params.yaml``),
@@ -19,9 +20,14 @@ then
    ``--config``, the same first pose and map box (the CLI anchors synthetic scenes as the demo
    params do) and, when the nodes segment, the same ONNX segmenter;
 3. evaluates both saved trajectories against ground truth (``nis_slam_core.eval.ate``: ATE RMSE
-   after rigid alignment) and both meshes (``demo.evaluate``); ``ate_within_10pct``: the nodes'
-   ATE is at most 1.1 times the offline one. The nodes' own ray sampling and map versions
-   differ from the offline run's, so on short sequences the ratio also carries sampling noise.
+   after rigid alignment) and both meshes (``demo.evaluate``).
+
+Steps 1-3 run once per ``--slam-seeds`` seed (``slam.seed`` in the params; default 0,1,2): the
+nodes draw their rays and pixels from their own generators in their own processes, so one
+seed's nodes-vs-offline pair differs by sampling noise as well (120 synthetic frames, nodes
+1.03 / 0.53 / 0.53 cm against offline 0.60 / 0.44 / 0.51 cm at seeds 0 / 1 / 2).
+``ate_within_10pct``: the nodes' mean ATE over the seeds is at most 1.1 times the offline
+mean. Latency, CPU, memory and meshes are the first seed's runs.
 
 CPU is % of one core, for the node system's processes over the streaming window (first image
 in to last pose out), for ``nis-slam run`` over its whole life; peak RSS covers each process's
@@ -46,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -368,13 +375,40 @@ def table(result: dict) -> str:
              f"max {r['latency_ms_max']} ms; first pose {r['first_pose_s']} s after the first image",
              f"per step (node's own timing): tracking {r['tracking_step_ms_mean']} ms, mapping "
              f"{r['mapping_step_ms_mean']} ms per keyframe, segmentation {r['segmentation_ms_mean']} ms",
-             f"ATE RMSE: nodes {r['ate_nodes_cm']:.2f} cm (published poses {r['ate_nodes_online_cm']:.2f} cm), "
+             "ATE RMSE per slam seed: " + ", ".join(
+                 f"{s['seed']}: nodes {s['ate_nodes_cm']:.2f} / offline {s['ate_offline_cm']:.2f} cm" for s in r["seeds"]),
+             f"ATE RMSE mean: nodes {r['ate_nodes_cm']:.2f} cm (published poses {r['ate_nodes_online_cm']:.2f} cm), "
              f"nis-slam run {r['ate_offline_cm']:.2f} cm; ratio {r['ate_ratio']:.3f} "
              f"({'at most' if r['ate_within_10pct'] else 'MORE than'} 10 % above offline)",
              f"wall: nodes {r['wall_s_nodes']} s, offline {r['wall_s_offline']} s; "
              f"load average {r['machine']['load_avg_start']} -> {r['machine']['load_avg_end']} "
              f"on {r['machine']['cores']} cores"]
     return "\n".join(rows)
+
+
+def seed_list(text: str) -> list[int]:
+    """--slam-seeds: distinct integers, comma-separated."""
+    try:
+        seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of integers: {text!r}") from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"repeated seeds: {text!r}")
+    return seeds
+
+
+def seeded_params(params_file: Path, run_dir: Path, seed: int) -> Path:
+    """run_dir/params.yaml: ``params_file`` with ``slam.seed`` = seed for every node."""
+    data = yaml.safe_load(params_file.read_text())
+    data.setdefault("/**", {}).setdefault("ros__parameters", {}).setdefault("slam", {})
+    for section in data.values():  # node sections may override the common slam.* keys
+        slam = (section or {}).get("ros__parameters", {}).get("slam")
+        if isinstance(slam, dict):
+            slam["seed"] = seed
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "params.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
 
 
 def on_sigterm(signum, frame) -> None:
@@ -387,10 +421,12 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=80)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
     parser.add_argument("--rate", type=float, default=1.0, help="bag playback speed factor (default 1)")
     parser.add_argument("--params", default=str(ROOT / "launch_scripts" / "demo_params.yaml"),
                         help="ROS 2 params file (default: the demo's launch_scripts/demo_params.yaml)")
+    parser.add_argument("--slam-seeds", type=seed_list, default=[0, 1, 2],
+                        help="comma-separated slam.seed values, one nodes + offline pair each (default 0,1,2)")
     parser.add_argument("--no-segmentation", action="store_true", help="no segmentation node, no segmenter offline")
     parser.add_argument("--timeout", type=float, default=1800.0,
                         help="seconds each of the two runs may take before it is stopped (default 1800)")
@@ -408,23 +444,40 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = demo.scene(out, args)
     bag_dir = demo.bag(out, scene_dir)
-    params_file = demo.params(out, args, scene_dir)
+    base_params = demo.params(out, args, scene_dir)
     duration = bag_info(bag_dir)["duration_s"]
-    try:
-        nodes = run_nodes(args, bag_dir, params_file, out / "nodes", duration)
-        offline = run_offline(args, scene_dir, params_file, out / "offline")
-    except RuntimeError as exc:
-        print(f"[bench] {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("[bench] interrupted; every process stopped", file=sys.stderr)
-        return 130
-    m_nodes = demo.evaluate(out / "nodes", scene_dir)
-    m_off = demo.evaluate(out / "offline" / "run", scene_dir)
     seq = open_sequence(scene_dir)
     gt = Trajectory(np.asarray(seq.timestamps, np.float64), np.stack(seq.poses_gt))
-    online = evaluate_ate(nodes["online"], gt).as_report()["ate_rmse_cm"] if nodes["online"] is not None else None
-    ate_n, ate_o = m_nodes["ate"]["ate_rmse_cm"], m_off["ate"]["ate_rmse_cm"]
+    runs = []
+    for seed in args.slam_seeds:
+        run_dir = out / f"seed{seed}"
+        params_file = seeded_params(base_params, run_dir, seed)
+        try:
+            nodes = run_nodes(args, bag_dir, params_file, run_dir / "nodes", duration)
+            offline = run_offline(args, scene_dir, params_file, run_dir / "offline")
+        except RuntimeError as exc:
+            print(f"[bench] {exc}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("[bench] interrupted; every process stopped", file=sys.stderr)
+            return 130
+        m_nodes = demo.evaluate(run_dir / "nodes", scene_dir)
+        m_off = demo.evaluate(run_dir / "offline" / "run", scene_dir)
+        online = evaluate_ate(nodes["online"], gt).as_report()["ate_rmse_cm"] if nodes["online"] is not None else None
+        runs.append({"seed": seed, "nodes": nodes, "offline": offline, "m_nodes": m_nodes, "m_off": m_off,
+                     "ate_nodes_cm": round(m_nodes["ate"]["ate_rmse_cm"], 3),
+                     "ate_nodes_online_cm": None if online is None else round(online, 3),
+                     "ate_offline_cm": round(m_off["ate"]["ate_rmse_cm"], 3)})
+        print(f"[bench] seed {seed}: ATE nodes {runs[-1]['ate_nodes_cm']:.3f} cm, "
+              f"offline {runs[-1]['ate_offline_cm']:.3f} cm", flush=True)
+    first = runs[0]
+    nodes, offline, m_nodes = first["nodes"], first["offline"], first["m_nodes"]
+
+    def mean(key: str) -> float | None:
+        values = [r[key] for r in runs]
+        return None if None in values else round(float(np.mean(values)), 3)
+
+    ate_n, ate_o = mean("ate_nodes_cm"), mean("ate_offline_cm")
     ratio = ate_n / ate_o if ate_o > 0 else float("inf")
     summary = nodes["summary"]
     played = (summary.get("played") or {}).get("published", {})
@@ -435,10 +488,12 @@ def main() -> int:
     result = {**nodes["figures"], "frames": len(seq), "frames_published": played.get(nodes["topics"][0]),
               "poses_saved": m_nodes["poses"], **steps, "rate": args.rate, "bag_duration_s": round(duration, 3),
               "processes": nodes["processes"] | offline["processes"],
-              "ate_nodes_cm": round(ate_n, 3), "ate_nodes_online_cm": None if online is None else round(online, 3),
-              "ate_offline_cm": round(ate_o, 3), "ate_ratio": round(ratio, 3),
+              "seeds": [{k: r[k] for k in ("seed", "ate_nodes_cm", "ate_nodes_online_cm", "ate_offline_cm")}
+                        for r in runs],
+              "ate_nodes_cm": ate_n, "ate_nodes_online_cm": mean("ate_nodes_online_cm"),
+              "ate_offline_cm": ate_o, "ate_ratio": round(ratio, 3),
               "ate_within_10pct": bool(ratio <= 1.10),
-              "mesh_nodes": mesh_figures(m_nodes), "mesh_offline": mesh_figures(m_off),
+              "mesh_nodes": mesh_figures(m_nodes), "mesh_offline": mesh_figures(first["m_off"]),
               "drops": {n: (summary.get(n) or {}).get("drops") for n in NODES},
               "size": f"{args.width}x{args.height}", "params": args.params,
               "wall_s_nodes": nodes["wall_s"], "wall_s_offline": offline["wall_s"],
