@@ -22,10 +22,15 @@ then
 3. evaluates both saved trajectories against ground truth (``nis_slam_core.eval.ate``: ATE RMSE
    after rigid alignment) and both meshes (``demo.evaluate``).
 
+The bag carries the scene's depth as 32FC1 metres by default, so both runs see the same input
+(``--depth-encoding 16UC1``: millimetres, as most drivers send it; the scene's PNGs hold 0.2 mm
+steps, and at slam seed 0 the mm bag alone took the nodes from 0.32 to 0.43 cm against 0.36 cm
+offline).
+
 Steps 1-3 run once per ``--slam-seeds`` seed (``slam.seed`` in the params; default 0,1,2): the
-nodes draw their rays and pixels from their own generators in their own processes, so one
-seed's nodes-vs-offline pair differs by sampling noise as well (120 synthetic frames, nodes
-1.03 / 0.53 / 0.53 cm against offline 0.60 / 0.44 / 0.51 cm at seeds 0 / 1 / 2).
+two runs part by small numerical differences (float32 message round trips, thread timing)
+and from then on sample other rays and pixels, which moves the ATE as much as the seed does
+(offline 0.36 / 0.30 / 0.27 cm at seeds 0 / 1 / 2 on 120 frames), so one pair says little.
 ``ate_within_10pct``: the nodes' mean ATE over the seeds is at most 1.1 times the offline
 mean. Latency, CPU, memory and meshes are the first seed's runs.
 
@@ -427,6 +432,9 @@ def main() -> int:
                         help="ROS 2 params file (default: the demo's launch_scripts/demo_params.yaml)")
     parser.add_argument("--slam-seeds", type=seed_list, default=[0, 1, 2],
                         help="comma-separated slam.seed values, one nodes + offline pair each (default 0,1,2)")
+    parser.add_argument("--depth-encoding", choices=("32FC1", "16UC1"), default="32FC1",
+                        help="depth in the bag: 32FC1 (default) carries the scene's depth as nis-slam run reads "
+                             "it; 16UC1 rounds it to millimetres, as most drivers send it")
     parser.add_argument("--no-segmentation", action="store_true", help="no segmentation node, no segmenter offline")
     parser.add_argument("--timeout", type=float, default=1800.0,
                         help="seconds each of the two runs may take before it is stopped (default 1800)")
@@ -443,7 +451,7 @@ def main() -> int:
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = demo.scene(out, args)
-    bag_dir = demo.bag(out, scene_dir)
+    bag_dir = demo.bag(out, scene_dir, args.depth_encoding)
     base_params = demo.params(out, args, scene_dir)
     duration = bag_info(bag_dir)["duration_s"]
     seq = open_sequence(scene_dir)
@@ -495,7 +503,7 @@ def main() -> int:
               "ate_within_10pct": bool(ratio <= 1.10),
               "mesh_nodes": mesh_figures(m_nodes), "mesh_offline": mesh_figures(first["m_off"]),
               "drops": {n: (summary.get(n) or {}).get("drops") for n in NODES},
-              "size": f"{args.width}x{args.height}", "params": args.params,
+              "size": f"{args.width}x{args.height}", "params": args.params, "depth_encoding": args.depth_encoding,
               "wall_s_nodes": nodes["wall_s"], "wall_s_offline": offline["wall_s"],
               "wall_s": round(time.perf_counter() - t0, 1), "machine": machine(load_start),
               "code": code, "out": str(out)}

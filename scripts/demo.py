@@ -54,14 +54,16 @@ def scene(out: Path, args) -> Path:
     return folder
 
 
-def bag(out: Path, scene_dir: Path) -> Path:
+def bag(out: Path, scene_dir: Path, depth_encoding: str = "16UC1") -> Path:
+    """out/bag: the scene as a rosbag2, depth as a sensor driver sends it (16UC1 mm) or
+    32FC1 metres."""
     from nis_slam_ros.bag import convert_sequence
 
     folder = out / "bag"
     if folder.exists():
         shutil.rmtree(folder)
-    report = convert_sequence(scene_dir, folder, progress=False)
-    print(f"[demo] bag of {report.frames} frames ({report.bag_bytes / 1e6:.1f} MB): {folder}")
+    report = convert_sequence(scene_dir, folder, progress=False, depth_encoding=depth_encoding)
+    print(f"[demo] bag of {report.frames} frames, {depth_encoding} depth ({report.bag_bytes / 1e6:.1f} MB): {folder}")
     return folder
 
 
