@@ -4,10 +4,11 @@ On a project synthetic room (generated into the work folder, or reused) and on e
 sequence in ``../shared/data``, in one run and on the same frames: NIS-SLAM full SLAM
 (tracking + mapping, :class:`nis_slam_core.slam.Slam` as ``nis-slam run`` drives it, the
 dataset's ``configs/<kind>.yaml``) once per tracking mode, and Open3D's frame-to-frame tensor
-RGB-D odometry (multi-scale point-to-plane). Printed per sequence and method: ATE RMSE (cm,
-Horn/Umeyama alignment, over the frames with ground truth), tracking ms/frame, mapping
-ms/keyframe, whole-run wall time against the sequence's duration, Open3D ms/frame; a table,
-then one JSON line.
+RGB-D odometry (multi-scale point-to-plane); TUM's distorted Freiburg images are undistorted
+for both, as ``nis-slam run`` and the tracking node do. Printed per sequence and method: ATE
+RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth), tracking ms/frame,
+mapping ms/keyframe, whole-run wall time against the sequence's duration, Open3D ms/frame; a
+table, then one JSON line.
 
 Mapping at the paper's settings costs minutes per keyframe on a loaded 2-core CPU, so the
 default run maps with a smaller budget (``--mapping-budget``, the same for every mode) and
@@ -231,6 +232,8 @@ def main() -> None:
         if not path.is_dir():
             raise SystemExit(f"{path}: real sequence missing (--data points at ../shared/data)")
         seq = IclNuimSequence(path) if name.startswith("icl") else open_sequence(path)
+        if seq.kind == "tum" and seq.intrinsics.has_distortion:  # undistorted as nis-slam run does
+            seq = open_sequence(seq.root, kind="tum", undistort=True)
         last_gt = max(i for i in range(len(seq)) if seq.poses_gt[i] is not None)
         sequences.append((name, seq, min(last_gt + 1, args.real_frames)))  # frames after the last GT pose add no ATE
 

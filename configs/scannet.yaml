@@ -1,11 +1,12 @@
 # ScanNet: the paper's settings — 40 tracking and 50 mapping iterations.
 tracking:
   iterations: 40
-  # Consumer-sensor depth is noisy and quantised: 4x the default 2048 points per frame average it.
-  # ATE cm, 2048 -> 8192 (benchmarks/bench_tracking.py, small mapping budget, mean of seeds 0
-  # and 1): TUM fr2/desk 0.90 -> 0.84, fr1/desk 0.35 -> 0.31, 7-Scenes (seed 0) 0.71 -> 0.68;
-  # Open3D odometry 0.86 / 0.31 / 4.17. Tracking costs about 2.5x as much per frame.
-  sdf_points: 8192
+  # The default 2048 SDF points per frame: 8192 averaged the noisy, quantised depth better while
+  # the first keyframe's map was fitted to its ray-database subset only; since it fits the whole
+  # image (b77c47e) they gain little for 4x the time. ATE cm, 2048 -> 8192
+  # (benchmarks/bench_tracking.py --set threads=1, small mapping budget, distorted TUM images):
+  # TUM fr2/desk 0.85 -> 0.82, fr1/desk 0.28 -> 0.26, 7-Scenes 0.79 -> 0.72 (Open3D 0.86 / 0.31 /
+  # 4.17); tracking 27-33 -> 113-139 ms per frame on one loaded core.
 mapping:
   iterations: 50
 render:

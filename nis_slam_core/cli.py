@@ -1,7 +1,7 @@
 """The ``nis-slam`` command line: run NIS-SLAM offline on a dataset folder, evaluate results.
 
     nis-slam run PATH --out DIR [--dataset KIND] [--config FILE] [--intrinsics fx,fy,cx,cy]
-                 [--depth-scale S] [--max-frames N] [--gt-poses]
+                 [--depth-scale S] [--max-frames N] [--gt-poses] [--no-undistort]
                  [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]
                   | --noisy-labels]
                  [--semantic-eval-frames N]
@@ -27,7 +27,7 @@ import yaml
 
 from .config import ConfigError, SlamConfig, load_config, save_config
 from .datasets import DatasetError, open_sequence
-from .datasets.base import read_label_image
+from .datasets.base import RGBDSequence, read_label_image
 from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
 from .geometry import Intrinsics
 from .mesh import default_palette, read_ply, semantic_colored, write_ply
@@ -166,11 +166,23 @@ def _plot_trajectory(out: Path, est: Trajectory, gt: Trajectory | None, errors: 
     plt.close(fig)
 
 
+def open_input(args) -> RGBDSequence:
+    """The ``run`` input sequence. Distorted TUM (Freiburg 1 / 2) images are undistorted with
+    the published coefficients unless ``--no-undistort``, as the tracking node does with a
+    distorted CameraInfo: the core's camera is a pinhole (TUM fr2/desk ATE 0.85 -> 0.75 cm,
+    benchmarks/bench_tracking.py)."""
+    intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
+    seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale)
+    if seq.kind == "tum" and seq.intrinsics.has_distortion and not args.no_undistort:
+        log.info("undistorting the images (distortion %s)", list(seq.intrinsics.distortion))
+        seq = open_sequence(seq.root, kind="tum", intrinsics=intr, depth_scale=args.depth_scale, undistort=True)
+    return seq
+
+
 def cmd_run(args) -> int:
     from tqdm import tqdm
 
-    intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
-    seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale)
+    seq = open_input(args)
     cfg = _config_for(seq.kind, args.config)
     if args.gt_poses:
         cfg.mapping.optimize_poses = False
@@ -427,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--depth-scale", type=float, help="raw depth units per metre")
     r.add_argument("--max-frames", type=int)
     r.add_argument("--gt-poses", action="store_true", help="map with the ground-truth poses (no tracking)")
+    r.add_argument("--no-undistort", action="store_true",
+                   help="TUM: keep the distorted Freiburg images (default: undistort them with the calibration)")
     r.add_argument("--labels-dir", help="one label PNG per frame, named like the colour image")
     r.add_argument("--confidence-dir", help="8-bit confidence PNGs (255 = 1.0), named like the colour image")
     r.add_argument("--classes", help="YAML file with the class names (with --segmenter: a label map, "

@@ -1,12 +1,13 @@
 """`nis-slam run` / `eval` end to end on a tiny synthetic scene: every promised output file."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from nis_slam_core.cli import main
+from nis_slam_core.cli import build_parser, main, open_input
 from nis_slam_core.eval.ate import read_tum_trajectory
 from nis_slam_core.mesh import read_ply
 from nis_slam_core.synthetic import generate_scene
@@ -102,3 +103,18 @@ def test_ctrl_c_still_writes_the_results(scene, tmp_path):
     assert len(read_tum_trajectory(out / "trajectory.txt")) == metrics["frames"]
     for name in ("mesh.ply", "semantic_mesh.ply", "map.npz"):
         assert (out / name).is_file(), name
+
+
+def test_run_undistorts_freiburg_images_unless_told_not_to():
+    """nis-slam run undistorts TUM fr1/fr2 images as the tracking node does (pinhole core)."""
+    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tum_fr1_desk_9frames"
+    if not root.is_dir():
+        pytest.skip(f"{root} absent (../shared/data)")
+    folder = root / "rgbd_dataset_freiburg1_desk"
+    raw = open_input(build_parser().parse_args(["run", str(folder), "--out", "x", "--no-undistort"]))
+    seq = open_input(build_parser().parse_args(["run", str(folder), "--out", "x"]))
+    assert raw.intrinsics.has_distortion and not seq.intrinsics.has_distortion
+    a, b = raw[0], seq[0]
+    assert a.depth.shape == b.depth.shape
+    assert float(np.mean(a.color != b.color)) > 0.5  # remapped pixels
+    assert np.array_equal(raw.poses_gt[0], seq.poses_gt[0])
