@@ -78,7 +78,9 @@ def test_ctrl_c_still_writes_the_results(scene, tmp_path):
     import time
     from pathlib import Path
 
-    room, cfg = scene
+    room, _ = scene
+    cfg = tmp_path / "slow.yaml"  # the keyframe after the interrupt takes seconds: the run cannot end first
+    cfg.write_text(yaml.safe_dump(TINY | {"mapping": TINY["mapping"] | {"iterations": 200}}))
     out = tmp_path / "out"
     log = tmp_path / "run.log"
     repo = Path(__file__).resolve().parents[2]
