@@ -156,6 +156,12 @@ class TrackingConfig:
     sdf_points: int = 2048  # "sdf": depth pixels aligned to the surface per frame
     sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
+    # "sdf" modes: after those steps, final_iterations more on a fresh, denser draw of
+    # final_points points: near the optimum one Gauss-Newton step on 4x the points averages the
+    # depth noise and quantisation almost as well as aligning that many from the start, for
+    # a fraction of the cost. final_iterations 0 = off.
+    final_points: int = 8192
+    final_iterations: int = 1
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
     # SDF modes: weight of point-to-plane residuals against the last well-tracked frame's depth
     # (projective association, pairs within icp_max_distance metres) relative to the SDF

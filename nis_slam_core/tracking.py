@@ -14,7 +14,8 @@ different process from the mapper. Every frame starts from the constant-velocity
   on their signed distances: residual ``r_i = sdf(T p_i)`` (metres), Jacobian
   ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights times
   1/depth^2 (depth noise grows with distance); points outside the map box or at the truncation
-  (no gradient there) are left out.
+  (no gradient there) are left out. ``final_iterations`` more steps on a denser draw of
+  ``final_points`` points finish the fit.
   With ``icp_weight`` > 0 the same Levenberg-Marquardt also minimises the points'
   point-to-plane distances to the last well-tracked frame's depth (projective association,
   :class:`~nis_slam_core.plane_target.PlaneTarget`), weighted alike times ``icp_weight``.
@@ -114,6 +115,9 @@ class Tracker:
         if t.sdf_points < 16 or t.sdf_iterations < 1 or t.refine_iterations < 0 or t.sdf_huber <= 0:
             raise ValueError("tracking: need sdf_points >= 16, sdf_iterations >= 1, refine_iterations >= 0, "
                              f"sdf_huber > 0; got {t.sdf_points}, {t.sdf_iterations}, {t.refine_iterations}, {t.sdf_huber}")
+        if t.final_iterations < 0 or (t.final_iterations > 0 and t.final_points < 16):
+            raise ValueError(f"tracking: need final_iterations >= 0 and final_points >= 16; got {t.final_iterations}, "
+                             f"{t.final_points}")
         if not (t.icp_weight >= 0 and t.icp_max_distance > 0):
             raise ValueError(f"tracking: need icp_weight >= 0, icp_max_distance > 0; got {t.icp_weight}, {t.icp_max_distance}")
         if t.relocalise_radius < 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1 or t.relocalise_factor <= 1:
@@ -202,11 +206,13 @@ class Tracker:
         return float((res.depth - depth[pick]).abs().median())
 
     # --- "sdf": point-to-surface Levenberg-Marquardt ----------------------------------------
-    def surface_points(self, depth: np.ndarray, confidence: np.ndarray | None) -> torch.Tensor:
-        """Up to ``sdf_points`` valid pixels of depth [H,W] (metres, sanitised), back-projected to
-        camera coordinates [N,3] metres: a grid of about 4N cells with a random offset, N of its
-        valid pixels drawn without replacement with probability ~ confidence (uniform without)."""
-        cam, n = self.camera, self.cfg.tracking.sdf_points
+    def surface_points(self, depth: np.ndarray, confidence: np.ndarray | None, n: int | None = None) -> torch.Tensor:
+        """Up to n (default ``sdf_points``) valid pixels of depth [H,W] (metres, sanitised),
+        back-projected to camera coordinates [N,3] metres: a grid of about 4N cells with a random
+        offset, N of its valid pixels drawn without replacement with probability ~ confidence
+        (uniform without)."""
+        cam = self.camera
+        n = self.cfg.tracking.sdf_points if n is None else n
         stride = max(1, int(math.sqrt(cam.width * cam.height / (4 * n))))
         oy, ox = (int(o) for o in torch.randint(stride, (2,), generator=self.gen))
         vs, us = np.arange(oy, cam.height, stride), np.arange(ox, cam.width, stride)
@@ -288,7 +294,7 @@ class Tracker:
         fit = self._surface_fit(pose, pts, plane=plane)
         lam = 1e-3
         system = None
-        for _ in range(iterations):
+        for i in range(iterations):
             if system is None:
                 system = self._surface_system(fit)
             hess, g = system
@@ -298,7 +304,7 @@ class Tracker:
             damped = hess + lam * torch.diag(diag.clamp(min=1e-6 * float(diag.max())))
             step = -torch.linalg.solve(damped, g)
             cand = se3_exp(step) @ pose
-            new = self._surface_fit(cand, pts, plane=plane)
+            new = self._surface_fit(cand, pts, graph=i + 1 < iterations, plane=plane)  # the last needs no system
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
                 if float(step.abs().max()) < self.converged:
@@ -407,10 +413,13 @@ class Tracker:
                 return pose, self.residual(pose, depth_t, valid_idx)
         else:
             pts = self.surface_points(d, confidence)
+            fine = self.surface_points(d, confidence, t.final_points) if t.final_iterations > 0 else None
             limit = self.max_surface_residual * self.cfg.model.truncation
 
             def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
                 pose, dist = self.align_surface(init, pts, scale * t.sdf_iterations)
+                if fine is not None:
+                    pose, dist = self.align_surface(pose, fine, t.final_iterations)
                 if t.method == "sdf":
                     return pose, float(dist.median())
                 pose, _ = self._optimise(pose, color_t, depth_t, prob, scale * t.refine_iterations)

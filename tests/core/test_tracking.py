@@ -184,12 +184,34 @@ def test_frame_outside_the_map_is_lost_without_nans(room_map, method):
     assert tracker.prev2 is None  # the motion model was reset
 
 
+def test_final_dense_step_averages_depth_noise(room_map):
+    """One Gauss-Newton step on a denser point draw after the sparse Levenberg-Marquardt
+    (tracking.final_points / final_iterations) averages noisy depth: smaller pose errors."""
+    cfg, mapper = room_map
+    rng = np.random.default_rng(0)
+    target = room_frame(1, TARGET)
+    errors = {0: [], 1: []}
+    for trial in range(6):
+        depth = target.depth + rng.normal(0.0, 0.005, target.depth.shape).astype(np.float32)
+        for final in errors:
+            c = config_from_dict({"seed": trial, "tracking": {"sdf_points": 256, "final_points": 2048,
+                                                              "final_iterations": final}}, cfg)
+            tracker = Tracker(c, CAM, n_classes=2)
+            tracker.update_map(mapper.snapshot())
+            tracker.set_pose(START)
+            errors[final].append(pose_error(tracker.track(target.color, depth).pose, TARGET)[0])
+    without, with_final = float(np.mean(errors[0])), float(np.mean(errors[1]))
+    assert with_final < 0.8 * without, (without, with_final)  # measured 2.9 vs 4.2 mm
+
+
 def test_tracking_config_is_checked(room_map):
     cfg, _ = room_map
     with pytest.raises(ConfigError, match="method"):
         config_from_dict({"tracking": {"method": "icp"}}, cfg)
     with pytest.raises(ValueError, match="sdf_points"):
         Tracker(config_from_dict({"tracking": {"sdf_points": 4}}, cfg), CAM, n_classes=2)
+    with pytest.raises(ValueError, match="final_points"):
+        Tracker(config_from_dict({"tracking": {"final_points": 8, "final_iterations": 1}}, cfg), CAM, n_classes=2)
     with pytest.raises(ValueError, match="relocalise_step"):
         Tracker(config_from_dict({"tracking": {"relocalise_step": 0.0}}, cfg), CAM, n_classes=2)
 
