@@ -158,12 +158,13 @@ class TrackingConfig:
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
     # "sdf" modes: after those steps, final_iterations more on a fresh, denser draw of
     # final_points points: near the optimum one Gauss-Newton step on more points averages depth
-    # noise and quantisation at a fraction of the cost of aligning them all from the start.
-    # ATE cm / ms per frame without -> 4096 -> 8192 (bench_tracking.py --set threads=1, one
-    # loaded core): ICL-NUIM 0.033 / 17.5 -> 0.023 / 30.6 -> 0.013 / 50.9 (Open3D 0.030), TUM
-    # fr2/desk 0.75 / 41.7 -> 0.77 / 50.6 -> 0.72 / 58.8 (Open3D 0.83). final_iterations 0 = off.
-    final_points: int = 4096
-    final_iterations: int = 1
+    # quantisation at a fraction of the cost of aligning them all from the start. It pays on
+    # clean depth, not on Kinect noise, so it is off here and on in configs/replica.yaml. ATE cm
+    # / ms per frame off -> 4096 -> 8192 (bench_tracking.py --set threads=1, one loaded core):
+    # ICL-NUIM 0.033 / 17.5 -> 0.023 / 30.6 -> 0.013 / 50.9 (Open3D 0.030); TUM fr2/desk 0.75 /
+    # 41.7 -> 0.77 / 50.6 -> 0.72 / 58.8 (Open3D 0.83); fr1/desk 0.25 -> 0.30 (4096) -> 0.27.
+    final_points: int = 8192
+    final_iterations: int = 0
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
     # SDF modes: weight of point-to-plane residuals against the last well-tracked frame's depth
     # (projective association, pairs within icp_max_distance metres) relative to the SDF
