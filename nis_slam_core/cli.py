@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -221,6 +222,9 @@ def cmd_run(args) -> int:
     stamps: list[float] = []
     t0 = time.perf_counter()
     interrupted = False
+    # Ctrl-C / SIGINT ends the run with its results written, also where SIGINT came ignored (a
+    # background job of a non-interactive shell inherits SIG_IGN, and Python keeps it).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         for i in tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame"):
             frame = seq[i]

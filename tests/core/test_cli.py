@@ -86,8 +86,11 @@ def test_ctrl_c_still_writes_the_results(scene, tmp_path):
     repo = Path(__file__).resolve().parents[2]
     env = os.environ | {"PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
     with log.open("w") as f:
+        # started with SIGINT ignored, as a background job of a non-interactive shell (CI) is:
+        # the CLI must still stop on it
         proc = subprocess.Popen([sys.executable, "-m", "nis_slam_core", "run", str(room), "--out", str(out),
-                                 "--config", str(cfg)], cwd=repo, env=env, stdout=f, stderr=subprocess.STDOUT)
+                                 "--config", str(cfg)], cwd=repo, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.monotonic() + 240
         def done() -> int:  # frames done, from tqdm's "| k/12 [" (it may skip counts)
