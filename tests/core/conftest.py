@@ -1,4 +1,6 @@
-"""Shared scenes for the core tests."""
+"""Shared scenes for the core tests, and the real sequences of ../shared/data."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,3 +31,29 @@ def make_wall_frame(index: int, tx: float) -> KeyframeInput:
 def wall():
     """(camera, frame factory) of the analytic tilted-wall scene."""
     return CAM, make_wall_frame
+
+
+SHARED_DATA = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data").resolve()
+
+
+def shared_folder(*parts: str) -> Path:
+    """A folder of ../shared/data (the repository's sibling), or skip saying it is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.is_dir():
+        pytest.skip(f"shared dataset folder not present: {path}")
+    return path
+
+
+@pytest.fixture
+def fr2_desk() -> Path:
+    return shared_folder("tum_fr2_desk_first50", "rgbd_dataset_freiburg2_desk")
+
+
+@pytest.fixture
+def fr1_desk() -> Path:
+    return shared_folder("tum_fr1_desk_9frames", "rgbd_dataset_freiburg1_desk")
+
+
+@pytest.fixture
+def redkitchen() -> Path:
+    return shared_folder("7scenes_redkitchen_150-199_png")

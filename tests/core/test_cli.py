@@ -1,7 +1,6 @@
 """`nis-slam run` / `eval` end to end on a tiny synthetic scene: every promised output file."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,14 +109,10 @@ def test_ctrl_c_still_writes_the_results(scene, tmp_path):
         assert (out / name).is_file(), name
 
 
-def test_run_undistorts_freiburg_images_unless_told_not_to():
+def test_run_undistorts_freiburg_images_unless_told_not_to(fr1_desk):
     """nis-slam run undistorts TUM fr1/fr2 images as the tracking node does (pinhole core)."""
-    root = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "tum_fr1_desk_9frames"
-    if not root.is_dir():
-        pytest.skip(f"{root} absent (../shared/data)")
-    folder = root / "rgbd_dataset_freiburg1_desk"
-    raw = open_input(build_parser().parse_args(["run", str(folder), "--out", "x", "--no-undistort"]))
-    seq = open_input(build_parser().parse_args(["run", str(folder), "--out", "x"]))
+    raw = open_input(build_parser().parse_args(["run", str(fr1_desk), "--out", "x", "--no-undistort"]))
+    seq = open_input(build_parser().parse_args(["run", str(fr1_desk), "--out", "x"]))
     assert raw.intrinsics.has_distortion and not seq.intrinsics.has_distortion
     a, b = raw[0], seq[0]
     assert a.depth.shape == b.depth.shape

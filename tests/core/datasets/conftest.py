@@ -1,36 +1,11 @@
-"""Fixtures for the dataset reader tests: the shared real sequences and fake-layout writers."""
+"""Fixtures for the dataset reader tests: fake-layout writers (the shared real sequences are
+in tests/core/conftest.py)."""
 
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-
-SHARED_DATA = (Path(__file__).resolve().parents[3] / ".." / "shared" / "data").resolve()
-
-
-def shared_folder(*parts: str) -> Path:
-    """A folder of ../shared/data (the repository's sibling), or skip saying it is absent."""
-    path = SHARED_DATA.joinpath(*parts)
-    if not path.is_dir():
-        pytest.skip(f"shared dataset folder not present: {path}")
-    return path
-
-
-@pytest.fixture
-def fr2_desk() -> Path:
-    return shared_folder("tum_fr2_desk_first50", "rgbd_dataset_freiburg2_desk")
-
-
-@pytest.fixture
-def fr1_desk() -> Path:
-    return shared_folder("tum_fr1_desk_9frames", "rgbd_dataset_freiburg1_desk")
-
-
-@pytest.fixture
-def redkitchen() -> Path:
-    return shared_folder("7scenes_redkitchen_150-199_png")
-
 
 def write_color(path: Path, width: int, height: int, seed: int = 0) -> np.ndarray:
     """Write a cheap-to-encode RGB pattern (differs per seed) and return it as RGB."""
