@@ -24,14 +24,16 @@ class PositionalEncoding(nn.Module):
             raise ValueError(f"n_frequencies must be >= 1, got {n_frequencies}")
         self.n_frequencies = n_frequencies
         self.out_dim = 6 * n_frequencies
-        # Powers of two are exact in every float dtype; pi is applied in the input's dtype.
-        powers = torch.tensor([2.0**k for k in range(n_frequencies)])
+        # Each power of two twice (sine, cosine), exact in every float dtype; pi is applied in
+        # the input's dtype. cos(a) is computed as sin(a + pi/2): one sine over all channels
+        # instead of a sine, a cosine and a stack.
+        powers = torch.tensor([2.0**k for k in range(n_frequencies) for _ in range(2)])
         self.register_buffer("powers", powers, persistent=False)
+        self.register_buffer("phase", torch.tensor([0.0, math.pi / 2] * n_frequencies), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [..., 3] normalised coordinates -> [..., 6 n]."""
         if x.ndim < 1 or x.shape[-1] != 3 or not x.is_floating_point():
             raise ValueError(f"expected floating points of shape [..., 3], got {x.shape} {x.dtype}")
-        angles = (x[..., :, None] * self.powers.to(x.dtype)) * math.pi  # [..., 3, n]
-        out = torch.stack([torch.sin(angles), torch.cos(angles)], dim=-1)  # [..., 3, n, 2]
-        return out.reshape(*x.shape[:-1], self.out_dim)
+        angles = (x[..., :, None] * self.powers.to(x.dtype)) * math.pi + self.phase.to(x.dtype)  # [..., 3, 2n]
+        return torch.sin(angles).reshape(*x.shape[:-1], self.out_dim)
