@@ -41,7 +41,7 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from nis_slam_core.config import SlamConfig, apply_overrides, config_from_dict, load_config  # noqa: E402
-from nis_slam_core.datasets import open_sequence  # noqa: E402
+from nis_slam_core.datasets import open_sequence, undistorted  # noqa: E402
 from nis_slam_core.datasets.base import RGBDSequence  # noqa: E402
 from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_core.geometry import Intrinsics  # noqa: E402
@@ -231,9 +231,7 @@ def main() -> None:
         path = data / rel
         if not path.is_dir():
             raise SystemExit(f"{path}: real sequence missing (--data points at ../shared/data)")
-        seq = IclNuimSequence(path) if name.startswith("icl") else open_sequence(path)
-        if seq.kind == "tum" and seq.intrinsics.has_distortion:  # undistorted as nis-slam run does
-            seq = open_sequence(seq.root, kind="tum", undistort=True)
+        seq = IclNuimSequence(path) if name.startswith("icl") else undistorted(open_sequence(path))  # as nis-slam run
         last_gt = max(i for i in range(len(seq)) if seq.poses_gt[i] is not None)
         sequences.append((name, seq, min(last_gt + 1, args.real_frames)))  # frames after the last GT pose add no ATE
 

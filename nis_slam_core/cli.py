@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 
 from .config import ConfigError, SlamConfig, load_config, save_config
-from .datasets import DatasetError, open_sequence
+from .datasets import DatasetError, open_sequence, undistorted
 from .datasets.base import RGBDSequence, read_label_image
 from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
 from .geometry import Intrinsics
@@ -174,9 +174,9 @@ def open_input(args) -> RGBDSequence:
     benchmarks/bench_tracking.py)."""
     intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
     seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale)
-    if seq.kind == "tum" and seq.intrinsics.has_distortion and not args.no_undistort:
+    if seq.intrinsics.has_distortion and not args.no_undistort:
         log.info("undistorting the images (distortion %s)", list(seq.intrinsics.distortion))
-        seq = open_sequence(seq.root, kind="tum", intrinsics=intr, depth_scale=args.depth_scale, undistort=True)
+        seq = undistorted(seq)
     return seq
 
 

@@ -12,7 +12,7 @@ from nis_slam_core.datasets.base import (
     read_depth_raw,
     sanitize_depth,
 )
-from nis_slam_core.datasets.open import READERS, detect_kind, open_sequence
+from nis_slam_core.datasets.open import READERS, detect_kind, open_sequence, undistorted
 from nis_slam_core.datasets.replica import REPLICA_DEPTH_SCALE, REPLICA_INTRINSICS, ReplicaSequence
 from nis_slam_core.datasets.scannet import SCANNET_DEPTH_SCALE, ScanNetSequence
 from nis_slam_core.datasets.sevenscenes import (
@@ -51,6 +51,7 @@ __all__ = [
     "associate",
     "detect_kind",
     "open_sequence",
+    "undistorted",
     "read_color",
     "read_depth_raw",
     "read_scene_yaml",

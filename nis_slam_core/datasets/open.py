@@ -79,3 +79,13 @@ def open_sequence(
     elif kind not in READERS:
         raise ValueError(f"unknown dataset kind {kind!r}; expected one of {sorted(READERS)}")
     return READERS[kind](path, intrinsics=intrinsics, depth_scale=depth_scale, **options)
+
+
+def undistorted(seq: RGBDSequence) -> RGBDSequence:
+    """``seq`` with its images undistorted when its calibration has distortion (TUM Freiburg 1
+    / 2: the core's camera is a pinhole), else ``seq`` itself."""
+    if not seq.intrinsics.has_distortion:
+        return seq
+    if seq.kind != "tum":
+        raise DatasetError(f"{seq.root}: undistortion is supported for TUM folders only, not {seq.kind}")
+    return open_sequence(seq.root, kind="tum", intrinsics=seq.intrinsics, depth_scale=seq.depth_scale, undistort=True)

@@ -16,6 +16,7 @@ from nis_slam_core.datasets import (
     associate,
     open_sequence,
     read_tum_trajectory,
+    undistorted,
 )
 from nis_slam_core.datasets import base as dataset_base
 
@@ -64,6 +65,15 @@ def test_fr2_desk_ground_truth_is_camera_to_world(fr2_desk: Path, dsutil):
     res = dsutil.reprojection_residual(f0, f10, seq.intrinsics)
     f10_identity = type(f10)(**{**f10.__dict__, "pose_gt": f0.pose_gt})
     assert res < 0.01 < dsutil.reprojection_residual(f0, f10_identity, seq.intrinsics)
+
+
+def test_undistorted_reopens_distorted_tum_only(fr2_desk: Path, redkitchen: Path):
+    raw = open_sequence(fr2_desk)
+    seq = undistorted(raw)
+    assert raw.intrinsics.has_distortion and seq.intrinsics == TumSequence(fr2_desk, undistort=True).intrinsics
+    np.testing.assert_array_equal(seq[3].color, TumSequence(fr2_desk, undistort=True)[3].color)
+    pinhole = open_sequence(redkitchen)
+    assert undistorted(pinhole) is pinhole
 
 
 def test_fr1_desk_drops_listed_but_absent_frames(fr1_desk: Path):
