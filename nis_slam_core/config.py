@@ -153,7 +153,11 @@ class TrackingConfig:
     delta_min: float = 0.005  # metres, end of the sine schedule
     confidence_sampling: bool = True  # False: uniform pixel sampling (ablation)
     progressive_delta: bool = True  # False: fixed delta (ablation)
-    sdf_points: int = 2048  # "sdf": depth pixels aligned to the surface per frame
+    # "sdf": depth pixels aligned to the surface per frame. 8192 gains little on Kinect depth
+    # for 4x the time. ATE cm 2048 -> 8192 (bench_tracking.py --set threads=1, small mapping
+    # budget, distorted TUM images): TUM fr2/desk 0.85 -> 0.82, fr1/desk 0.28 -> 0.26,
+    # 7-Scenes 0.79 -> 0.72 (Open3D 0.86 / 0.31 / 4.17); 27-33 -> 113-139 ms per frame.
+    sdf_points: int = 2048
     sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
     # "sdf" modes: after those steps, final_iterations more on a fresh, denser draw of
