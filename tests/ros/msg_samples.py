@@ -200,7 +200,7 @@ def service_requests(seed: int) -> dict:
     render = RenderView.Request(pose=_pose(rng), fx=60.0, fy=61.0, cx=31.5, cy=23.5,
                                 width=64, height=48)
     return {
-        "save_map": (SaveMap, SaveMap.Request(path="/tmp/nis_slam_test_map")),
+        "save_map": (SaveMap, SaveMap.Request(path="maps/run 1")),  # a payload only: the test server writes nothing
         "reset": (Reset, Reset.Request()),
         "render_view": (RenderView, render),
     }
