@@ -77,8 +77,9 @@ class TrackResult:
 class SurfaceFit:
     """The SDF alignment at one pose: cost (sum of the points' weighted Huber losses), dist [N]
     metres (|sdf|, one truncation outside the map box or band), and for the Jacobian points
-    [M,3] (world metres, inside the box, with autograd graph), sdf [M] (their SDF in truncation
-    units, from ``points``), band [M] (those that carry a gradient), weight [M] (1/depth^2);
+    [N,3] (world metres, with autograd graph), sdf [N] (their SDF in truncation units, from
+    ``points``), band [N] (inside the box and the surface band: those that carry a gradient),
+    weight [N] (1/depth^2);
     with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
     (world, the matched ones, float64) and plane_weight [P] (1/depth^2 times icp_weight)."""
 
@@ -239,19 +240,16 @@ class Tracker:
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         trunc, k = self.cfg.model.truncation, t.sdf_huber
-        q = pts @ pose[:3, :3].T.float() + pose[:3, 3].float()
+        x = (pts @ pose[:3, :3].T.float() + pose[:3, 3].float()).requires_grad_(graph)
         lo, hi = self.model.bounds
-        inside = ((q >= lo) & (q <= hi)).all(dim=1)
-        x = q[inside].requires_grad_(graph)
-        with torch.set_grad_enabled(graph):
-            sdf = self.model.sdf(x) if len(x) else torch.zeros(0, requires_grad=graph)
+        with torch.set_grad_enabled(graph):  # every point decodes; those outside the box get no say
+            sdf = self.model.sdf(x)
         s = sdf.detach().double()
-        band = torch.isfinite(s) & (s.abs() < self.surface_band)
-        dist = torch.full((len(pts),), trunc, dtype=torch.float64)
-        dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
+        band = ((x.detach() >= lo) & (x.detach() <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
+        dist = torch.where(band, s.abs() * trunc, trunc)
         weight = 1.0 / pts[:, 2].double() ** 2
         cost = float((weight * huber(dist, k)).sum())
-        fit = SurfaceFit(cost, dist, x, sdf, band, weight[inside])
+        fit = SurfaceFit(cost, dist, x, sdf, band, weight)
         if plane and self.plane is not None and t.icp_weight > 0:
             qw = pts.double() @ pose[:3, :3].T + pose[:3, 3]
             m = self.plane.match(qw, t.icp_max_distance)
@@ -274,13 +272,12 @@ class Tracker:
             hess = hess + jac.T @ (w[:, None] * jac)
             g = g + jac.T @ (w * r)
 
-        if bool(fit.band.any()):
-            (grad,) = torch.autograd.grad(fit.sdf[fit.band].sum(), fit.points)
-            grad = grad[fit.band].double() * trunc  # d sdf(metres) / dx
-            q = fit.points.detach()[fit.band].double()
-            r = fit.sdf.detach()[fit.band].double() * trunc
-            ok = torch.isfinite(grad).all(dim=1)
-            add(grad[ok], q[ok], r[ok], fit.weight[fit.band][ok])
+        if bool(fit.band.any()):  # points off the band (or with a non-finite gradient) get weight 0
+            (grad,) = torch.autograd.grad(fit.sdf, fit.points, fit.band.to(fit.sdf.dtype))
+            grad = grad.double() * trunc  # d sdf(metres) / dx
+            use = fit.band & torch.isfinite(grad).all(dim=1)
+            r = torch.where(use, fit.sdf.detach().double() * trunc, 0.0)
+            add(torch.where(use[:, None], grad, 0.0), fit.points.detach().double(), r, torch.where(use, fit.weight, 0.0))
         if fit.plane is not None and len(fit.plane.r):
             add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
         return hess, g
