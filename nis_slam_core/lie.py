@@ -1,4 +1,5 @@
-"""SE(3) on torch tensors: the exponential map used for pose updates in tracking and BA.
+"""SE(3): the exponential map used for pose updates in tracking and BA (torch, and numpy for
+one twist).
 
 A twist ``xi = [rho, phi]`` [...,6] has translation part rho (metres) and rotation part phi
 (axis-angle, radians). Pose updates are applied on the left: ``T_new = exp(xi) @ T``.
@@ -6,6 +7,9 @@ A twist ``xi = [rho, phi]`` [...,6] has translation part rho (metres) and rotati
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 
 
@@ -37,3 +41,22 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     bottom = torch.zeros(*xi.shape[:-1], 1, 4, dtype=xi.dtype, device=xi.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], dim=-2)
+
+
+def se3_exp_np(xi: np.ndarray) -> np.ndarray:
+    """:func:`se3_exp` of one twist [6] in float64 numpy, [4,4]: the tracker's
+    Levenberg-Marquardt pose updates, where the torch version's ~30 tiny ops cost more than
+    the 6x6 solve and the fit's bookkeeping together."""
+    rho, phi = np.asarray(xi, dtype=np.float64)[:3], np.asarray(xi, dtype=np.float64)[3:]
+    theta2 = float(phi @ phi)
+    if theta2 < 1e-8:
+        a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1.0 / 6 - theta2 / 120
+    else:
+        theta = math.sqrt(theta2)
+        a, b, c = math.sin(theta) / theta, (1 - math.cos(theta)) / theta2, (theta - math.sin(theta)) / (theta2 * theta)
+    k = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    k2 = k @ k
+    out = np.eye(4)
+    out[:3, :3] += a * k + b * k2
+    out[:3, 3] = (np.eye(3) + b * k + c * k2) @ rho
+    return out

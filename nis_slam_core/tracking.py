@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from .config import SlamConfig
-from .lie import se3_exp
+from .lie import se3_exp, se3_exp_np
 from .losses import total_loss
 from .datasets.base import sanitize_depth
 from .geometry import Intrinsics
@@ -233,13 +233,14 @@ class Tracker:
         pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
-    def _surface_fit(self, pose: torch.Tensor, pts: torch.Tensor, graph: bool = True, plane: bool = True) -> SurfaceFit:
+    def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, graph: bool = True, plane: bool = True) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
         ``graph``: keep the autograd graph for :meth:`_surface_system`; ``plane``: add the
         point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         trunc, k = self.cfg.model.truncation, t.sdf_huber
+        pose = torch.from_numpy(pose)
         x = (pts @ pose[:3, :3].T.float() + pose[:3, 3].float()).requires_grad_(graph)
         lo, hi = self.model.bounds
         with torch.set_grad_enabled(graph):  # every point decodes; those outside the box get no say
@@ -287,28 +288,28 @@ class Tracker:
         """Levenberg-Marquardt on the points' signed distances (and, with ``plane`` and a
         reference frame, point-to-plane distances) from pose ``init`` [4,4]. Returns (pose
         [4,4], the points' SDF distances [N] metres at it, see :class:`SurfaceFit`)."""
-        pose = torch.from_numpy(np.asarray(init, dtype=np.float64)).clone()
+        pose = np.array(init, dtype=np.float64)  # the 6x6 algebra in numpy: torch's per-op cost dominates it
         fit = self._surface_fit(pose, pts, plane=plane)
         lam = 1e-3
         system = None
         for i in range(iterations):
             if system is None:
-                system = self._surface_system(fit)
+                system = tuple(m.numpy() for m in self._surface_system(fit))
             hess, g = system
-            diag = torch.diagonal(hess)
-            if not bool(diag.max() > 0):
+            diag = np.diagonal(hess)
+            if not diag.max() > 0:
                 break
-            damped = hess + lam * torch.diag(diag.clamp(min=1e-6 * float(diag.max())))
-            step = -torch.linalg.solve(damped, g)
-            cand = se3_exp(step) @ pose
+            damped = hess + lam * np.diag(diag.clip(min=1e-6 * diag.max()))
+            step = -np.linalg.solve(damped, g)
+            cand = se3_exp_np(step) @ pose
             new = self._surface_fit(cand, pts, graph=i + 1 < iterations, plane=plane)  # the last needs no system
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
-                if float(step.abs().max()) < self.converged:
+                if np.abs(step).max() < self.converged:
                     break
             else:
                 lam *= 8
-        return pose.numpy(), fit.dist
+        return pose, fit.dist
 
     def relocalise(self, color: np.ndarray, pts: torch.Tensor, iterations: int,
                    good: float) -> tuple[np.ndarray, float] | None:
@@ -369,7 +370,7 @@ class Tracker:
 
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
-        fit = self._surface_fit(torch.from_numpy(np.asarray(pose, np.float64)), pts, graph=False, plane=False)
+        fit = self._surface_fit(np.asarray(pose, np.float64), pts, graph=False, plane=False)
         return float(fit.dist.median())
 
     # --- one frame ----------------------------------------------------------------------

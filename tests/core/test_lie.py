@@ -1,8 +1,9 @@
 """SE(3) exponential: a valid rigid transform, exact at zero, matches the matrix exponential."""
 
+import numpy as np
 import torch
 
-from nis_slam_core.lie import se3_exp, skew
+from nis_slam_core.lie import se3_exp, se3_exp_np, skew
 
 
 def _hat(xi):
@@ -33,3 +34,10 @@ def test_gradient_finite_at_zero():
     se3_exp(xi)[:3, :].sum().backward()
     assert torch.all(torch.isfinite(xi.grad))
     assert torch.autograd.gradcheck(se3_exp, (torch.full((6,), 1e-5, dtype=torch.float64, requires_grad=True),))
+
+
+def test_numpy_version_matches_the_torch_one():
+    g = torch.Generator().manual_seed(2)
+    for scale in (0.0, 1e-7, 1e-3, 0.3, 2.5):  # both branches of the small-angle switch
+        xi = torch.randn(6, generator=g, dtype=torch.float64) * scale
+        assert np.allclose(se3_exp_np(xi.numpy()), se3_exp(xi).numpy(), atol=1e-14, rtol=0)
