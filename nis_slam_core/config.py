@@ -188,6 +188,13 @@ class TrackingConfig:
     relocalise_candidates: int = 4
     relocalise_factor: float = 3.0
     relocalise_features: bool = True  # first try ORB + PnP against the last well-tracked frame
+    # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops
+    # on 2048 points are too small for a second thread: waking it (passive OpenMP waits, see
+    # nis_slam_core/__init__.py) costs more than it saves. bench_tracking.py --modes sdf (code
+    # at 54ab0e1, mapping on two threads, two runs), tracking ms per frame on two threads ->
+    # one: synthetic 40.0 -> 24.3, fr2/desk 71.8 -> 35.8, fr1/desk 88.8 -> 36.3, 7-Scenes
+    # 67.4 -> 40.5, ICL-NUIM 69.9 -> 52.4. The rendering modes' larger batches may gain from 0.
+    threads: int = 1
 
 
 @dataclass

@@ -121,6 +121,8 @@ class Tracker:
                              f"{t.final_points}")
         if not (t.icp_weight >= 0 and t.icp_max_distance > 0):
             raise ValueError(f"tracking: need icp_weight >= 0, icp_max_distance > 0; got {t.icp_weight}, {t.icp_max_distance}")
+        if t.threads < 0:
+            raise ValueError(f"tracking: need threads >= 0, got {t.threads}")
         if t.relocalise_radius < 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1 or t.relocalise_factor <= 1:
             raise ValueError("tracking: need relocalise_radius >= 0, relocalise_step > 0, relocalise_candidates >= 1, "
                              f"relocalise_factor > 1; got {t.relocalise_radius}, {t.relocalise_step}, "
@@ -375,11 +377,20 @@ class Tracker:
 
     # --- one frame ----------------------------------------------------------------------
     def track(self, color: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
-        """Estimate the camera-to-world pose of one frame.
+        """Estimate the camera-to-world pose of one frame, on ``tracking.threads`` torch threads.
 
         color: [H,W,3] uint8; depth: [H,W] metres; confidence: [h,w] in 0..1 at any resolution
         (nearest-resampled) or None. The first frame gets the identity (or ``set_pose``'s pose).
         """
+        threads = torch.get_num_threads()
+        if self.cfg.tracking.threads:
+            torch.set_num_threads(self.cfg.tracking.threads)
+        try:
+            return self._track(color, depth, confidence)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _track(self, color: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None) -> TrackResult:
         cam, t = self.camera, self.cfg.tracking
         if color.shape != (cam.height, cam.width, 3) or depth.shape != (cam.height, cam.width):
             raise FrameError(f"frame size {color.shape}/{depth.shape} does not match the camera {cam.width}x{cam.height}")

@@ -159,6 +159,26 @@ def test_sdf_tracking_is_deterministic(room_map):
     assert np.array_equal(poses[0], poses[1])
 
 
+@pytest.mark.parametrize("threads", [1, 0])
+def test_tracks_on_its_own_torch_threads_and_restores_the_process_ones(room_map, threads):
+    cfg, mapper = room_map
+    tracker = Tracker(config_from_dict({"tracking": {"threads": threads}}, cfg), CAM, n_classes=2)
+    tracker.update_map(mapper.snapshot())
+    seen = []
+    sdf = tracker.model.sdf
+    tracker.model.sdf = lambda x: seen.append(torch.get_num_threads()) or sdf(x)
+    tracker.set_pose(START)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        target = room_frame(1, TARGET)
+        assert tracker.track(target.color, target.depth).ok
+        assert seen and set(seen) == {threads or 2}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("method", ["sdf", "sdf+render", "render"])
 def test_bad_frames_are_reported(room_map, method):
     tracker = tracker_for(room_map, method)
@@ -212,6 +232,8 @@ def test_tracking_config_is_checked(room_map):
         Tracker(config_from_dict({"tracking": {"sdf_points": 4}}, cfg), CAM, n_classes=2)
     with pytest.raises(ValueError, match="final_points"):
         Tracker(config_from_dict({"tracking": {"final_points": 8, "final_iterations": 1}}, cfg), CAM, n_classes=2)
+    with pytest.raises(ValueError, match="threads"):
+        Tracker(config_from_dict({"tracking": {"threads": -1}}, cfg), CAM, n_classes=2)
     with pytest.raises(ValueError, match="relocalise_step"):
         Tracker(config_from_dict({"tracking": {"relocalise_step": 0.0}}, cfg), CAM, n_classes=2)
 
