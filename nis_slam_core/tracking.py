@@ -242,7 +242,7 @@ class Tracker:
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         trunc, k = self.cfg.model.truncation, t.sdf_huber
-        pose = torch.from_numpy(pose)
+        pose = torch.from_numpy(pose).to(pts.device)
         x = (pts @ pose[:3, :3].T.float() + pose[:3, 3].float()).requires_grad_(graph)
         lo, hi = self.model.bounds
         with torch.set_grad_enabled(graph):  # every point decodes; those outside the box get no say
@@ -265,7 +265,8 @@ class Tracker:
     def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
         """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
         trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
-        hess, g = torch.zeros(6, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
+        dev = fit.dist.device
+        hess, g = torch.zeros(6, 6, dtype=torch.float64, device=dev), torch.zeros(6, dtype=torch.float64, device=dev)
 
         def add(normal: torch.Tensor, q: torch.Tensor, r: torch.Tensor, w: torch.Tensor) -> None:
             """Residuals r [M] with d r / d q = normal [M,3] at world points q [M,3]."""
@@ -296,7 +297,7 @@ class Tracker:
         system = None
         for i in range(iterations):
             if system is None:
-                system = tuple(m.numpy() for m in self._surface_system(fit))
+                system = tuple(m.cpu().numpy() for m in self._surface_system(fit))
             hess, g = system
             diag = np.diagonal(hess)
             if not diag.max() > 0:
@@ -351,16 +352,14 @@ class Tracker:
         grid = torch.cartesian_prod(axis, axis, axis)
         offsets = grid[grid.norm(dim=1) <= t.relocalise_radius + 1e-9]  # [K,3] world metres
         sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].double()
-        base = torch.from_numpy(np.asarray(self.prev, np.float64))
-        q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets[:, None]  # [K,m,3]
+        base = torch.from_numpy(np.asarray(self.prev, np.float64)).to(sub.device)
+        q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets.to(sub.device)[:, None]  # [K,m,3]
         lo, hi = self.model.bounds
         flat = q.reshape(-1, 3).float()
-        inside = ((flat >= lo) & (flat <= hi)).all(dim=1)
-        dist = torch.full((len(flat),), trunc, dtype=torch.float64)
         with torch.no_grad():
-            s = self.model.sdf(flat[inside]).double() if bool(inside.any()) else torch.zeros(0, dtype=torch.float64)
-        band = torch.isfinite(s) & (s.abs() < self.surface_band)
-        dist[inside] = torch.where(band, s.abs() * trunc, torch.full_like(s, trunc))
+            s = self.model.sdf(flat).double()
+        band = ((flat >= lo) & (flat <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
+        dist = torch.where(band, s.abs() * trunc, trunc)
         weight = (1.0 / sub[:, 2] ** 2)[None]
         cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(dim=1)  # [K]
         out = []
