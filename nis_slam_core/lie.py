@@ -47,7 +47,8 @@ def se3_exp_np(xi: np.ndarray) -> np.ndarray:
     """:func:`se3_exp` of one twist [6] in float64 numpy, [4,4]: the tracker's
     Levenberg-Marquardt pose updates, where the torch version's ~30 tiny ops cost more than
     the 6x6 solve and the fit's bookkeeping together."""
-    rho, phi = np.asarray(xi, dtype=np.float64)[:3], np.asarray(xi, dtype=np.float64)[3:]
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, phi = xi[:3], xi[3:]
     theta2 = float(phi @ phi)
     if theta2 < 1e-8:
         a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1.0 / 6 - theta2 / 120

@@ -241,26 +241,33 @@ class Tracker:
         point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
-        trunc, k = self.cfg.model.truncation, t.sdf_huber
-        pose = torch.from_numpy(pose).to(pts.device)
-        x = (pts @ pose[:3, :3].T.float() + pose[:3, 3].float()).requires_grad_(graph)
-        lo, hi = self.model.bounds
+        k = t.sdf_huber
+        rt = torch.from_numpy(pose).to(pts.device)
+        x = (pts @ rt[:3, :3].T.float() + rt[:3, 3].float()).requires_grad_(graph)
         with torch.set_grad_enabled(graph):  # every point decodes; those outside the box get no say
             sdf = self.model.sdf(x)
-        s = sdf.detach().double()
-        band = ((x.detach() >= lo) & (x.detach() <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
-        dist = torch.where(band, s.abs() * trunc, trunc)
+        band, dist = self._surface_distance(x.detach(), sdf.detach())
         weight = 1.0 / pts[:, 2].double() ** 2
         cost = float((weight * huber(dist, k)).sum())
         fit = SurfaceFit(cost, dist, x, sdf, band, weight)
         if plane and self.plane is not None and t.icp_weight > 0:
-            qw = pts.double() @ pose[:3, :3].T + pose[:3, 3]
+            qw = pts.double() @ rt[:3, :3].T + rt[:3, 3]
             m = self.plane.match(qw, t.icp_max_distance)
             r = torch.full((len(pts),), t.icp_max_distance, dtype=torch.float64)
             r[m.ok] = m.r.abs()
             fit.cost += t.icp_weight * float((weight * huber(r, k)).sum())
             fit.plane, fit.plane_points, fit.plane_weight = m, qw[m.ok], t.icp_weight * weight[m.ok]
         return fit
+
+    def _surface_distance(self, q: torch.Tensor, sdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(band [N] bool, dist [N] metres float64) of world points q [N,3] with SDF sdf [N]
+        (truncation units): band = inside the map box, finite and within ``surface_band``
+        (those carry a gradient); dist = |sdf| there, one truncation elsewhere."""
+        trunc = self.cfg.model.truncation
+        lo, hi = self.model.bounds
+        s = sdf.double()
+        band = ((q >= lo) & (q <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
+        return band, torch.where(band, s.abs() * trunc, trunc)
 
     def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
         """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
@@ -346,7 +353,7 @@ class Tracker:
     def _grid_candidates(self, pts: torch.Tensor) -> list[np.ndarray]:
         """The ``relocalise_candidates`` best poses of the position grid around the last good
         pose, by the robust SDF cost of up to 128 of the camera points pts [N,3]."""
-        t, trunc = self.cfg.tracking, self.cfg.model.truncation
+        t = self.cfg.tracking
         k = int(t.relocalise_radius / t.relocalise_step)
         axis = torch.arange(-k, k + 1, dtype=torch.float64) * t.relocalise_step
         grid = torch.cartesian_prod(axis, axis, axis)
@@ -354,12 +361,9 @@ class Tracker:
         sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].double()
         base = torch.from_numpy(np.asarray(self.prev, np.float64)).to(sub.device)
         q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets.to(sub.device)[:, None]  # [K,m,3]
-        lo, hi = self.model.bounds
         flat = q.reshape(-1, 3).float()
         with torch.no_grad():
-            s = self.model.sdf(flat).double()
-        band = ((flat >= lo) & (flat <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
-        dist = torch.where(band, s.abs() * trunc, trunc)
+            _, dist = self._surface_distance(flat, self.model.sdf(flat))
         weight = (1.0 / sub[:, 2] ** 2)[None]
         cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(dim=1)  # [K]
         out = []
