@@ -193,6 +193,7 @@ class Driver:
         node.create_subscription(String, f"{self.p}/status", self._on_status, reliable)
         node.create_subscription(PoseStamped, f"{self.p}/pose", self._on_pose, reliable)
         self.stamp = 1_000_000_000
+        self.sent = dict.fromkeys((bag.COLOR_TOPIC, bag.DEPTH_TOPIC, bag.CAMERA_INFO_TOPIC), 0)
 
     def _on_status(self, msg) -> None:
         data = json.loads(msg.data)
@@ -221,11 +222,22 @@ class Driver:
     def drops(self) -> dict[str, dict[str, int]]:
         return {n: dict(self.status.get(n, {}).get("drops", {})) for n in self.NODES}
 
+    def received_all(self) -> bool:
+        """Whether the nodes' latest statuses count every camera message sent so far: a node
+        can report idle while messages still wait in its DDS reader (a busy executor)."""
+        from nis_slam_ros import bag
+
+        sync = self.status.get("tracking_node", {}).get("sync", {}).get("received", {})
+        seg = self.status.get("segmentation_node", {}).get("events", {}).get("received", 0)
+        return seg >= self.sent[bag.COLOR_TOPIC] and all(sync.get(t, 0) >= n for t, n in self.sent.items())
+
     def settle(self) -> None:
-        """Wait until every node reports idle in a status sent after this call."""
+        """Wait until every node reports idle, with every camera message sent taken, in a
+        status sent after this call."""
         seen = {n: self.status.get(n, {}).get("uptime_s", 0.0) for n in self.NODES}
         self.wait("settle", lambda: all(self.status.get(n, {}).get("uptime_s", 0.0) > seen[n] + 0.2
-                                        and self.status[n].get("idle") for n in self.NODES), 90)
+                                        and self.status[n].get("idle") for n in self.NODES)
+                  and self.received_all(), 90)
 
     def phase(self, name: str, action) -> dict:
         """Drops by node and reason, and poses, caused by ``action`` (nodes idle before and after)."""
@@ -251,10 +263,11 @@ class Driver:
         frame = self.frames[i % len(self.frames)]
         self.color.publish(color if color is not None else cv.rgb_to_image(frame.color, stamp, "cam", color_enc))
         self.depth.publish(depth if depth is not None else cv.depth_to_image(frame.depth, stamp, "cam", depth_enc))
-        if info is True:
-            self.info.publish(cv.intrinsics_to_camera_info(self.seq.intrinsics, stamp, "cam"))
-        elif info is not None:
-            self.info.publish(info)
+        self.sent[self.color.topic_name] += 1
+        self.sent[self.depth.topic_name] += 1
+        if info is not None:
+            self.info.publish(cv.intrinsics_to_camera_info(self.seq.intrinsics, stamp, "cam") if info is True else info)
+            self.sent[self.info.topic_name] += 1
         return stamp
 
     # -------------------------------------------------------------- phases
