@@ -77,9 +77,9 @@ class TrackResult:
 class SurfaceFit:
     """The SDF alignment at one pose: cost (sum of the points' weighted Huber losses), dist [N]
     metres (|sdf|, one truncation outside the map box or band), and for the Jacobian points
-    [N,3] (world metres, with autograd graph), sdf [N] (their SDF in truncation units, from
-    ``points``), band [N] (inside the box and the surface band: those that carry a gradient),
-    weight [N] (1/depth^2);
+    [N,3] (world metres), sdf [N] (their SDF in truncation units), grad [N,3] (its gradient
+    per metre, None when not needed), band [N] (inside the box and the surface band: those
+    that carry a gradient), weight [N] (1/depth^2);
     with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
     (world, the matched ones, float64) and plane_weight [P] (1/depth^2 times icp_weight)."""
 
@@ -87,6 +87,7 @@ class SurfaceFit:
     dist: torch.Tensor
     points: torch.Tensor
     sdf: torch.Tensor
+    grad: torch.Tensor | None
     band: torch.Tensor
     weight: torch.Tensor
     plane: PlaneMatch | None = None
@@ -237,19 +238,22 @@ class Tracker:
 
     def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, graph: bool = True, plane: bool = True) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
-        ``graph``: keep the autograd graph for :meth:`_surface_system`; ``plane``: add the
+        ``graph``: also the SDF gradient, for :meth:`_surface_system`; ``plane``: add the
         point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         k = t.sdf_huber
         rt = torch.from_numpy(pose).to(pts.device)
-        x = (pts @ rt[:3, :3].T.float() + rt[:3, 3].float()).requires_grad_(graph)
-        with torch.set_grad_enabled(graph):  # every point decodes; those outside the box get no say
-            sdf = self.model.sdf(x)
-        band, dist = self._surface_distance(x.detach(), sdf.detach())
+        x = pts @ rt[:3, :3].T.float() + rt[:3, 3].float()
+        if graph:  # every point decodes; those outside the box get no say
+            sdf, grad = self.model.sdf_and_gradient(x)
+        else:
+            with torch.no_grad():
+                sdf, grad = self.model.sdf(x), None
+        band, dist = self._surface_distance(x, sdf)
         weight = 1.0 / pts[:, 2].double() ** 2
         cost = float((weight * huber(dist, k)).sum())
-        fit = SurfaceFit(cost, dist, x, sdf, band, weight)
+        fit = SurfaceFit(cost, dist, x, sdf, grad, band, weight)
         if plane and self.plane is not None and t.icp_weight > 0:
             qw = pts.double() @ rt[:3, :3].T + rt[:3, 3]
             m = self.plane.match(qw, t.icp_max_distance)
@@ -284,11 +288,10 @@ class Tracker:
             g = g + jac.T @ (w * r)
 
         if bool(fit.band.any()):  # points off the band (or with a non-finite gradient) get weight 0
-            (grad,) = torch.autograd.grad(fit.sdf, fit.points, fit.band.to(fit.sdf.dtype))
-            grad = grad.double() * trunc  # d sdf(metres) / dx
+            grad = fit.grad.double() * trunc  # d sdf(metres) / dx
             use = fit.band & torch.isfinite(grad).all(dim=1)
-            r = torch.where(use, fit.sdf.detach().double() * trunc, 0.0)
-            add(torch.where(use[:, None], grad, 0.0), fit.points.detach().double(), r, torch.where(use, fit.weight, 0.0))
+            r = torch.where(use, fit.sdf.double() * trunc, 0.0)
+            add(torch.where(use[:, None], grad, 0.0), fit.points.double(), r, torch.where(use, fit.weight, 0.0))
         if fit.plane is not None and len(fit.plane.r):
             add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
         return hess, g

@@ -105,3 +105,26 @@ def test_layout_follows_the_box_and_building_leaves_the_rng_alone():
     torch.manual_seed(123)
     ImplicitMap(cfg, BOUNDS, 5)
     assert torch.equal(torch.rand(3), expected)
+
+
+@pytest.mark.parametrize("kind", ["permutohedral", "hashgrid"])
+def test_compiled_sdf_gradient_matches_autograd_through_the_reference(kind):
+    """The tracker's one-call SDF and position gradient (C++ encoding + PE + MLP) equals
+    autograd through the pure-PyTorch map, for points inside and outside the box."""
+    def make(backend):
+        cfg = config_from_dict({"encoding": {"kind": kind, "log2_hashmap_size": 12, "backend": backend}})
+        return ImplicitMap(cfg, BOUNDS, n_classes=3).requires_grad_(False)
+
+    compiled, reference = make("compiled"), make("reference")
+    with torch.no_grad():
+        compiled.grid.table.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(1))
+    reference.load_state_dict(compiled.state_dict())
+    x = torch.rand(700, 3, generator=torch.Generator().manual_seed(2)) * 9 - 4.5  # some outside the box
+    sdf, grad = compiled.sdf_and_gradient(x)
+    ref_sdf, ref_grad = reference.sdf_and_gradient(x)
+    xr = x.clone().requires_grad_(True)
+    (auto,) = torch.autograd.grad(reference.sdf(xr).sum(), xr)
+    assert sdf.shape == (700,) and grad.shape == (700, 3)
+    assert torch.equal(ref_grad, auto)
+    assert torch.allclose(sdf, ref_sdf, atol=1e-5) and torch.allclose(grad, ref_grad, rtol=1e-4, atol=1e-4)
+    assert float(grad.norm(dim=1).median()) > 1.0  # a rough random field: the gradient is not ~0

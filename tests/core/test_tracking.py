@@ -165,8 +165,8 @@ def test_tracks_on_its_own_torch_threads_and_restores_the_process_ones(room_map,
     tracker = Tracker(config_from_dict({"tracking": {"threads": threads}}, cfg), CAM, n_classes=2)
     tracker.update_map(mapper.snapshot())
     seen = []
-    sdf = tracker.model.sdf
-    tracker.model.sdf = lambda x: seen.append(torch.get_num_threads()) or sdf(x)
+    fit = tracker.model.sdf_and_gradient
+    tracker.model.sdf_and_gradient = lambda x: seen.append(torch.get_num_threads()) or fit(x)
     tracker.set_pose(START)
     before = torch.get_num_threads()
     torch.set_num_threads(2)

@@ -2,6 +2,7 @@
 #include <torch/extension.h>
 
 #include "common.h"
+#include "sdf_head.h"
 
 #ifndef NIS_ENC_BUILD_ID
 #define NIS_ENC_BUILD_ID unversioned
@@ -56,8 +57,8 @@ nis_enc::Problem make_problem(const at::Tensor& x, const at::Tensor& table,
   return p;
 }
 
-using ForwardFn = void (*)(const nis_enc::Problem&, float*);
-using BackwardFn = void (*)(const nis_enc::Problem&, const float*, int64_t, float*, float*);
+using nis_enc::BackwardFn;
+using nis_enc::ForwardFn;
 
 at::Tensor forward(ForwardFn fn, const at::Tensor& x, const at::Tensor& table,
                    const at::Tensor& offsets, const at::Tensor& scale, const at::Tensor& shift) {
@@ -109,6 +110,31 @@ std::vector<at::Tensor> backward_py(const at::Tensor& grad_out, const at::Tensor
   return backward(fn, grad_out, x, table, offsets, scale, shift, need_x, need_table);
 }
 
+template <ForwardFn fn, BackwardFn bwd>
+std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table,
+                                    const at::Tensor& offsets, const at::Tensor& scale,
+                                    const at::Tensor& shift, const at::Tensor& lo,
+                                    const at::Tensor& extent, const at::Tensor& powers,
+                                    const at::Tensor& phase, const at::Tensor& w1,
+                                    const at::Tensor& b1, const at::Tensor& w2, double b2) {
+  const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
+  const char* names[] = {"lo", "extent", "powers", "phase", "w1", "b1", "w2"};
+  const at::Tensor* ts[] = {&lo, &extent, &powers, &phase, &w1, &b1, &w2};
+  for (int i = 0; i < 7; ++i) check_f32_cpu(*ts[i], names[i]);
+  TORCH_CHECK(lo.numel() == 3 && extent.numel() == 3, "lo and extent must have 3 elements");
+  TORCH_CHECK(powers.dim() == 1 && phase.sizes() == powers.sizes(), "powers and phase must be [2n]");
+  const int64_t H = w1.size(0), D = 3 * powers.size(0) + scale.size(0) * table.size(1);
+  TORCH_CHECK(w1.dim() == 2 && w1.size(1) == D, "w1 must be [H, 3 * 2n + L*F]");
+  TORCH_CHECK(b1.dim() == 1 && b1.size(0) == H && w2.dim() == 1 && w2.size(0) == H,
+              "b1 and w2 must be [H]");
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::sdf_head(p, fn, bwd, x, lo, extent, powers, phase, w1, b1, w2, b2);
+}
+
+constexpr const char* kSdfHeadDoc =
+    "x [N,3], table, offsets, scale, shift, lo [3], extent [3], powers [2n], phase [2n], "
+    "w1 [H,D], b1 [H], w2 [H], b2 -> [sdf [N], grad [N,3]]: the geometry MLP's output 0 and "
+    "its gradient w.r.t. x";
 constexpr const char* kForwardDoc = "x [N,3], table [R,F], offsets [L+1] int64, scale [L,3], shift [L,3] -> [N, L*F]";
 constexpr const char* kBackwardDoc =
     "grad_out [N, L*F] (rows may be strided), x, table, offsets, scale, shift, need_x, "
@@ -123,4 +149,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("permutohedral_backward", &backward_py<nis_enc::permutohedral_backward>, kBackwardDoc);
   m.def("hashgrid_forward", &forward_py<nis_enc::hashgrid_forward>, kForwardDoc);
   m.def("hashgrid_backward", &backward_py<nis_enc::hashgrid_backward>, kBackwardDoc);
+  m.def("permutohedral_sdf_head",
+        &sdf_head_py<nis_enc::permutohedral_forward, nis_enc::permutohedral_backward>, kSdfHeadDoc);
+  m.def("hashgrid_sdf_head", &sdf_head_py<nis_enc::hashgrid_forward, nis_enc::hashgrid_backward>,
+        kSdfHeadDoc);
 }
