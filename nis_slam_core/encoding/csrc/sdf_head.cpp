@@ -52,9 +52,9 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
     float s = 0.0f;
     for (int64_t j = 0; j < H; ++j) {
       const float v = hp[n * H + j];
-      const bool on = v > 0.0f;
-      s += (on ? v : 0.0f) * w2p[j];
-      ghp[n * H + j] = on ? w2p[j] : 0.0f;
+      const float on = (float)(v > 0.0f);  // arithmetic, not a branch: the signs are random
+      s += (v * on) * w2p[j];
+      ghp[n * H + j] = on * w2p[j];
     }
     sp[n] = s + (float)b2;
   }
