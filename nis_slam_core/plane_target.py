@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from .geometry import Intrinsics
 
@@ -24,9 +23,9 @@ class PlaneMatch:
     the order of ``ok``'s True entries, r [M] signed point-to-plane distances (metres) and n
     [M,3] the reference normals (world, unit)."""
 
-    ok: torch.Tensor
-    r: torch.Tensor
-    n: torch.Tensor
+    ok: np.ndarray
+    r: np.ndarray
+    n: np.ndarray
 
 
 class PlaneTarget:
@@ -38,46 +37,45 @@ class PlaneTarget:
     edge_jump = 0.05
 
     def __init__(self, depth: np.ndarray, pose: np.ndarray, camera: Intrinsics):
-        self.depth = torch.from_numpy(np.asarray(depth, np.float64))
-        self.pose = torch.from_numpy(np.asarray(pose, np.float64))
-        self.w2c = torch.linalg.inv(self.pose)
+        self.depth = np.asarray(depth, np.float64)
+        self.pose = np.asarray(pose, np.float64)
+        self.w2c = np.linalg.inv(self.pose)
         self.camera = camera
 
-    def _backproject(self, u: torch.Tensor, v: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    def _backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
         c = self.camera
-        return torch.stack([(u - c.cx) / c.fx * d, (v - c.cy) / c.fy * d, d], dim=-1)
+        return np.stack([(u - c.cx) / c.fx * d, (v - c.cy) / c.fy * d, d], axis=-1)
 
-    def match(self, q: torch.Tensor, max_distance: float) -> PlaneMatch:
-        """Associate world points q [N,3] (float64): projection into the reference camera,
+    def match(self, q: np.ndarray, max_distance: float) -> PlaneMatch:
+        """Associate world points q [N,3] (metres): projection into the reference camera,
         nearest pixel, its tangent plane. Pairs farther apart than ``max_distance`` metres (in
         3-D) are not matched."""
         c = self.camera
         h, w = self.depth.shape
         p = q @ self.w2c[:3, :3].T + self.w2c[:3, 3]
         z = p[:, 2]
-        zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-        u = torch.round(c.fx * p[:, 0] / zs + c.cx)
-        v = torch.round(c.fy * p[:, 1] / zs + c.cy)
-        ok = (z > 1e-6) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
-        iu, iv = u[ok].long(), v[ok].long()
+        zs = np.where(z > 1e-6, z, 1.0)
+        u = np.round(c.fx * p[:, 0] / zs + c.cx)
+        v = np.round(c.fy * p[:, 1] / zs + c.cy)
+        ok = (z > 1e-6) & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)  # NaN: False
+        iu, iv = u[ok].astype(np.int64), v[ok].astype(np.int64)
         dep = self.depth
         d0 = dep[iv, iu]
-        nb = torch.stack([dep[iv, iu - 1], dep[iv, iu + 1], dep[iv - 1, iu], dep[iv + 1, iu]])
-        good = (d0 > 0) & (nb > 0).all(0) & ((nb - d0).abs() <= self.edge_jump * d0).all(0)
-        uf, vf = iu.double(), iv.double()
+        nb = np.stack([dep[iv, iu - 1], dep[iv, iu + 1], dep[iv - 1, iu], dep[iv + 1, iu]])
+        good = (d0 > 0) & (nb > 0).all(0) & (np.abs(nb - d0) <= self.edge_jump * d0).all(0)
+        uf, vf = iu.astype(np.float64), iv.astype(np.float64)
         x0 = self._backproject(uf, vf, d0)
         tu = self._backproject(uf + 1, vf, nb[1]) - self._backproject(uf - 1, vf, nb[0])
         tv = self._backproject(uf, vf + 1, nb[3]) - self._backproject(uf, vf - 1, nb[2])
-        n = torch.linalg.cross(tu, tv)
-        norm = n.norm(dim=1)
+        n = np.cross(tu, tv)
+        norm = np.linalg.norm(n, axis=1)
         good &= norm > 1e-12
-        n = n / norm.clamp(min=1e-12)[:, None]
-        n = torch.where(((n * x0).sum(1) > 0)[:, None], -n, n)  # facing the reference camera
+        n = n / np.maximum(norm, 1e-12)[:, None]
+        n = np.where(((n * x0).sum(1) > 0)[:, None], -n, n)  # facing the reference camera
         xw = x0 @ self.pose[:3, :3].T + self.pose[:3, 3]
         nw = n @ self.pose[:3, :3].T
         diff = q[ok] - xw
-        good &= diff.norm(dim=1) <= max_distance
-        idx = torch.nonzero(ok).squeeze(1)
-        ok_all = torch.zeros_like(ok)
-        ok_all[idx[good]] = True
+        good &= np.linalg.norm(diff, axis=1) <= max_distance
+        ok_all = np.zeros_like(ok)
+        ok_all[np.flatnonzero(ok)[good]] = True
         return PlaneMatch(ok_all, (nw[good] * diff[good]).sum(1), nw[good])

@@ -75,30 +75,31 @@ class TrackResult:
 
 @dataclass
 class SurfaceFit:
-    """The SDF alignment at one pose: cost (sum of the points' weighted Huber losses), dist [N]
+    """The SDF alignment at one pose, in numpy float64 on the CPU (per-op cost is what counts
+    at a few thousand points): cost (sum of the points' weighted Huber losses), dist [N]
     metres (|sdf|, one truncation outside the map box or band), and for the Jacobian points
     [N,3] (world metres), sdf [N] (their SDF in truncation units), grad [N,3] (its gradient
-    per metre, None when not needed), band [N] (inside the box and the surface band: those
-    that carry a gradient), weight [N] (1/depth^2);
+    per metre, None when not needed), band [N] bool (inside the box and the surface band:
+    those that carry a gradient), weight [N] (1/depth^2);
     with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
-    (world, the matched ones, float64) and plane_weight [P] (1/depth^2 times icp_weight)."""
+    (world, the matched ones) and plane_weight [P] (1/depth^2 times icp_weight)."""
 
     cost: float
-    dist: torch.Tensor
-    points: torch.Tensor
-    sdf: torch.Tensor
-    grad: torch.Tensor | None
-    band: torch.Tensor
-    weight: torch.Tensor
+    dist: np.ndarray
+    points: np.ndarray
+    sdf: np.ndarray
+    grad: np.ndarray | None
+    band: np.ndarray
+    weight: np.ndarray
     plane: PlaneMatch | None = None
-    plane_points: torch.Tensor | None = None
-    plane_weight: torch.Tensor | None = None
+    plane_points: np.ndarray | None = None
+    plane_weight: np.ndarray | None = None
 
 
-def huber(r: torch.Tensor, k: float) -> torch.Tensor:
+def huber(r: np.ndarray, k: float) -> np.ndarray:
     """Huber loss of residuals r (metres) with threshold k (metres)."""
-    a = r.abs()
-    return torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
+    a = np.abs(r)
+    return np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
 
 
 class Tracker:
@@ -247,57 +248,60 @@ class Tracker:
         x = pts @ rt[:3, :3].T.float() + rt[:3, 3].float()
         if graph:  # every point decodes; those outside the box get no say
             sdf, grad = self.model.sdf_and_gradient(x)
+            grad = grad.cpu().numpy().astype(np.float64)
         else:
             with torch.no_grad():
                 sdf, grad = self.model.sdf(x), None
-        band, dist = self._surface_distance(x, sdf)
-        weight = 1.0 / pts[:, 2].double() ** 2
+        q = x.cpu().numpy().astype(np.float64)
+        band, dist = self._surface_distance(q, sdf.cpu().numpy().astype(np.float64))
+        cam_pts = pts.cpu().numpy().astype(np.float64)
+        weight = 1.0 / cam_pts[:, 2] ** 2
         cost = float((weight * huber(dist, k)).sum())
-        fit = SurfaceFit(cost, dist, x, sdf, grad, band, weight)
+        fit = SurfaceFit(cost, dist, q, sdf.cpu().numpy().astype(np.float64), grad, band, weight)
         if plane and self.plane is not None and t.icp_weight > 0:
-            qw = pts.double() @ rt[:3, :3].T + rt[:3, 3]
+            qw = cam_pts @ pose[:3, :3].T + pose[:3, 3]
             m = self.plane.match(qw, t.icp_max_distance)
-            r = torch.full((len(pts),), t.icp_max_distance, dtype=torch.float64)
-            r[m.ok] = m.r.abs()
+            r = np.full(len(qw), t.icp_max_distance)
+            r[m.ok] = np.abs(m.r)
             fit.cost += t.icp_weight * float((weight * huber(r, k)).sum())
             fit.plane, fit.plane_points, fit.plane_weight = m, qw[m.ok], t.icp_weight * weight[m.ok]
         return fit
 
-    def _surface_distance(self, q: torch.Tensor, sdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(band [N] bool, dist [N] metres float64) of world points q [N,3] with SDF sdf [N]
-        (truncation units): band = inside the map box, finite and within ``surface_band``
-        (those carry a gradient); dist = |sdf| there, one truncation elsewhere."""
+    def _surface_distance(self, q: np.ndarray, sdf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(band [N] bool, dist [N] metres) of world points q [N,3] with SDF sdf [N] (truncation
+        units, float64): band = inside the map box, finite and within ``surface_band`` (those
+        carry a gradient); dist = |sdf| there, one truncation elsewhere."""
         trunc = self.cfg.model.truncation
-        lo, hi = self.model.bounds
-        s = sdf.double()
-        band = ((q >= lo) & (q <= hi)).all(dim=1) & torch.isfinite(s) & (s.abs() < self.surface_band)
-        return band, torch.where(band, s.abs() * trunc, trunc)
+        lo, hi = self.model.bounds.cpu().numpy().astype(np.float64)
+        a = np.abs(sdf)
+        band = ((q >= lo) & (q <= hi)).all(axis=1) & (a < self.surface_band)  # NaN, inf: False
+        return band, np.where(band, a * trunc, trunc)
 
-    def _surface_system(self, fit: SurfaceFit) -> tuple[torch.Tensor, torch.Tensor]:
+    def _surface_system(self, fit: SurfaceFit) -> tuple[np.ndarray, np.ndarray]:
         """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
         trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
-        dev = fit.dist.device
-        hess, g = torch.zeros(6, 6, dtype=torch.float64, device=dev), torch.zeros(6, dtype=torch.float64, device=dev)
+        hess, g = np.zeros((6, 6)), np.zeros(6)
 
-        def add(normal: torch.Tensor, q: torch.Tensor, r: torch.Tensor, w: torch.Tensor) -> None:
+        def add(normal: np.ndarray, q: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
             """Residuals r [M] with d r / d q = normal [M,3] at world points q [M,3]."""
-            nonlocal hess, g
-            jac = torch.cat([normal, torch.linalg.cross(q, normal)], dim=1)  # d r / d [rho, phi]
-            w = w * torch.where(r.abs() <= k, torch.ones_like(r), k / r.abs().clamp(min=1e-12))  # Huber IRLS
-            hess = hess + jac.T @ (w[:, None] * jac)
-            g = g + jac.T @ (w * r)
+            jac = np.concatenate([normal, np.cross(q, normal)], axis=1)  # d r / d [rho, phi]
+            a = np.abs(r)
+            w = w * np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))  # Huber IRLS
+            wjac = w[:, None] * jac
+            hess[:] += jac.T @ wjac
+            g[:] += wjac.T @ r
 
-        if bool(fit.band.any()):  # points off the band (or with a non-finite gradient) get weight 0
-            grad = fit.grad.double() * trunc  # d sdf(metres) / dx
-            use = fit.band & torch.isfinite(grad).all(dim=1)
-            r = torch.where(use, fit.sdf.double() * trunc, 0.0)
-            add(torch.where(use[:, None], grad, 0.0), fit.points.double(), r, torch.where(use, fit.weight, 0.0))
+        if fit.band.any():  # points off the band (or with a non-finite gradient) get weight 0
+            grad = fit.grad * trunc  # d sdf(metres) / dx
+            use = fit.band & np.isfinite(grad).all(axis=1)
+            r = np.where(use, fit.sdf * trunc, 0.0)
+            add(np.where(use[:, None], grad, 0.0), fit.points, r, np.where(use, fit.weight, 0.0))
         if fit.plane is not None and len(fit.plane.r):
             add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
         return hess, g
 
     def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int,
-                      plane: bool = True) -> tuple[np.ndarray, torch.Tensor]:
+                      plane: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt on the points' signed distances (and, with ``plane`` and a
         reference frame, point-to-plane distances) from pose ``init`` [4,4]. Returns (pose
         [4,4], the points' SDF distances [N] metres at it, see :class:`SurfaceFit`)."""
@@ -307,7 +311,7 @@ class Tracker:
         system = None
         for i in range(iterations):
             if system is None:
-                system = tuple(m.cpu().numpy() for m in self._surface_system(fit))
+                system = self._surface_system(fit)
             hess, g = system
             diag = np.diagonal(hess)
             if not diag.max() > 0:
@@ -341,7 +345,7 @@ class Tracker:
         def refine(init: np.ndarray) -> None:  # SDF only: the last frame's planes are far away now
             nonlocal best
             pose, d = self.align_surface(init, pts, iterations, plane=False)
-            res = float(d.median())
+            res = float(np.median(d))
             if best is None or res < best[1]:
                 best = (pose, res)
 
@@ -358,28 +362,29 @@ class Tracker:
         pose, by the robust SDF cost of up to 128 of the camera points pts [N,3]."""
         t = self.cfg.tracking
         k = int(t.relocalise_radius / t.relocalise_step)
-        axis = torch.arange(-k, k + 1, dtype=torch.float64) * t.relocalise_step
-        grid = torch.cartesian_prod(axis, axis, axis)
-        offsets = grid[grid.norm(dim=1) <= t.relocalise_radius + 1e-9]  # [K,3] world metres
-        sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].double()
-        base = torch.from_numpy(np.asarray(self.prev, np.float64)).to(sub.device)
-        q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets.to(sub.device)[:, None]  # [K,m,3]
-        flat = q.reshape(-1, 3).float()
+        axis = np.arange(-k, k + 1) * t.relocalise_step
+        grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+        offsets = grid[np.linalg.norm(grid, axis=1) <= t.relocalise_radius + 1e-9]  # [K,3] world metres
+        sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].cpu().numpy().astype(np.float64)
+        base = np.asarray(self.prev, np.float64)
+        q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets[:, None]  # [K,m,3]
+        flat = torch.from_numpy(q.reshape(-1, 3).astype(np.float32)).to(pts.device)
         with torch.no_grad():
-            _, dist = self._surface_distance(flat, self.model.sdf(flat))
+            sdf = self.model.sdf(flat).cpu().numpy().astype(np.float64)
+        _, dist = self._surface_distance(flat.cpu().numpy().astype(np.float64), sdf)
         weight = (1.0 / sub[:, 2] ** 2)[None]
-        cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(dim=1)  # [K]
+        cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(axis=1)  # [K]
         out = []
-        for i in torch.argsort(cost)[: t.relocalise_candidates].tolist():
+        for i in np.argsort(cost, kind="stable")[: t.relocalise_candidates]:
             init = self.prev.copy()
-            init[:3, 3] += offsets[i].numpy()
+            init[:3, 3] += offsets[i]
             out.append(init)
         return out
 
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
         fit = self._surface_fit(np.asarray(pose, np.float64), pts, graph=False, plane=False)
-        return float(fit.dist.median())
+        return float(np.median(fit.dist))
 
     # --- one frame ----------------------------------------------------------------------
     def track(self, color: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
@@ -436,7 +441,7 @@ class Tracker:
                 if fine is not None:
                     pose, dist = self.align_surface(pose, fine, t.final_iterations)
                 if t.method == "sdf":
-                    return pose, float(dist.median())
+                    return pose, float(np.median(dist))
                 pose, _ = self._optimise(pose, color_t, depth_t, prob, scale * t.refine_iterations)
                 return pose, self.surface_residual(pose, pts)
 

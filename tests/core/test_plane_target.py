@@ -2,7 +2,6 @@
 normals, no match off the image, at depth edges or beyond the distance limit."""
 
 import numpy as np
-import torch
 
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.plane_target import PlaneTarget
@@ -30,15 +29,15 @@ def test_distances_along_the_tilted_plane_normal():
     on = np.stack([(pix[:, 0] - CAM.cx) / CAM.fx * d, (pix[:, 1] - CAM.cy) / CAM.fy * d, d], 1)
     offset = rng.uniform(-0.03, 0.03, 200)
     q = on + offset[:, None] * -n + pose[:3, 3]  # moved toward (+) / away from (-) the camera
-    m = target.match(torch.from_numpy(q), max_distance=0.1)
-    assert bool(m.ok.all())
-    np.testing.assert_allclose(m.n.numpy(), np.tile(-n, (200, 1)), atol=1e-4)  # facing the camera
-    np.testing.assert_allclose(m.r.numpy(), offset, atol=1e-4)
+    m = target.match(q, max_distance=0.1)
+    assert m.ok.all()
+    np.testing.assert_allclose(m.n, np.tile(-n, (200, 1)), atol=1e-4)  # facing the camera
+    np.testing.assert_allclose(m.r, offset, atol=1e-4)
     # beyond max_distance, or projecting outside the image: no match
-    far = target.match(torch.from_numpy(on + pose[:3, 3] + 0.2 * n), max_distance=0.1)
-    assert not bool(far.ok.any()) and len(far.r) == 0
-    behind = target.match(torch.tensor([[0.5, -0.2, -1.0], [50.0, 0.0, 2.0]], dtype=torch.float64), 0.1)
-    assert not bool(behind.ok.any())
+    far = target.match(on + pose[:3, 3] + 0.2 * n, max_distance=0.1)
+    assert not far.ok.any() and len(far.r) == 0
+    behind = target.match(np.array([[0.5, -0.2, -1.0], [50.0, 0.0, 2.0], [np.nan, 0.0, 2.0]]), 0.1)
+    assert not behind.ok.any()
 
 
 def test_no_planes_at_depth_edges_or_invalid_depth():
@@ -51,6 +50,6 @@ def test_no_planes_at_depth_edges_or_invalid_depth():
     z = depth[v, u].astype(np.float64)
     z[4] = 2.0
     q = np.stack([(u - CAM.cx) / CAM.fx * z, (v - CAM.cy) / CAM.fy * z, z], 1)
-    m = target.match(torch.from_numpy(q), max_distance=0.1)
+    m = target.match(q, max_distance=0.1)
     assert m.ok.tolist() == [True, False, False, True, False, False]
-    np.testing.assert_allclose(m.r.numpy(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(m.r, 0.0, atol=1e-6)
