@@ -252,12 +252,12 @@ class Tracker:
         else:
             with torch.no_grad():
                 sdf, grad = self.model.sdf(x), None
-        q = x.cpu().numpy().astype(np.float64)
-        band, dist = self._surface_distance(q, sdf.cpu().numpy().astype(np.float64))
+        q, sdf = x.cpu().numpy().astype(np.float64), sdf.cpu().numpy().astype(np.float64)
+        band, dist = self._surface_distance(q, sdf)
         cam_pts = pts.cpu().numpy().astype(np.float64)
         weight = 1.0 / cam_pts[:, 2] ** 2
         cost = float((weight * huber(dist, k)).sum())
-        fit = SurfaceFit(cost, dist, q, sdf.cpu().numpy().astype(np.float64), grad, band, weight)
+        fit = SurfaceFit(cost, dist, q, sdf, grad, band, weight)
         if plane and self.plane is not None and t.icp_weight > 0:
             qw = cam_pts @ pose[:3, :3].T + pose[:3, 3]
             m = self.plane.match(qw, t.icp_max_distance)

@@ -122,7 +122,14 @@ std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table
   const at::Tensor* ts[] = {&lo, &extent, &powers, &phase, &w1, &b1, &w2};
   for (int i = 0; i < 7; ++i) check_f32_cpu(*ts[i], names[i]);
   TORCH_CHECK(lo.numel() == 3 && extent.numel() == 3, "lo and extent must have 3 elements");
-  TORCH_CHECK(powers.dim() == 1 && phase.sizes() == powers.sizes(), "powers and phase must be [2n]");
+  TORCH_CHECK(powers.dim() == 1 && phase.sizes() == powers.sizes() && powers.size(0) % 2 == 0,
+              "powers and phase must be [2n]");
+  for (int64_t c = 0; c < powers.size(0); c += 2) {
+    const float* pw = powers.data_ptr<float>();
+    const float* ph = phase.data_ptr<float>();
+    TORCH_CHECK(pw[c] == pw[c + 1] && ph[c] == 0.0f && std::abs(ph[c + 1] - (float)(M_PI / 2)) < 1e-6f,
+                "the PE channels must come as (sine, cosine) pairs of one power");
+  }
   const int64_t H = w1.size(0), D = 3 * powers.size(0) + scale.size(0) * table.size(1);
   TORCH_CHECK(w1.dim() == 2 && w1.size(1) == D, "w1 must be [H, 3 * 2n + L*F]");
   TORCH_CHECK(b1.dim() == 1 && b1.size(0) == H && w2.dim() == 1 && w2.size(0) == H,

@@ -3,7 +3,9 @@
 // MLP's SDF output, then the chain rule back to the points (the encoding's position-only
 // backward) -- in one call instead of ~100 small autograd operations. Mirrors
 // model.py::ImplicitMap.geometry float for float where the reference's rounding order is
-// fixed (the PE angles, sin/cos through ATen); the dot products may sum in another order.
+// fixed (the PE angles, sin through ATen); the dot products may sum in another order, and the
+// PE derivative is taken from the partner channel (d sin / d a = cos, d cos / d a = -sin) rather
+// than from a cosine of each angle: the two differ by the angle's float rounding.
 #include "sdf_head.h"
 
 #include <cmath>
@@ -24,7 +26,7 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
   const float* pw = powers.data_ptr<float>();
   const float* ph = phase.data_ptr<float>();
 
-  // Positional encoding: the angles as the reference rounds them, sin and cos through ATen.
+  // Positional encoding: the angles as the reference rounds them, sin through ATen.
   at::Tensor ang = at::empty({N, P}, x.options());
   float* a = ang.data_ptr<float>();
   for (int64_t n = 0; n < N; ++n) {
@@ -35,11 +37,12 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
     }
   }
   const at::Tensor pe = at::sin(ang);
-  const at::Tensor dpe = at::cos(ang);
 
   at::Tensor feats = at::empty({N, LF}, x.options());
   forward(p, feats.data_ptr<float>());
-  const at::Tensor h = at::addmm(b1, at::cat({pe, feats}, 1), w1.t());  // [N,H]
+  // h = w1 [PE, features] + b1 [N,H], as two products on w1's column blocks (no concatenation).
+  at::Tensor h = at::addmm(b1, pe, w1.narrow(1, 0, P).t());
+  h.addmm_(feats, w1.narrow(1, P, LF).t());
 
   // SDF = w2 . relu(h) + b2; its gradient w.r.t. h, then w.r.t. the MLP input.
   at::Tensor sdf = at::empty({N}, x.options());
@@ -64,12 +67,13 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
   float* gp = grad.data_ptr<float>();
   const float* gi = gin.data_ptr<float>();
   backward(p, gi + P, D, nullptr, gp);  // the features' part, from the encoding kernel
-  const float* dp = dpe.data_ptr<float>();
+  const float* pp = pe.data_ptr<float>();
   for (int64_t n = 0; n < N; ++n) {
     for (int ax = 0; ax < 3; ++ax) {
-      const int64_t o = n * P + ax * C;
-      float s = 0.0f;
-      for (int64_t c = 0; c < C; ++c) s += (gi[n * D + ax * C + c] * dp[o + c] * pi) * pw[c];
+      const float* g = gi + n * D + ax * C;
+      const float* v = pp + n * P + ax * C;
+      float s = 0.0f;  // channels (sin a, cos a) per power: d/da = (cos a, -sin a)
+      for (int64_t c = 0; c < C; c += 2) s += (g[c] * v[c + 1] - g[c + 1] * v[c]) * pi * pw[c];
       gp[3 * n + ax] += s / ext[ax];
     }
   }
