@@ -319,10 +319,12 @@ class Tracker:
             damped = hess + lam * np.diag(diag.clip(min=1e-6 * diag.max()))
             step = -np.linalg.solve(damped, g)
             cand = se3_exp_np(step) @ pose
-            new = self._surface_fit(cand, pts, graph=i + 1 < iterations, plane=plane)  # the last needs no system
+            converging = np.abs(step).max() < self.converged  # accepted, it ends the fit
+            # neither the last step's nor a converging step's fit needs a system (its gradient)
+            new = self._surface_fit(cand, pts, graph=i + 1 < iterations and not converging, plane=plane)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
-                if np.abs(step).max() < self.converged:
+                if converging:
                     break
             else:
                 lam *= 8
