@@ -137,19 +137,25 @@ class ImplicitMap(nn.Module):
         """Signed distance [N] in truncation units at points [N,3] (world metres)."""
         return self.query(points, color=False, semantics=False).sdf
 
-    def sdf_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(sdf [N] truncation units, d sdf / d points [N,3] per metre) at points [N,3] world
-        metres, for the tracker's Gauss-Newton steps on a frozen map (nothing flows to the
-        parameters). One compiled call where the encoding kernels apply (CPU float32), else
-        autograd through :meth:`sdf`; both agree to float rounding."""
+    def sdf_and_gradient(self, points: torch.Tensor,
+                         gradient: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(sdf [N] truncation units, d sdf / d points [N,3] per metre or None without
+        ``gradient``) at points [N,3] world metres, for the tracker's Gauss-Newton steps on a
+        frozen map (nothing flows to the parameters). One compiled call where the encoding
+        kernels apply (CPU float32), else autograd through :meth:`sdf`; both agree to float
+        rounding."""
         grid, lin1, lin2 = self.grid, self.geo[0], self.geo[2]
         if grid.backend == "compiled" and kernel_applies(points, grid.table):
             head = getattr(load_extension(), f"{grid.kernel}_sdf_head")
             with torch.no_grad():
                 sdf, grad = head(points.contiguous(), grid.table, grid.offsets, grid.level_scale, grid.shift,
                                  self.bounds[0], self.bounds[1] - self.bounds[0], self.pe.powers, self.pe.phase,
-                                 lin1.weight, lin1.bias, lin2.weight[0].contiguous(), float(lin2.bias[0]))
+                                 lin1.weight, lin1.bias, lin2.weight[0].contiguous(), float(lin2.bias[0]),
+                                 gradient)
             return sdf, grad
+        if not gradient:
+            with torch.no_grad():
+                return self.sdf(points), None
         x = points.detach().requires_grad_(True)
         with torch.enable_grad():
             sdf = self.sdf(x)

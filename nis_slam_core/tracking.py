@@ -237,21 +237,20 @@ class Tracker:
         pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
-    def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, graph: bool = True, plane: bool = True) -> SurfaceFit:
+    def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, gradient: bool = True,
+                     plane: bool = True) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
-        ``graph``: also the SDF gradient, for :meth:`_surface_system`; ``plane``: add the
+        ``gradient``: also the SDF gradient, for :meth:`_surface_system`; ``plane``: add the
         point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         k = t.sdf_huber
         rt = torch.from_numpy(pose).to(pts.device)
         x = pts @ rt[:3, :3].T.float() + rt[:3, 3].float()
-        if graph:  # every point decodes; those outside the box get no say
-            sdf, grad = self.model.sdf_and_gradient(x)
+        # every point decodes; those outside the box get no say
+        sdf, grad = self.model.sdf_and_gradient(x, gradient)
+        if grad is not None:
             grad = grad.cpu().numpy().astype(np.float64)
-        else:
-            with torch.no_grad():
-                sdf, grad = self.model.sdf(x), None
         q, sdf = x.cpu().numpy().astype(np.float64), sdf.cpu().numpy().astype(np.float64)
         band, dist = self._surface_distance(q, sdf)
         cam_pts = pts.cpu().numpy().astype(np.float64)
@@ -321,7 +320,7 @@ class Tracker:
             cand = se3_exp_np(step) @ pose
             converging = np.abs(step).max() < self.converged  # accepted, it ends the fit
             # neither the last step's nor a converging step's fit needs a system (its gradient)
-            new = self._surface_fit(cand, pts, graph=i + 1 < iterations and not converging, plane=plane)
+            new = self._surface_fit(cand, pts, gradient=i + 1 < iterations and not converging, plane=plane)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
                 if converging:
@@ -385,7 +384,7 @@ class Tracker:
 
     def surface_residual(self, pose: np.ndarray, pts: torch.Tensor) -> float:
         """Median point-to-surface distance (metres) of camera points pts [N,3] at ``pose``."""
-        fit = self._surface_fit(np.asarray(pose, np.float64), pts, graph=False, plane=False)
+        fit = self._surface_fit(np.asarray(pose, np.float64), pts, gradient=False, plane=False)
         return float(np.median(fit.dist))
 
     # --- one frame ----------------------------------------------------------------------

@@ -128,3 +128,12 @@ def test_compiled_sdf_gradient_matches_autograd_through_the_reference(kind):
     assert torch.equal(ref_grad, auto)
     assert torch.allclose(sdf, ref_sdf, atol=1e-5) and torch.allclose(grad, ref_grad, rtol=1e-4, atol=1e-4)
     assert float(grad.norm(dim=1).median()) > 1.0  # a rough random field: the gradient is not ~0
+
+
+@pytest.mark.parametrize("backend", ["compiled", "reference"])
+def test_sdf_without_gradient_is_the_sdf(backend):
+    cfg = config_from_dict({"encoding": {"log2_hashmap_size": 12, "backend": backend}})
+    model = ImplicitMap(cfg, BOUNDS, n_classes=3).requires_grad_(False)
+    x = torch.rand(300, 3, generator=torch.Generator().manual_seed(3)) * 6 - 3
+    sdf, grad = model.sdf_and_gradient(x, gradient=False)
+    assert grad is None and torch.allclose(sdf, model.sdf(x), atol=1e-6)

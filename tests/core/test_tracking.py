@@ -166,7 +166,7 @@ def test_tracks_on_its_own_torch_threads_and_restores_the_process_ones(room_map,
     tracker.update_map(mapper.snapshot())
     seen = []
     fit = tracker.model.sdf_and_gradient
-    tracker.model.sdf_and_gradient = lambda x: seen.append(torch.get_num_threads()) or fit(x)
+    tracker.model.sdf_and_gradient = lambda *a: seen.append(torch.get_num_threads()) or fit(*a)
     tracker.set_pose(START)
     before = torch.get_num_threads()
     torch.set_num_threads(2)

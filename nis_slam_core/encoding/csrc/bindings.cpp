@@ -116,7 +116,8 @@ std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table
                                     const at::Tensor& shift, const at::Tensor& lo,
                                     const at::Tensor& extent, const at::Tensor& powers,
                                     const at::Tensor& phase, const at::Tensor& w1,
-                                    const at::Tensor& b1, const at::Tensor& w2, double b2) {
+                                    const at::Tensor& b1, const at::Tensor& w2, double b2,
+                                    bool need_grad) {
   const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
   const char* names[] = {"lo", "extent", "powers", "phase", "w1", "b1", "w2"};
   const at::Tensor* ts[] = {&lo, &extent, &powers, &phase, &w1, &b1, &w2};
@@ -135,13 +136,13 @@ std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table
   TORCH_CHECK(b1.dim() == 1 && b1.size(0) == H && w2.dim() == 1 && w2.size(0) == H,
               "b1 and w2 must be [H]");
   pybind11::gil_scoped_release no_gil;
-  return nis_enc::sdf_head(p, fn, bwd, x, lo, extent, powers, phase, w1, b1, w2, b2);
+  return nis_enc::sdf_head(p, fn, bwd, x, lo, extent, powers, phase, w1, b1, w2, b2, need_grad);
 }
 
 constexpr const char* kSdfHeadDoc =
     "x [N,3], table, offsets, scale, shift, lo [3], extent [3], powers [2n], phase [2n], "
-    "w1 [H,D], b1 [H], w2 [H], b2 -> [sdf [N], grad [N,3]]: the geometry MLP's output 0 and "
-    "its gradient w.r.t. x";
+    "w1 [H,D], b1 [H], w2 [H], b2, need_grad -> [sdf [N], grad [N,3] or None]: the geometry "
+    "MLP's output 0 and its gradient w.r.t. x";
 constexpr const char* kForwardDoc = "x [N,3], table [R,F], offsets [L+1] int64, scale [L,3], shift [L,3] -> [N, L*F]";
 constexpr const char* kBackwardDoc =
     "grad_out [N, L*F] (rows may be strided), x, table, offsets, scale, shift, need_x, "

@@ -16,7 +16,8 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
                                  const at::Tensor& x, const at::Tensor& lo,
                                  const at::Tensor& extent, const at::Tensor& powers,
                                  const at::Tensor& phase, const at::Tensor& w1,
-                                 const at::Tensor& b1, const at::Tensor& w2, double b2) {
+                                 const at::Tensor& b1, const at::Tensor& w2, double b2,
+                                 bool need_grad) {
   const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
   const int64_t C = powers.size(0), P = 3 * C, D = P + LF, H = w1.size(0);
   const float pi = (float)M_PI;
@@ -61,6 +62,7 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
     }
     sp[n] = s + (float)b2;
   }
+  if (!need_grad) return {sdf, at::Tensor()};
   const at::Tensor gin = at::mm(gh, w1);  // [N,D]: d sdf / d [PE, features]
 
   at::Tensor grad = at::empty({N, 3}, x.options());
