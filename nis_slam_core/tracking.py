@@ -370,8 +370,7 @@ class Tracker:
         base = np.asarray(self.prev, np.float64)
         q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets[:, None]  # [K,m,3]
         flat = torch.from_numpy(q.reshape(-1, 3).astype(np.float32)).to(pts.device)
-        with torch.no_grad():
-            sdf = self.model.sdf(flat).cpu().numpy().astype(np.float64)
+        sdf = self.model.sdf_and_gradient(flat, gradient=False)[0].cpu().numpy().astype(np.float64)
         _, dist = self._surface_distance(flat.cpu().numpy().astype(np.float64), sdf)
         weight = (1.0 / sub[:, 2] ** 2)[None]
         cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(axis=1)  # [K]
