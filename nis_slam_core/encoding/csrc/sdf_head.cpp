@@ -47,18 +47,18 @@ std::vector<at::Tensor> sdf_head(const Problem& p, ForwardFn forward, BackwardFn
 
   // SDF = w2 . relu(h) + b2; its gradient w.r.t. h, then w.r.t. the MLP input.
   at::Tensor sdf = at::empty({N}, x.options());
-  at::Tensor gh = at::empty({N, H}, x.options());
+  at::Tensor gh = need_grad ? at::empty({N, H}, x.options()) : at::Tensor();
   const float* hp = h.data_ptr<float>();
   const float* w2p = w2.data_ptr<float>();
   float* sp = sdf.data_ptr<float>();
-  float* ghp = gh.data_ptr<float>();
+  float* ghp = need_grad ? gh.data_ptr<float>() : nullptr;
   for (int64_t n = 0; n < N; ++n) {
     float s = 0.0f;
     for (int64_t j = 0; j < H; ++j) {
       const float v = hp[n * H + j];
       const float on = (float)(v > 0.0f);  // arithmetic, not a branch: the signs are random
       s += (v * on) * w2p[j];
-      ghp[n * H + j] = on * w2p[j];
+      if (ghp != nullptr) ghp[n * H + j] = on * w2p[j];
     }
     sp[n] = s + (float)b2;
   }
