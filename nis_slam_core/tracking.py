@@ -12,7 +12,8 @@ different process from the mapper. Every frame starts from the constant-velocity
 - "sdf": a subset of the valid depth pixels (a jittered grid over the image, drawn by
   confidence), back-projected and aligned to the map's zero level set by Levenberg-Marquardt
   on their signed distances: residual ``r_i = sdf(T p_i)`` (metres), Jacobian
-  ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient, Huber weights times
+  ``[grad, (T p_i) x grad]`` of the left update from the SDF gradient (both from one compiled
+  call, :meth:`~nis_slam_core.model.ImplicitMap.sdf_and_gradient`), Huber weights times
   1/depth^2 (depth noise grows with distance); points outside the map box or at the truncation
   (no gradient there) are left out. ``final_iterations`` more steps on a denser draw of
   ``final_points`` points finish the fit.
