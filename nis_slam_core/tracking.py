@@ -246,15 +246,14 @@ class Tracker:
         points off the SDF band cost one truncation, so dropping matches never pays)."""
         t = self.cfg.tracking
         k = t.sdf_huber
-        rt = torch.from_numpy(pose).to(pts.device)
-        x = pts @ rt[:3, :3].T.float() + rt[:3, 3].float()
+        cam_pts = pts.cpu().numpy().astype(np.float64)
+        x = (cam_pts @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)  # what the map decodes
         # every point decodes; those outside the box get no say
-        sdf, grad = self.model.sdf_and_gradient(x, gradient)
+        sdf, grad = self.model.sdf_and_gradient(torch.from_numpy(x).to(pts.device), gradient)
         if grad is not None:
             grad = grad.cpu().numpy().astype(np.float64)
-        q, sdf = x.cpu().numpy().astype(np.float64), sdf.cpu().numpy().astype(np.float64)
+        q, sdf = x.astype(np.float64), sdf.cpu().numpy().astype(np.float64)
         band, dist = self._surface_distance(q, sdf)
-        cam_pts = pts.cpu().numpy().astype(np.float64)
         weight = 1.0 / cam_pts[:, 2] ** 2
         cost = float((weight * huber(dist, k)).sum())
         fit = SurfaceFit(cost, dist, q, sdf, grad, band, weight)
@@ -370,9 +369,9 @@ class Tracker:
         sub = pts[torch.randperm(len(pts), generator=self.gen)[:128]].cpu().numpy().astype(np.float64)
         base = np.asarray(self.prev, np.float64)
         q = (sub @ base[:3, :3].T + base[:3, 3])[None] + offsets[:, None]  # [K,m,3]
-        flat = torch.from_numpy(q.reshape(-1, 3).astype(np.float32)).to(pts.device)
-        sdf = self.model.sdf_and_gradient(flat, gradient=False)[0].cpu().numpy().astype(np.float64)
-        _, dist = self._surface_distance(flat.cpu().numpy().astype(np.float64), sdf)
+        flat = q.reshape(-1, 3).astype(np.float32)
+        sdf = self.model.sdf_and_gradient(torch.from_numpy(flat).to(pts.device), gradient=False)[0]
+        _, dist = self._surface_distance(flat.astype(np.float64), sdf.cpu().numpy().astype(np.float64))
         weight = (1.0 / sub[:, 2] ** 2)[None]
         cost = (weight * huber(dist.reshape(q.shape[:2]), t.sdf_huber)).sum(axis=1)  # [K]
         out = []

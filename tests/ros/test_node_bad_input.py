@@ -193,7 +193,7 @@ class Driver:
         node.create_subscription(String, f"{self.p}/status", self._on_status, reliable)
         node.create_subscription(PoseStamped, f"{self.p}/pose", self._on_pose, reliable)
         self.stamp = 1_000_000_000
-        self.sent = dict.fromkeys((bag.COLOR_TOPIC, bag.DEPTH_TOPIC, bag.CAMERA_INFO_TOPIC), 0)
+        self.sent = dict.fromkeys((p.topic_name for p in (self.color, self.depth, self.info)), 0)
 
     def _on_status(self, msg) -> None:
         data = json.loads(msg.data)
@@ -225,11 +225,9 @@ class Driver:
     def received_all(self) -> bool:
         """Whether the nodes' latest statuses count every camera message sent so far: a node
         can report idle while messages still wait in its DDS reader (a busy executor)."""
-        from nis_slam_ros import bag
-
         sync = self.status.get("tracking_node", {}).get("sync", {}).get("received", {})
         seg = self.status.get("segmentation_node", {}).get("events", {}).get("received", 0)
-        return seg >= self.sent[bag.COLOR_TOPIC] and all(sync.get(t, 0) >= n for t, n in self.sent.items())
+        return seg >= self.sent[self.color.topic_name] and all(sync.get(t, 0) >= n for t, n in self.sent.items())
 
     def settle(self) -> None:
         """Wait until every node reports idle, with every camera message sent taken, in a

@@ -125,9 +125,9 @@ std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table
   TORCH_CHECK(lo.numel() == 3 && extent.numel() == 3, "lo and extent must have 3 elements");
   TORCH_CHECK(powers.dim() == 1 && phase.sizes() == powers.sizes() && powers.size(0) % 2 == 0,
               "powers and phase must be [2n]");
+  const float* pw = powers.data_ptr<float>();
+  const float* ph = phase.data_ptr<float>();
   for (int64_t c = 0; c < powers.size(0); c += 2) {
-    const float* pw = powers.data_ptr<float>();
-    const float* ph = phase.data_ptr<float>();
     TORCH_CHECK(pw[c] == pw[c + 1] && ph[c] == 0.0f && std::abs(ph[c + 1] - (float)(M_PI / 2)) < 1e-6f,
                 "the PE channels must come as (sine, cosine) pairs of one power");
   }
