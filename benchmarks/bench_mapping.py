@@ -31,7 +31,8 @@ from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory  # noqa: E40
 from nis_slam_core.eval.mesh_metrics import cull_reconstruction, mesh_metrics  # noqa: E402
 from nis_slam_core.mesh import read_ply, semantic_colored, write_ply  # noqa: E402
 from nis_slam_core.model import save_checkpoint  # noqa: E402
-from nis_slam_core.slam import Semantics2D, Slam  # noqa: E402
+from nis_slam_core.semantics2d import Semantics2D  # noqa: E402
+from nis_slam_core.slam import Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

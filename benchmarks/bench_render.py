@@ -42,7 +42,8 @@ from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.eval.semantic import ConfusionMatrix
 from nis_slam_core.mesh import read_ply
 from nis_slam_core.model import load_checkpoint, save_checkpoint
-from nis_slam_core.slam import Semantics2D, Slam
+from nis_slam_core.semantics2d import Semantics2D
+from nis_slam_core.slam import Slam
 from nis_slam_core.synthetic import generate_scene
 from nis_slam_core.synthetic.classes import CLASS_IDS
 from nis_slam_core.synthetic.generate import depth_image_rgb, label_image_rgb

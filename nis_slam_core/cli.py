@@ -36,7 +36,8 @@ from .model import save_checkpoint
 from .segmentation import LabelMap, OnnxSegmenter, SegmentationError, SegmenterConfig
 from .segmentation import label_map_from_names, load_label_map
 from .segmentation.noisy import NoiseConfig, NoisySegmenter
-from .slam import Semantics2D, Slam
+from .semantics2d import Semantics2D
+from .slam import Slam
 
 log = logging.getLogger("nis_slam")
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"

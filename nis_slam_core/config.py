@@ -209,12 +209,46 @@ class SemanticConfig:
 
 
 @dataclass
+class LiveConfig:
+    """The ``live`` schedule (``SlamConfig.schedule``): tracking never waits for mapping.
+
+    Keyframes are chosen by need (motion since the last keyframe, time) and only while the
+    mapper can absorb them (at most ``max_pending_keyframes`` sent and not yet in a received
+    map). The mapper integrates the newest keyframes, then optimises in chunks of
+    ``iterations_per_version`` iterations, publishing a map version after each, and rests
+    after ``idle_iterations`` without a new keyframe.
+    """
+
+    keyframe_translation: float = 0.08  # metres of camera motion since the last keyframe
+    keyframe_rotation: float = 0.15  # radians of camera rotation since the last keyframe
+    keyframe_interval: float = 2.0  # seconds: a keyframe at least this often while tracking
+    min_keyframe_interval: float = 0.25  # seconds between keyframes, whatever the motion
+    max_pending_keyframes: int = 1  # keyframes sent that no received map holds yet
+    fusion_stride: int = 4  # every n-th tracked non-keyframe is a fusion view (segmented)
+    # The first map: few iterations so tracking can use it within about a second; the
+    # chunks that follow continue its fit.
+    first_map_iterations: int = 30
+    iterations_per_version: int = 10
+    idle_iterations: int = 300  # iterations after the newest keyframe before mapping rests
+    finish_iterations: int = 100  # iterations after the input ends, before the map is saved
+    semantic_wait: float = 1.5  # seconds a keyframe waits for its segmentation before it maps without
+    odometry_points: int = 1024  # frame-to-frame point-to-plane pairs while no map is usable
+    odometry_iterations: int = 8
+
+
+@dataclass
 class SlamConfig:
-    """Everything NIS-SLAM needs, in one place."""
+    """Everything NIS-SLAM needs, in one place.
+
+    ``schedule``: "exact" = tracking never runs ahead of the map that holds its last keyframe
+    and every ``mapping.keyframe_every``-th frame is a keyframe (the accuracy reference, any
+    input rate); "live" = tracking never waits for mapping (see :class:`LiveConfig`).
+    """
 
     device: str = "cpu"
     threads: int = 2
     seed: int = 0
+    schedule: Literal["exact", "live"] = "exact"
     encoding: EncodingConfig = field(default_factory=EncodingConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -223,6 +257,7 @@ class SlamConfig:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:

@@ -6,7 +6,8 @@ import numpy as np
 
 from nis_slam_core.config import SemanticConfig
 from nis_slam_core.geometry import Intrinsics
-from nis_slam_core.slam import FusionBuffer, Semantics2D, resize_semantics
+from nis_slam_core.backend import FusionBuffer
+from nis_slam_core.semantics2d import Semantics2D, resize_semantics
 
 CAM = Intrinsics(fx=40.0, fy=40.0, cx=19.5, cy=14.5, width=40, height=30)
 

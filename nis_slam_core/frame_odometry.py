@@ -1,0 +1,114 @@
+"""Frame-to-frame odometry: point-to-plane ICP of a depth frame against the previous one.
+
+The live schedule tracks frames before the first map is usable (and when the map cannot
+place a frame) with this: the points of the new frame, back-projected from a sub-sample of
+its valid depth pixels, are aligned to the tangent planes of the previous frame's depth
+(:class:`~nis_slam_core.plane_target.PlaneTarget`, projective association) by Gauss-Newton
+on the left SE(3) update, Huber-weighted, with 1/depth^2 weights as the map tracker uses.
+Drift accumulates, but for the seconds until a map exists it keeps a robot's pose current.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import Intrinsics
+from .lie import se3_exp_np
+from .plane_target import PlaneTarget
+
+
+@dataclass
+class OdometryResult:
+    """pose: [4,4] camera-to-world; residual: median |point-to-plane| distance (metres) of the
+    matched points; matched: fraction of the points with a plane partner."""
+
+    pose: np.ndarray
+    ok: bool
+    residual: float
+    matched: float
+
+
+def sample_points(depth: np.ndarray, camera: Intrinsics, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Up to ``n`` valid pixels of depth [H,W] (metres, 0 = invalid) on a grid with a random
+    offset, back-projected to camera coordinates [N,3] metres."""
+    h, w = depth.shape
+    stride = max(1, int(np.sqrt(h * w / (2 * max(n, 1)))))
+    oy, ox = (int(o) for o in rng.integers(0, stride, 2))
+    sub = depth[oy::stride, ox::stride]
+    vv, uu = np.nonzero(sub > 0)
+    if len(vv) > n:
+        keep = rng.choice(len(vv), n, replace=False)
+        vv, uu = vv[keep], uu[keep]
+    z = sub[vv, uu].astype(np.float64)
+    u, v = uu * stride + ox, vv * stride + oy
+    return np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], axis=1)
+
+
+class FrameOdometry:
+    """Aligns each frame to the one before it. ``max_distance``: metres between associated
+    points; ``huber``: metres; a frame is ``ok`` when at least ``min_matched`` of its points
+    found a plane and their median distance is under ``max_residual`` metres."""
+
+    min_matched = 0.3
+    max_residual = 0.02
+
+    def __init__(self, camera: Intrinsics, points: int = 1024, iterations: int = 8, max_distance: float = 0.1,
+                 huber: float = 0.01, seed: int = 0):
+        if points < 16 or iterations < 1 or max_distance <= 0 or huber <= 0:
+            raise ValueError(f"odometry: need points >= 16, iterations >= 1, max_distance > 0, huber > 0; got "
+                             f"{points}, {iterations}, {max_distance}, {huber}")
+        self.camera = camera
+        self.points = points
+        self.iterations = iterations
+        self.max_distance = max_distance
+        self.huber = huber
+        self.rng = np.random.default_rng(seed)
+        self.reference: PlaneTarget | None = None
+
+    def set_reference(self, depth: np.ndarray, pose: np.ndarray) -> None:
+        """The frame the next one is aligned to: depth [H,W] metres (sanitised) at pose [4,4]."""
+        self.reference = PlaneTarget(depth, pose, self.camera)
+
+    def align(self, depth: np.ndarray, init: np.ndarray) -> OdometryResult:
+        """Pose of a frame with depth [H,W] (metres, sanitised) starting from ``init`` [4,4]
+        (the constant-velocity prediction). Without a reference frame: ``init``, not ok."""
+        pose = np.array(init, dtype=np.float64)
+        if self.reference is None:
+            return OdometryResult(pose, False, np.inf, 0.0)
+        pts = sample_points(depth, self.camera, self.points, self.rng)
+        if len(pts) < 16:
+            return OdometryResult(pose, False, np.inf, 0.0)
+        weight = 1.0 / pts[:, 2] ** 2
+        k = self.huber
+        matched, residual = 0.0, np.inf
+        distance = self.max_distance
+        for i in range(self.iterations):
+            q = pts @ pose[:3, :3].T + pose[:3, 3]
+            m = self.reference.match(q, distance)
+            matched = float(m.ok.mean())
+            if m.ok.sum() < 6:
+                break
+            qm, r, n = q[m.ok], m.r, m.n
+            a = np.abs(r)
+            w = weight[m.ok] * np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+            jac = np.concatenate([n, np.cross(qm, n)], axis=1)
+            wjac = w[:, None] * jac
+            hess = jac.T @ wjac
+            g = wjac.T @ r
+            diag = np.diagonal(hess)
+            if not diag.max() > 0:
+                break
+            step = -np.linalg.solve(hess + 1e-6 * np.diag(diag.clip(min=1e-9 * diag.max())), g)
+            pose = se3_exp_np(step) @ pose
+            residual = float(np.median(a))
+            distance = max(0.5 * self.max_distance, distance * 0.8)  # tighter association as it converges
+            if np.abs(step).max() < 1e-5:
+                break
+        q = pts @ pose[:3, :3].T + pose[:3, 3]
+        m = self.reference.match(q, 0.5 * self.max_distance)
+        matched = float(m.ok.mean())
+        residual = float(np.median(np.abs(m.r))) if len(m.r) else np.inf
+        ok = matched >= self.min_matched and residual <= self.max_residual
+        return OdometryResult(pose, ok, residual, matched)

@@ -1,0 +1,387 @@
+"""The tracking front end: a frame in; a pose, a keyframe decision or a drop reason out.
+
+:class:`TrackingFrontEnd` owns everything on the tracking side of NIS-SLAM that is not the
+pose optimisation itself (:class:`~nis_slam_core.tracking.Tracker`): the first frame's pose,
+the invalid-depth drop, the keyframe schedule, the trajectory (frames stored relative to
+their keyframe, so it follows bundle adjustment), which map versions and refined keyframe
+poses apply, the map-wait policy, reset and join. The offline :class:`~nis_slam_core.slam.Slam`
+and the ROS tracking node both drive it; the node only converts messages and publishes.
+
+Schedules (``SlamConfig.schedule``):
+
+- "exact": every ``mapping.keyframe_every``-th tracked frame is a keyframe, and a frame
+  waits (:meth:`TrackingFrontEnd.waits_for_map`) until a map holding the last keyframe has
+  arrived, for at most ``map_wait_timeout`` seconds (mapping node down or stuck).
+- "live": tracking never waits. A keyframe is taken by need (:class:`KeyframePolicy`), and
+  only while at most ``live.max_pending_keyframes`` sent keyframes are missing from the maps
+  received, so keyframes come at the rate mapping absorbs. Before the first map, and when
+  the map cannot place a frame, frames are tracked frame to frame
+  (:class:`~nis_slam_core.frame_odometry.FrameOdometry`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from .config import SlamConfig
+from .datasets.base import sanitize_depth
+from .frame_odometry import FrameOdometry
+from .geometry import Intrinsics
+from .mapping import FrameError
+from .model import MapSnapshot
+from .semantics2d import Semantics2D
+from .tracking import Tracker
+
+
+class TrackingState(str, Enum):
+    """How a frame's pose was found."""
+
+    TRACKING = "tracking"  # against the map
+    RELOCALISED = "relocalised"  # against the map, after a search far from the prediction
+    ODOMETRY = "odometry"  # frame to frame (no usable map)
+    LOST = "lost"  # neither: the prediction, published flagged
+
+
+class FrameDrop(Exception):
+    """A frame that cannot be used: ``reason`` (a counter key) and a message."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass
+class TrackedFrame:
+    """One processed frame. pose: [4,4] camera-to-world (metres); residual: the tracker's
+    (metres; 0 for the first frame); keyframe: it is to be mapped; fusion_view: its
+    semantics are wanted for multi-view fusion."""
+
+    index: int
+    stamp_ns: int
+    pose: np.ndarray
+    state: TrackingState
+    residual: float
+    keyframe: bool
+    fusion_view: bool
+
+    @property
+    def tracked(self) -> bool:
+        return self.state is not TrackingState.LOST
+
+
+def rotation_angle(r: np.ndarray) -> float:
+    """Angle (radians) of a 3x3 rotation matrix."""
+    return float(math.acos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+class KeyframePolicy:
+    """Which tracked frame becomes a keyframe.
+
+    "exact": the first frame, then every ``every``-th processed frame once tracked (a refused
+    keyframe leaves the count, so the next tracked frame is tried). "live": the first frame,
+    then a tracked frame when the mapper can absorb one (``pending`` below
+    ``max_pending_keyframes``), at least ``min_keyframe_interval`` s after the last, and the
+    camera moved ``keyframe_translation`` m / turned ``keyframe_rotation`` rad since it, or
+    ``keyframe_interval`` s passed."""
+
+    def __init__(self, cfg: SlamConfig):
+        self.live = cfg.schedule == "live"
+        self.every = cfg.mapping.keyframe_every
+        self.lc = cfg.live
+        self.since_keyframe = 0
+        self.last_pose: np.ndarray | None = None
+        self.last_time = -math.inf
+
+    def decide(self, tracked: bool, first: bool, pose: np.ndarray, now: float, pending: int) -> bool:
+        """Count one processed frame (at ``now`` s, pose [4,4]); whether it becomes a keyframe."""
+        self.since_keyframe += 1
+        if first:
+            return tracked
+        if not tracked:
+            return False
+        if not self.live:
+            return self.since_keyframe >= self.every
+        lc = self.lc
+        if pending >= lc.max_pending_keyframes or now - self.last_time < lc.min_keyframe_interval:
+            return False
+        rel = np.linalg.inv(self.last_pose) @ pose
+        moved = (np.linalg.norm(rel[:3, 3]) >= lc.keyframe_translation
+                 or rotation_angle(rel[:3, :3]) >= lc.keyframe_rotation)
+        return moved or now - self.last_time >= lc.keyframe_interval
+
+    def added(self, pose: np.ndarray, now: float) -> None:
+        """A keyframe was taken at ``pose`` [4,4], ``now`` s."""
+        self.since_keyframe = 0
+        self.last_pose = np.asarray(pose, np.float64)
+        self.last_time = now
+
+
+class KeyframeTrajectory:
+    """Frame poses stored relative to their keyframe, so the trajectory follows the keyframes'
+    bundle-adjusted poses. Keyframes are named by a key (their frame index)."""
+
+    def __init__(self):
+        self.keyframes: dict[int, np.ndarray] = {}  # key -> [4,4] latest camera-to-world
+        self.frames: list[tuple[int, int, np.ndarray]] = []  # (frame index, keyframe key, T_kf^-1 T)
+
+    def set_keyframe(self, key: int, pose: np.ndarray) -> None:
+        """Add a keyframe or update its (refined) pose."""
+        self.keyframes[int(key)] = np.asarray(pose, np.float64)
+
+    def add(self, index: int, key: int, pose: np.ndarray) -> None:
+        """Frame ``index`` at ``pose`` [4,4], attached to keyframe ``key``."""
+        self.frames.append((int(index), int(key), np.linalg.inv(self.keyframes[key]) @ pose))
+
+    def pop(self) -> None:
+        """Forget the newest frame (its keyframe was refused)."""
+        index, key, _ = self.frames.pop()
+        if key == index:
+            self.keyframes.pop(key, None)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def poses(self) -> tuple[list[int], np.ndarray]:
+        """(frame indices, [N,4,4] camera-to-world) with the latest keyframe poses."""
+        if not self.frames:
+            return [], np.zeros((0, 4, 4))
+        return [i for i, _, _ in self.frames], np.stack([self.keyframes[k] @ rel for _, k, rel in self.frames])
+
+
+class TrackingFrontEnd:
+    """Frames in, poses and keyframe decisions out (see the module docstring).
+
+    camera: the (undistorted) pinhole camera of every frame; start_pose: [4,4] of the first
+    frame (identity by default); map_wait_timeout: seconds an "exact" frame waits for the map
+    of the last keyframe before tracking goes on against the map it has."""
+
+    def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
+                 map_wait_timeout: float = math.inf):
+        self.cfg = cfg
+        self.camera = camera
+        self.n_classes = n_classes
+        self.live = cfg.schedule == "live"
+        self.map_wait_timeout = map_wait_timeout
+        self.start_pose = np.eye(4) if start_pose is None else np.asarray(start_pose, np.float64)
+        self.map_floor = -1  # map versions <= this are ignored (after a reset)
+        self._new_map()
+
+    def _new_map(self) -> None:
+        """Forget the map and the trajectory: the next frame starts a new map at start_pose."""
+        cfg = self.cfg
+        self.tracker = Tracker(cfg, self.camera, self.n_classes)
+        self.tracker.map_version = self.map_floor
+        lc = cfg.live
+        self.odometry = FrameOdometry(self.camera, lc.odometry_points, lc.odometry_iterations,
+                                      seed=cfg.seed) if self.live else None
+        self.policy = KeyframePolicy(cfg)
+        self.path = KeyframeTrajectory()
+        self.stamps: dict[int, int] = {}  # frame index -> stamp (ns)
+        self.known_keyframes: dict[int, np.ndarray] = {}  # refined poses reported by the mapper
+        self.keyframe_poses_version = self.map_floor
+        self.unmapped: deque[int] = deque()  # keyframes sent that no applied map holds yet
+        self.poses_newest_kf: tuple[int, int] | None = None  # (map version, its newest keyframe)
+        self.keyframe_sent = False
+        self.last_kf: int | None = None
+        self._kf_undo: tuple[int | None, bool] = (None, False)  # (last_kf, keyframe_sent) before the newest keyframe
+        self.next_index = 0
+        self.since_view = 0
+        self.map_stalled = False
+        self.waiting_since: float | None = None
+        self.last_pose: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ the map
+    @property
+    def have_map(self) -> bool:
+        return self.tracker.model is not None
+
+    @property
+    def map_version(self) -> int:
+        return self.tracker.map_version if self.have_map else -1
+
+    def waits_for_map(self, now: float) -> bool:
+        """Whether a frame due now must wait for a newer map: "exact" only, while the map
+        lacks the last keyframe (the first map: always; later ones: until
+        ``map_wait_timeout`` s passed since the wait began, then tracking goes on until a
+        map catches up). ``now``: seconds on any monotonic clock."""
+        if self.live or not self.keyframe_sent:
+            return False
+        if not self.have_map:
+            return True
+        if self.map_stalled or not self.unmapped:
+            return False
+        if self.waiting_since is None:
+            self.waiting_since = now
+        if now - self.waiting_since < self.map_wait_timeout:
+            return True
+        self.map_stalled = True
+        return False
+
+    @property
+    def behind(self) -> bool:
+        """Keyframes were sent that the maps received do not hold yet."""
+        return bool(self.unmapped)
+
+    def apply_map(self, snap: MapSnapshot) -> bool:
+        """Track against ``snap`` from now on if it is newer than the map held and not from
+        before a reset. ValueError for a snapshot that does not fit the configuration."""
+        if snap.version <= max(self.tracker.map_version, self.map_floor):
+            return False
+        self.tracker.update_map(snap)
+        self.waiting_since = None
+        self._confirm_mapped()
+        return True
+
+    def apply_keyframe_poses(self, version: int, poses: dict[int, np.ndarray]) -> bool:
+        """Bundle-adjusted keyframe poses (frame index -> [4,4]) of map ``version``: they
+        re-anchor the trajectory and correct the motion model. Older versions are ignored."""
+        if version <= self.keyframe_poses_version:
+            return False
+        for index, pose in poses.items():
+            self.known_keyframes[index] = pose
+            if index not in self.path.keyframes:
+                continue
+            if index == self.last_kf and self.tracker.prev is not None:
+                delta = pose @ np.linalg.inv(self.path.keyframes[index])
+                self.tracker.correct_last_pose(delta @ self.tracker.prev)
+            self.path.set_keyframe(index, pose)
+        self.keyframe_poses_version = version
+        if poses:
+            self.poses_newest_kf = (version, max(poses))
+            self._confirm_mapped()
+        return True
+
+    def _confirm_mapped(self) -> None:
+        """Drop the keyframes the applied map holds from ``unmapped`` (the mapper maps in
+        order, so one it dropped never holds tracking up)."""
+        if self.poses_newest_kf is None:
+            return
+        version, newest = self.poses_newest_kf
+        if self.tracker.map_version < version:
+            return  # the poses of a map that has not been applied yet
+        n = len(self.unmapped)
+        while self.unmapped and self.unmapped[0] <= newest:
+            self.unmapped.popleft()
+        if len(self.unmapped) < n:
+            self.map_stalled = False
+
+    def reset(self, version: int) -> bool:
+        """The mapper dropped its map (versions <= ``version`` are the old one): the next
+        frame starts a new map where the camera is now."""
+        if version <= self.map_floor:
+            return False
+        self.map_floor = version
+        if self.last_pose is not None:
+            self.start_pose = self.last_pose
+        self._new_map()
+        return True
+
+    # ------------------------------------------------------------------ frames
+    def process(self, color: np.ndarray, depth: np.ndarray, stamp_ns: int, now: float,
+                semantics: Semantics2D | None = None, gt_pose: np.ndarray | None = None,
+                index: int | None = None) -> TrackedFrame:
+        """Track one frame: color [H,W,3] uint8, depth [H,W] metres, stamp (ns), ``now``
+        (seconds, the keyframe policy's clock), semantics at any resolution (confidence
+        guides point sampling), gt_pose [4,4] to take instead of tracking, index (default:
+        the next). FrameDrop for a frame that cannot be used."""
+        if index is None:
+            index = self.next_index
+        self.next_index = max(self.next_index, index + 1)
+        if not self.keyframe_sent and self.have_map and self.known_keyframes:
+            self._join()
+        first = not self.keyframe_sent
+        conf = None if semantics is None else semantics.confidence
+        residual = 0.0
+        if first:
+            if not np.any(np.nan_to_num(depth) > 0):
+                raise FrameDrop("no_valid_depth", f"frame {index} has no valid depth: cannot start a map")
+            pose = self.start_pose.copy() if gt_pose is None else np.asarray(gt_pose, np.float64)
+            state = TrackingState.TRACKING
+            self.tracker.set_pose(pose)
+        elif gt_pose is not None:
+            pose, state = np.asarray(gt_pose, np.float64), TrackingState.TRACKING
+            self.tracker.set_pose(pose)
+        elif not self.have_map:
+            pose, state, residual = self._odometry(depth, index)
+        else:
+            pose, state, residual = self._track(color, depth, conf, index)
+        tracked = state is not TrackingState.LOST
+        keyframe = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
+        fusion_view = False
+        if keyframe:
+            self.path.set_keyframe(index, pose)
+            self._kf_undo = (self.last_kf, self.keyframe_sent)
+            self.last_kf, self.keyframe_sent = index, True
+            self.unmapped.append(index)
+            self.policy.added(pose, now)
+            self.since_view = 0
+        elif tracked and self.cfg.semantic.fusion:
+            self.since_view += 1
+            fusion_view = semantics is not None if not self.live else self.since_view % self.cfg.live.fusion_stride == 0
+        self.path.add(index, self.last_kf, pose)
+        self.stamps[index] = int(stamp_ns)
+        self.last_pose = pose
+        if self.odometry is not None and tracked:
+            self.odometry.set_reference(sanitize_depth(depth, self.cfg.render.far), pose)
+        return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view)
+
+    def retract_keyframe(self, index: int) -> None:
+        """The mapper refused keyframe ``index``, the newest frame: forget that frame, so the
+        next tracked frame is tried as a keyframe instead."""
+        if self.last_kf != index or not self.path.frames or self.path.frames[-1][0] != index:
+            raise ValueError(f"frame {index} is not the newest keyframe")
+        self.path.pop()
+        self.stamps.pop(index, None)
+        self.last_kf, self.keyframe_sent = self._kf_undo
+        self.unmapped.pop()
+        self.policy.since_keyframe = self.cfg.mapping.keyframe_every
+
+    def _track(self, color, depth, conf, index: int) -> tuple[np.ndarray, TrackingState, float]:
+        try:
+            res = self.tracker.track(color, depth, conf)
+        except FrameError as exc:
+            raise FrameDrop("bad_frame", f"frame {index}: {exc}") from None
+        if res.valid_pixels < self.tracker.min_valid_pixels:
+            raise FrameDrop("no_valid_depth", f"frame {index}: {res.valid_pixels} valid depth pixels")
+        if res.ok:
+            return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
+        if self.odometry is not None:  # live: the map cannot place it, the last frame may
+            pose, state, residual = self._odometry(depth, index)
+            if state is TrackingState.ODOMETRY:
+                return pose, state, residual
+        return res.pose, TrackingState.LOST, res.residual
+
+    def _odometry(self, depth: np.ndarray, index: int) -> tuple[np.ndarray, TrackingState, float]:
+        if self.odometry is None:
+            raise RuntimeError("tracking needs a map: apply_map() first")
+        d = sanitize_depth(depth, self.cfg.render.far)
+        if int((d > 0).sum()) < self.tracker.min_valid_pixels:
+            raise FrameDrop("no_valid_depth", f"frame {index}: fewer than {self.tracker.min_valid_pixels} valid depth "
+                            "pixels")
+        res = self.odometry.align(d, self.tracker.initial_guess())
+        if res.ok:
+            self.tracker.set_pose(res.pose)
+            return res.pose, TrackingState.ODOMETRY, res.residual
+        return res.pose, TrackingState.LOST, res.residual
+
+    def _join(self) -> None:
+        """Start from the mapper's newest keyframe (this front end restarted mid-run)."""
+        last = max(self.known_keyframes)
+        pose = self.known_keyframes[last]
+        self.tracker.set_pose(pose)
+        self.path.set_keyframe(last, pose)
+        self.policy.added(pose, -math.inf)
+        self.last_kf = last
+        self.keyframe_sent = True
+        self.next_index = max(self.next_index, last + 2)
+
+    def trajectory(self) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """(frame indices, stamps [N] ns, [N,4,4] camera-to-world) with the latest refined
+        keyframe poses."""
+        ids, poses = self.path.poses()
+        return ids, np.array([self.stamps[i] for i in ids], np.int64), poses
