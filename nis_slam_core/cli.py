@@ -4,7 +4,7 @@
                  [--depth-scale S] [--max-frames N] [--gt-poses] [--no-undistort]
                  [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]
                   | --noisy-labels]
-                 [--semantic-eval-frames N]
+                 [--semantic-eval-frames N] [--live [--rate R]]
     nis-slam eval --out DIR [--trajectory FILE --gt-trajectory FILE] [--mesh FILE --gt-mesh FILE]
     nis-slam render CHECKPOINT --poses FILE --out DIR [--intrinsics fx,fy,cx,cy] [--size WxH]
                  [--tile N] [--prepass F] [--device DEV]
@@ -37,6 +37,7 @@ from .segmentation import LabelMap, OnnxSegmenter, SegmentationError, SegmenterC
 from .segmentation import label_map_from_names, load_label_map
 from .segmentation.noisy import NoiseConfig, NoisySegmenter
 from .semantics2d import Semantics2D
+from .live import LiveSlam, replay
 from .slam import Slam
 
 log = logging.getLogger("nis_slam")
@@ -181,6 +182,56 @@ def open_input(args) -> RGBDSequence:
     return seq
 
 
+def _run_live(args, seq, cfg: SlamConfig, n_classes: int, segmenter, bounds, n: int):
+    """The live schedule on the first ``n`` frames, replayed at ``args.rate`` x their
+    recorded pace (frames decoded into memory first, as a camera driver would deliver them):
+    (LiveSlam, the sequence's timestamps of its trajectory, interrupted)."""
+    from tqdm import tqdm
+
+    frames = [(i, float(f.timestamp), f.color, f.depth) for i, f in
+              ((i, seq[i]) for i in tqdm(range(n), desc=f"loading {seq.name}", unit="frame"))]
+
+    def semantics(index: int) -> Semantics2D | None:
+        return _frame_semantics(args, seq, seq[index], n_classes, segmenter)[0]
+
+    wants = segmenter is not None or bool(args.labels_dir)
+    slam = LiveSlam(cfg, seq.intrinsics, n_classes, bounds=bounds, initial_pose=seq.poses_gt[0] if n else None,
+                    semantics=semantics if wants else None)
+    interrupted = False
+    bar = tqdm(total=n, desc=f"NIS-SLAM live {seq.name} x{args.rate:g}", unit="frame")
+    try:
+        replay(slam, iter(frames), rate=args.rate, progress=lambda k: bar.update(k - bar.n))
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted: finishing the map and writing what was computed so far")
+    finally:
+        bar.close()
+    t0 = time.perf_counter()
+    slam.finish()
+    slam.stats.finish_s = time.perf_counter() - t0
+    ids, _ = slam.trajectory()
+    return slam, [float(seq.timestamps[i]) for i in ids], interrupted
+
+
+def _live_metrics(slam: LiveSlam, seq, n: int, out: Path) -> dict:
+    """Live figures: frames with a pose, skipped, latency, tracking states, and the ATE of the
+    poses as they were produced (written to ``trajectory_live.txt``)."""
+    st = slam.stats
+    lat = np.array(st.latencies) * 1e3
+    ids, poses = slam.as_published()
+    live = Trajectory(np.array([float(seq.timestamps[i]) for i in ids]), poses)
+    write_tum_trajectory(out / "trajectory_live.txt", live)
+    report = {"offered": st.offered, "with_pose": len(ids), "pose_fraction": round(len(ids) / max(st.offered, 1), 4),
+              "skipped": st.skipped, "dropped": st.dropped, "states": st.states, "keyframes": st.keyframes,
+              "map_versions": st.map_versions, "first_map_s": st.first_map_s, "finish_s": round(st.finish_s, 2),
+              "latency_ms_p50": round(float(np.percentile(lat, 50)), 1) if len(lat) else None,
+              "latency_ms_p95": round(float(np.percentile(lat, 95)), 1) if len(lat) else None}
+    gt_poses = [seq.poses_gt[i] for i in ids]
+    if len(ids) >= 3 and all(p is not None for p in gt_poses):
+        report["ate_as_published"] = evaluate_ate(live, Trajectory(live.timestamps, np.stack(gt_poses))).as_report()
+    return report
+
+
 def cmd_run(args) -> int:
     from tqdm import tqdm
 
@@ -188,6 +239,11 @@ def cmd_run(args) -> int:
     cfg = _config_for(seq.kind, args.config)
     if args.gt_poses:
         cfg.mapping.optimize_poses = False
+    if args.live and args.gt_poses:
+        raise ValueError("--live tracks the camera: it cannot take --gt-poses")
+    if args.rate <= 0:
+        raise ValueError(f"--rate must be > 0, got {args.rate}")
+    cfg.schedule = "live" if args.live else "exact"
     if args.semantic_eval_frames < 0:
         raise ValueError(f"--semantic-eval-frames must be >= 0 (0 = off), got {args.semantic_eval_frames}")
     if sum(bool(a) for a in (args.segmenter, args.labels_dir or args.confidence_dir, args.noisy_labels)) > 1:
@@ -217,7 +273,6 @@ def cmd_run(args) -> int:
     cam: Intrinsics = seq.intrinsics
     room = getattr(seq, "room_bounds", None)  # synthetic scenes know their extent
     bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
-    slam = Slam(cfg, cam, n_classes, bounds=bounds, use_gt_poses=args.gt_poses, initial_pose=seq.poses_gt[0] if len(seq) else None)
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     sem_eval = _semantic_evaluation(args, seq, classes, n)
     stamps: list[float] = []
@@ -226,8 +281,20 @@ def cmd_run(args) -> int:
     # Ctrl-C / SIGINT ends the run with its results written, also where SIGINT came ignored (a
     # background job of a non-interactive shell inherits SIG_IGN, and Python keeps it).
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    if args.live:
+        torch.set_num_threads(1)  # tracking and mapping threads: one core each
+        slam, stamps, interrupted = _run_live(args, seq, cfg, n_classes, segmenter, bounds, n)
+        if sem_eval is not None:
+            for i in filter(sem_eval.wants, range(n)):
+                frame = seq[i]
+                if frame.pose_gt is not None:
+                    sem_eval.add(i, frame.color, frame.depth, frame.labels_gt,
+                                 _frame_semantics(args, seq, frame, n_classes, segmenter)[1], frame.pose_gt)
+    else:
+        slam = Slam(cfg, cam, n_classes, bounds=bounds, use_gt_poses=args.gt_poses,
+                    initial_pose=seq.poses_gt[0] if len(seq) else None)
     try:
-        for i in tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame"):
+        for i in (tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame") if not args.live else ()):
             frame = seq[i]
             sem, labels_2d = _frame_semantics(args, seq, frame, n_classes, segmenter)
             if sem_eval is not None and sem_eval.wants(i) and frame.pose_gt is not None:
@@ -239,7 +306,7 @@ def cmd_run(args) -> int:
         interrupted = True
         log.warning("interrupted: writing what was computed so far")
     wall = time.perf_counter() - t0
-    if slam.mapper.model is None:
+    if slam.mapper is None or slam.mapper.model is None:
         log.error("no frame could be used; nothing written")
         return 1
     _, poses = slam.trajectory()
@@ -250,8 +317,10 @@ def cmd_run(args) -> int:
     mesh = slam.mesh(class_names=classes or None)
     write_ply(out / "mesh.ply", mesh)
     write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
-    metrics: dict = {"frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost, "wall_s": wall,
-                     "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}
+    metrics: dict = {"schedule": cfg.schedule, "frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost,
+                     "wall_s": wall, "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}
+    if args.live:
+        metrics["live"] = _live_metrics(slam, seq, n, out)
     gt = None
     gt_poses = [p for p in seq.poses_gt[: n]]
     if not args.gt_poses and all(p is not None for p in gt_poses) and len(stamps) >= 3:
@@ -455,6 +524,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noisy-labels", action="store_true",
                    help="2-D semantics made from the dataset's ground-truth labels with boundary errors, per-view "
                    "class confusions and low edge confidence (segmentation.noisy; synthetic scenes)")
+    r.add_argument("--live", action="store_true",
+                   help="replay the sequence in real time on the live schedule (tracking never waits for mapping; "
+                        "frames it cannot keep up with are skipped); writes trajectory_live.txt, the poses as produced")
+    r.add_argument("--rate", type=float, default=1.0, help="--live: playback speed factor (default 1 = recorded pace)")
     r.add_argument("--semantic-eval-frames", type=int, default=10,
                    help="frames, spread over the run, on which the 2-D input and the 3-D field's rendered "
                    "labels are scored against ground-truth labels where the dataset has them (0 = off)")

@@ -158,15 +158,17 @@ class TrackingFrontEnd:
 
     camera: the (undistorted) pinhole camera of every frame; start_pose: [4,4] of the first
     frame (identity by default); map_wait_timeout: seconds an "exact" frame waits for the map
-    of the last keyframe before tracking goes on against the map it has."""
+    of the last keyframe before tracking goes on against the map it has; max_keyframes_ahead:
+    keyframes the map tracked against may lack before an "exact" frame waits (-1: no limit)."""
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
-                 map_wait_timeout: float = math.inf):
+                 map_wait_timeout: float = math.inf, max_keyframes_ahead: int = 0):
         self.cfg = cfg
         self.camera = camera
         self.n_classes = n_classes
         self.live = cfg.schedule == "live"
         self.map_wait_timeout = map_wait_timeout
+        self.max_keyframes_ahead = max_keyframes_ahead
         self.start_pose = np.eye(4) if start_pose is None else np.asarray(start_pose, np.float64)
         self.map_floor = -1  # map versions <= this are ignored (after a reset)
         self._new_map()
@@ -213,7 +215,7 @@ class TrackingFrontEnd:
             return False
         if not self.have_map:
             return True
-        if self.map_stalled or not self.unmapped:
+        if self.map_stalled or not 0 <= self.max_keyframes_ahead < len(self.unmapped):
             return False
         if self.waiting_since is None:
             self.waiting_since = now

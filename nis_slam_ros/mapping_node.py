@@ -39,13 +39,11 @@ so services and timers are answered while the worker optimises.
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import sys
 import threading
 import time
-import zipfile
 from collections import deque
 from pathlib import Path
 
@@ -53,19 +51,20 @@ import numpy as np
 import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
-from nis_slam_core.config import SlamConfig, config_to_dict
+from nis_slam_core.backend import Keyframe, MappingBackEnd, MappingDrop, StepReport, View
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics
-from nis_slam_core.mapping import FrameError, KeyframeInput, Mapper
+from nis_slam_core.mapper_state import atomic_write, load_mapper_state, save_mapper_state
+from nis_slam_core.mapping import Mapper
 from nis_slam_core.mesh import semantic_colored, write_ply
 from nis_slam_core.model import ImplicitMap, MapSnapshot, save_checkpoint
 from nis_slam_core.segmentation import load_label_map
-from nis_slam_core.slam import FusionBuffer, Semantics2D, map_mesh, semantic_size
+from nis_slam_core.semantics2d import Semantics2D
+from nis_slam_core.slam import map_mesh
 from nis_slam_core.view_render import ViewRenderOptions, render_view
 from nis_slam_msgs.msg import KeyframePoses
 from nis_slam_msgs.srv import RenderView, Reset, SaveMap
@@ -114,10 +113,6 @@ class MappingNode(Node):
         self.queue: deque = deque()
         self.busy = False
         self.lock = threading.Lock()  # the mapper and everything below
-        self.mapper: Mapper | None = None
-        self.fusion: FusionBuffer | None = None
-        self.stamps: dict[int, int] = {}
-        self.last_index = -1
         self.version_floor = 0  # a new mapper starts above every version published before
         self.published_version = -1
         self.checkpoint_version = -1
@@ -133,8 +128,11 @@ class MappingNode(Node):
         if self.checkpoint_dir is not None:
             self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
             self.version_floor = self._read_published_version() + 1
-            if cfg.resume and (self.checkpoint_dir / STATE_FILE).is_file():
-                self._resume()
+        self.backend = MappingBackEnd(self.slam_cfg, self.bounds, self.version_floor)
+        if self.checkpoint_dir is not None and cfg.resume and (self.checkpoint_dir / STATE_FILE).is_file():
+            self._resume()
+        self.live = self.slam_cfg.schedule == "live"
+        self.seg_queue: deque = deque(maxlen=64)  # live: segmentations of queued keyframes and views
 
         self.map_pub = self.create_publisher(cv.MapUpdateMsg, t.map_update.name, qos_profile(t.map_update))
         self.poses_pub = self.create_publisher(KeyframePoses, t.keyframe_poses.name, qos_profile(t.keyframe_poses))
@@ -144,6 +142,9 @@ class MappingNode(Node):
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
         self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
                                  callback_group=MutuallyExclusiveCallbackGroup())
+        if self.live:  # the segmentation node segments the keyframes and views: their semantics join them here
+            self.create_subscription(cv.SegmentationMsg, t.segmentation.name, self._on_segmentation,
+                                     qos_profile(t.segmentation), callback_group=MutuallyExclusiveCallbackGroup())
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(SaveMap, cfg.services.save_map, self._save_map, callback_group=services)
         self.create_service(Reset, cfg.services.reset, self._reset, callback_group=services)
@@ -154,11 +155,18 @@ class MappingNode(Node):
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
         self._last_log = time.monotonic()
         self.worker = Worker("mapping", self._step, self.get_logger(), self.counter)
-        m, e = self.slam_cfg.mapping, self.slam_cfg.encoding
+        m, e, lc = self.slam_cfg.mapping, self.slam_cfg.encoding, self.slam_cfg.live
         checkpoints = f"{self.checkpoint_dir} every {cfg.checkpoint_every} keyframes" if self.checkpoint_dir else "off"
-        self.get_logger().info(
-            f"{m.iterations} BA iterations per keyframe ({m.first_frame_iterations} for the first), {e.kind} encoding "
-            f"2^{e.log2_hashmap_size} x {e.n_levels} levels, checkpoints {checkpoints}")
+        schedule = (f"live: {lc.iterations_per_version} BA iterations per map version ({lc.first_map_iterations} for "
+                    f"the first map), resting after {lc.idle_iterations}" if self.live else
+                    f"exact: {m.iterations} BA iterations per keyframe ({m.first_frame_iterations} for the first)")
+        self.get_logger().info(f"{schedule}, {e.kind} encoding 2^{e.log2_hashmap_size} x {e.n_levels} levels, "
+                               f"checkpoints {checkpoints}")
+
+    @property
+    def mapper(self) -> Mapper | None:
+        """The back end's mapper (None before the first keyframe)."""
+        return self.backend.mapper
 
     def start(self) -> None:
         if self.mapper is not None:  # resumed: tell the tracking node at once
@@ -195,18 +203,15 @@ class MappingNode(Node):
             return
         self.resumed_from = mapper.version
         self.checkpoint_version = mapper.version
-        mapper.version = max(mapper.version, self.version_floor)
-        self.mapper, self.stamps = mapper, stamps
-        self.fusion = FusionBuffer(mapper.camera, self.slam_cfg.semantic)
-        self.last_index = mapper.frame_indices[-1]
+        self.backend.restore(mapper, stamps)
         self.get_logger().info(
             f"resumed from {path} in {time.monotonic() - t0:.2f} s: {len(mapper.frame_indices)} keyframes (last frame "
-            f"{self.last_index}), checkpoint map v{self.resumed_from}, publishing as v{mapper.version}")
+            f"{self.backend.last_index}), checkpoint map v{self.resumed_from}, publishing as v{mapper.version}")
 
     def _write_checkpoint(self) -> None:
         """Mapper state to checkpoint_dir (lock held)."""
         t0 = time.monotonic()
-        save_mapper_state(self.checkpoint_dir / STATE_FILE, self.mapper, self.stamps)
+        save_mapper_state(self.checkpoint_dir / STATE_FILE, self.mapper, self.backend.stamps)
         self.checkpoint_version = self.mapper.version
         self.get_logger().info(f"checkpoint: map v{self.mapper.version}, {len(self.mapper.frame_indices)} keyframes "
                                f"in {time.monotonic() - t0:.2f} s")
@@ -222,26 +227,78 @@ class MappingNode(Node):
             self.queue.append(msg)
             self.cond.notify()
 
-    def _step(self) -> None:
+    def _on_segmentation(self, msg) -> None:
+        self.counter.count("segmentations_received")
         with self.cond:
-            if not self.queue:
+            self.seg_queue.append(msg)
+            self.cond.notify()
+
+    def _step(self) -> None:
+        """Exact: map the next keyframe message. Live: take every queued message (cheap
+        intake), then one slice of back-end work."""
+        with self.cond:
+            if not self.live:
+                msgs = [self.queue.popleft()] if self.queue else []
+                segs = []
+            else:
+                msgs, segs = list(self.queue), list(self.seg_queue)
+                self.queue.clear()
+                self.seg_queue.clear()
+            if not msgs and not segs and not (self.live and self.backend.busy):
                 self.busy = False
                 self.cond.wait(0.1)
                 return
-            msg = self.queue.popleft()
             self.busy = True
         with self.lock:
-            self._process(msg)
+            for msg in msgs:
+                self._intake(msg)
+            for msg in segs:
+                self._join_semantics(msg)
+            if self.live:
+                t0 = time.monotonic()
+                report = self.backend.step(time.monotonic())
+                self._after(report, time.monotonic() - t0)
 
-    def _process(self, msg) -> None:
+    def _join_semantics(self, msg) -> None:
+        stamp = cv.stamp_to_ns(msg.header.stamp)
+        try:
+            result, names = cv.msg_to_segmentation(msg)
+        except cv.ConversionError as exc:
+            self.counter.drop("bad_segmentation", f"segmentation @ {stamp} ns: {exc}")
+            return
+        m = self.mapper
+        if m is None or len(names) != m.n_classes:
+            self.counter.drop("semantics_unused", f"segmentation @ {stamp} ns: {len(names)} classes, no map with as "
+                              "many")
+            return
+        probs = result.probabilities
+        if probs is None:
+            probs = Semantics2D.from_labels(result.labels, len(names)).probs
+        try:
+            joined = self.backend.add_semantics(stamp, Semantics2D(probs, result.confidence))
+        except MappingDrop as drop:
+            self.counter.drop(drop.reason, str(drop))
+            return
+        if joined:
+            self.counter.count("semantics_joined")
+        else:
+            self.counter.drop("semantics_late", f"segmentation @ {stamp} ns: its keyframe or view was mapped without "
+                              "it (live.semantic_wait) or is unknown")
+
+    def _n_classes(self, kf: cv.KeyframeData) -> int:
+        """The class count of a keyframe's map: its own, else the label map's (live keyframes
+        come before their semantics), else slam.semantic.n_classes."""
+        if kf.num_classes:
+            return kf.num_classes
+        if self.live and self.class_names is not None:
+            return len(self.class_names)
+        return self.slam_cfg.semantic.n_classes
+
+    def _intake(self, msg) -> None:
         try:
             kf = cv.msg_to_keyframe(msg)
         except cv.ConversionError as exc:
             self.counter.drop("bad_keyframe", f"frame {msg.frame_index}: {exc}")
-            return
-        if kf.index <= self.last_index:
-            self.counter.drop("stale_keyframe", f"frame {kf.index} is not newer than frame {self.last_index} (already "
-                              "mapped before a restart, or out of order)")
             return
         sem = None
         if kf.labels is not None:
@@ -249,62 +306,46 @@ class MappingNode(Node):
             if probs is None:
                 probs = Semantics2D.from_labels(kf.labels, kf.num_classes).probs
             sem = Semantics2D(probs, kf.confidence)
-        if not kf.is_keyframe:
-            self._add_semantic_frame(kf, sem)
-            return
-        n_classes = kf.num_classes or self.slam_cfg.semantic.n_classes
-        if self.mapper is None:
-            self.mapper = Mapper(self.slam_cfg, kf.intrinsics, n_classes, self.bounds)
-            self.mapper.version = self.version_floor
-            self.fusion = FusionBuffer(kf.intrinsics, self.slam_cfg.semantic)
-            self.get_logger().info(f"new map from frame {kf.index}: camera {kf.intrinsics.width}x"
-                                   f"{kf.intrinsics.height}, {n_classes} classes")
-        elif kf.intrinsics != self.mapper.camera or n_classes != self.mapper.n_classes:
-            self.counter.drop("camera_changed", f"frame {kf.index}: camera {kf.intrinsics} / {n_classes} classes, the "
-                              f"map has {self.mapper.camera} / {self.mapper.n_classes}")
-            return
-        fused = None if sem is None else self.fusion.fuse(kf.pose, kf.depth, sem)
-        first = self.mapper.model is None
-        t0 = time.monotonic()
+        now = time.monotonic()
+        t0 = now
         try:
-            self.mapper.add_keyframe(KeyframeInput(kf.index, kf.color, kf.depth, kf.pose,
-                                                   None if sem is None else sem.probs, fused))
-        except FrameError as exc:
-            self.counter.drop("bad_keyframe", str(exc))
-            if first:
-                self.mapper = None
+            if not kf.is_keyframe:
+                self.backend.add_view(View(kf.index, kf.stamp_ns, kf.depth, kf.pose, sem, now))
+                self.counter.count("semantic_frames")
+                return
+            first = not self.backend.has_map
+            report = self.backend.add_keyframe(Keyframe(kf.index, kf.stamp_ns, kf.color, kf.depth, kf.pose, sem, now),
+                                               kf.intrinsics, self._n_classes(kf))
+        except MappingDrop as drop:
+            self.counter.drop(drop.reason, str(drop))
             return
-        terms = None if first else self.mapper.optimize()
-        seconds = time.monotonic() - t0
+        if first:
+            self.get_logger().info(f"new map from frame {kf.index}: camera {kf.intrinsics.width}x"
+                                   f"{kf.intrinsics.height}, {self.mapper.n_classes} classes")
+        self.counter.count("keyframes_received")
+        if not self.live:
+            self._after(report, time.monotonic() - t0)
+
+    def _after(self, report: StepReport, seconds: float) -> None:
+        """Count, log, checkpoint and publish what a back-end step did (lock held)."""
+        for drop in report.dropped:
+            self.counter.drop(drop.reason, str(drop))
+        if not report.changed:
+            return
         self.step_time.add(seconds)
-        self.fusion.clear()
-        self.stamps[kf.index] = kf.stamp_ns
-        self.last_index = kf.index
-        self.counter.count("keyframes_mapped")
         n = len(self.mapper.frame_indices)
-        if self.checkpoint_dir is not None and (first or n % self.cfg.checkpoint_every == 0):
+        for done in report.mapped:
+            self.counter.count("keyframes_mapped")
+            loss = f", loss {done.loss:.4f}" if done.loss is not None else ""
+            self.get_logger().info(
+                f"keyframe {n} (frame {done.index}{', fused' if done.fused else ''}"
+                f"{'' if done.semantics else ', no semantics'}) mapped in {seconds:.2f} s{loss}: map "
+                f"v{self.mapper.version}, {len(self.queue)} queued")
+        self.counter.count("iterations", report.iterations)
+        every, k = self.cfg.checkpoint_every, len(report.mapped)
+        if self.checkpoint_dir is not None and k and (n == k or n // every > (n - k) // every):
             self._write_checkpoint()
         self._publish_map()
-        loss = f", loss {float(terms.total.detach()):.4f}" if terms is not None else ""
-        self.get_logger().info(
-            f"keyframe {n} (frame {kf.index}{', fused' if fused is not None else ''}) mapped in {seconds:.2f} s{loss}: "
-            f"map v{self.mapper.version}, {len(self.queue)} queued")
-
-    def _add_semantic_frame(self, kf: cv.KeyframeData, sem: Semantics2D | None) -> None:
-        if self.mapper is None:
-            self.counter.drop("no_map_yet", f"semantic frame {kf.index} arrived before the first keyframe")
-            return
-        if sem is None:
-            self.counter.drop("no_semantics", f"non-keyframe {kf.index} carries no semantics")
-            return
-        expected = semantic_size(self.mapper.camera, self.slam_cfg.semantic.downsample)
-        if sem.probs.shape[1::-1] != expected or sem.probs.shape[2] != self.mapper.n_classes:
-            self.counter.drop("semantic_size_mismatch", f"non-keyframe {kf.index}: semantics {sem.probs.shape}, the "
-                              f"map keeps {expected} with {self.mapper.n_classes} classes")
-            return
-        self.fusion.add(kf.pose, kf.depth, sem)
-        self.last_index = kf.index
-        self.counter.count("semantic_frames")
 
     def _publish_map(self) -> None:
         """Map parameters and keyframe poses of the current version (lock held). The version
@@ -365,13 +406,16 @@ class MappingNode(Node):
                 if m is None or m.model is None:
                     response.success, response.message = False, "no map yet: no keyframe was mapped"
                     return response
+                if self.live:  # the map as complete as the input allows: pending keyframes, then finishing BA
+                    t0 = time.monotonic()
+                    self._after(self.backend.finish(), time.monotonic() - t0)
                 cam = m.camera
                 save_checkpoint(out / "map.npz", m.model, m.version, extra={
                     "classes": self.class_names or [], "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
                                                                       cam.height],
                     "frame_indices": [int(i) for i in m.frame_indices]})
                 mesh = self._mesh()
-                stamps = np.array([self.stamps.get(i, 0) for i in m.frame_indices], np.float64) / 1e9
+                stamps = np.array([self.backend.stamps.get(i, 0) for i in m.frame_indices], np.float64) / 1e9
                 write_tum_trajectory(out / "keyframes.txt", Trajectory(stamps, m.keyframe_poses()))
                 version, n = m.version, len(m.frame_indices)
             write_ply(out / "mesh.ply", mesh)
@@ -390,9 +434,8 @@ class MappingNode(Node):
             self.queue.clear()
         with self.lock:
             last = max(self.published_version, self.version_floor - 1)
-            self.mapper, self.fusion = None, None
+            self.backend = MappingBackEnd(self.slam_cfg, self.bounds, last + 2)
             self.view_source = None
-            self.stamps.clear()
             self.version_floor = last + 2
             self.mesh_version = -1
             if self.checkpoint_dir is not None:
@@ -503,7 +546,9 @@ class MappingNode(Node):
         counts = self.counter.snapshot()
         fields = counts | {
             "queued": queued, "idle": not (busy or queued), "map_version": self.published_version,
-            "keyframes": len(m.frame_indices) if m is not None else 0, "last_index": self.last_index,
+            "keyframes": len(m.frame_indices) if m is not None else 0, "last_index": self.backend.last_index,
+            "pending_keyframes": len(self.backend.pending), "pending_views": len(self.backend.views),
+            "resting": not self.backend.busy,
             "resumed_from": self.resumed_from, "checkpoint_version": self.checkpoint_version,
             "mesh": self.mesh_info, "mapping_step": self.step_time.report(), "render": self.render_time.report(),
             "connected": self.map_pub.get_subscription_count() > 0,

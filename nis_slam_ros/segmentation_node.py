@@ -2,11 +2,14 @@
 
     segmentation_node --ros-args --params-file params.yaml      (or python -m nis_slam_ros.segmentation_node)
 
-Subscribes to ``topics.color`` (sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8); the
-callback only queues the image (at most ``queue_size``, the oldest dropped and counted); a
-worker thread runs the model and publishes a nis_slam_msgs/Segmentation with the colour
-image's stamp and frame id. Labels, confidence and class probabilities are all at 1 /
-``slam.semantic.downsample`` of the image resolution (the resolution the SLAM keeps them at).
+On the exact schedule it subscribes to ``topics.color`` (sensor_msgs/Image: rgb8, bgr8,
+rgba8, bgra8, mono8) and segments every image; on ``slam.schedule: live`` it subscribes to
+``topics.keyframe`` instead and segments only the keyframes and fusion views the tracking node
+sends (the frames whose semantics are used), never in tracking's way. The callback only
+queues the image (at most ``queue_size``, the oldest dropped and counted); a worker thread
+runs the model and publishes a nis_slam_msgs/Segmentation with the image's stamp and frame
+id. Labels, confidence and class probabilities are all at the semantic resolution, 1 /
+``slam.semantic.downsample`` of the camera's (a fusion view arrives at it already).
 Images it cannot read are dropped with a counted log line; the node never stops on an input.
 """
 
@@ -76,7 +79,7 @@ class SegmentationNode(Node):
         self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()
-        self.queue: deque[tuple[float, Image]] = deque()
+        self.queue: deque[tuple[float, Image, tuple[int, int] | None]] = deque()  # (received, image, (h, w) out)
         self.cond = threading.Condition()
         self.busy = False
         t = cfg.topics
@@ -84,7 +87,12 @@ class SegmentationNode(Node):
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
         self.worker = Worker("segmentation", self._step, self.get_logger(), self.counter)
         group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(Image, t.color.name, self._on_color, qos_profile(t.color), callback_group=group)
+        self.live = self.slam_cfg.schedule == "live"
+        if self.live:
+            self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
+                                     callback_group=group)
+        else:
+            self.create_subscription(Image, t.color.name, self._on_color, qos_profile(t.color), callback_group=group)
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
         self._last_log = time.monotonic()
 
@@ -97,14 +105,25 @@ class SegmentationNode(Node):
         self.worker.stop()
 
     # ------------------------------------------------------------------ callbacks
-    def _on_color(self, msg: Image) -> None:
+    def _on_keyframe(self, msg) -> None:
+        """A keyframe (full resolution: the semantic size from its intrinsics) or a fusion
+        view (already at the semantic resolution)."""
+        if msg.is_keyframe:
+            w, h = msg.color.width, msg.color.height
+            d = self.slam_cfg.semantic.downsample
+            size = (max(1, h // d), max(1, w // d))
+        else:
+            size = (msg.color.height, msg.color.width)
+        self._on_color(msg.color, size)
+
+    def _on_color(self, msg: Image, size: tuple[int, int] | None = None) -> None:
         self.counter.count("received")
         with self.cond:
             if len(self.queue) >= self.cfg.queue_size:
                 self.queue.popleft()
                 self.counter.drop("queue_overflow", f"segmentation busy, {self.cfg.queue_size} image(s) queued: "
                                   "the oldest is dropped")
-            self.queue.append((time.monotonic(), msg))
+            self.queue.append((time.monotonic(), msg, size))
             self.cond.notify()
 
     def _step(self) -> None:
@@ -113,7 +132,7 @@ class SegmentationNode(Node):
                 self.busy = False
                 self.cond.wait(0.1)
                 return
-            received, msg = self.queue.popleft()
+            received, msg, size = self.queue.popleft()
             self.busy = True
         stamp = cv.stamp_to_ns(msg.header.stamp)
         try:
@@ -122,7 +141,7 @@ class SegmentationNode(Node):
             self.counter.drop("bad_image", f"colour image at {stamp} ns: {exc}")
             return
         try:
-            result = downsampled(self.segmenter.segment(rgb))
+            result = downsampled(self.segmenter.segment(rgb, size))
         except (SegmentationError, ValueError) as exc:
             self.counter.drop("inference_error", f"image at {stamp} ns: {exc}")
             return

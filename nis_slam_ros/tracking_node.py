@@ -3,28 +3,29 @@
     tracking_node --ros-args --params-file params.yaml        (or python -m nis_slam_ros.tracking_node)
 
 Inputs (names and QoS in ``topics.*``): colour and registered depth images (16UC1 mm or 32FC1
-m), the colour camera info and, with ``use_segmentation``, /nis_slam/segmentation. They are
-matched by stamp (:class:`~nis_slam_ros.sync.ApproximateTimeSync`, bounded queues); every
-matched frame is queued (at most ``frame_queue_size``; when full, every other queued frame is
-dropped and counted, see ``queue_overflow``) for the worker thread, which does what
-:class:`nis_slam_core.slam.Slam` does on the tracking side:
+m), the colour camera info and, on the exact schedule with ``use_segmentation``,
+/nis_slam/segmentation. They are matched by stamp (:class:`~nis_slam_ros.sync.ApproximateTimeSync`,
+bounded queues) and handed to a worker thread, which runs the core
+:class:`~nis_slam_core.frontend.TrackingFrontEnd` (first-frame pose, drops, keyframe choice,
+trajectory, map-version policy, reset and join) and publishes what it decides.
 
-* the first frame gets the start pose (``initial_pose``, default identity) and becomes the first keyframe; until the
-  mapping node's first map arrives later frames wait in the queue (never blocking a callback);
-* tracking never runs more than ``max_keyframes_ahead`` keyframes ahead of the map it tracks
-  against (default 0: the frame after a keyframe waits for the map that contains it, as the
-  offline Slam does). A map contains the keyframes its /nis_slam/keyframe_poses lists (or any
-  keyframe older than those: the mapper maps in order, so one it dropped never holds tracking
-  up). After ``map_wait_timeout`` s without that map (mapping node down or stuck) tracking goes
-  on against the map it has, until a newer map catches up;
-* every later frame is tracked (:class:`~nis_slam_core.tracking.Tracker`) against the newest
-  map received on /nis_slam/map_update (newest version wins), and every
-  ``slam.mapping.keyframe_every``-th tracked frame is published on /nis_slam/keyframe
-  (full resolution, ``is_keyframe`` true); the tracked non-keyframes' semantics go to the same
-  topic at the semantic resolution (``is_keyframe`` false) for multi-view fusion;
-* /nis_slam/keyframe_poses (bundle-adjusted keyframe poses) re-anchor the trajectory (frames
-  are stored relative to their keyframe) and correct the motion model; an empty message is
-  the mapping node's reset: the next frame starts a new map at the current pose.
+* ``slam.schedule: exact``: every matched frame is queued (at most ``frame_queue_size``; when
+  full, every other queued frame is dropped and counted, see ``queue_overflow``); a frame
+  waits for the map that holds the last keyframe (at most ``map_wait_timeout`` s, then
+  tracking goes on against the map it has until a newer one catches up); every
+  ``slam.mapping.keyframe_every``-th tracked frame is a keyframe; the tracked non-keyframes'
+  semantics go to the mapping node for multi-view fusion.
+* ``slam.schedule: live``: tracking never waits for mapping nor for segmentation. The worker
+  takes the newest matched frame; frames that a newer one overtook while it worked are
+  skipped (counted ``skipped_stale``), never queued. Keyframes are taken by need at the rate
+  mapping absorbs; every ``slam.live.fusion_stride``-th tracked frame is a fusion view. Both
+  go out without semantics: the segmentation node segments them and the mapping node joins
+  its output to them. Until the first map arrives frames are tracked frame to frame.
+
+Keyframes (full resolution, ``is_keyframe`` true) and fusion views (semantic resolution,
+``is_keyframe`` false) go to /nis_slam/keyframe. /nis_slam/map_update (newest version wins)
+and /nis_slam/keyframe_poses (bundle-adjusted keyframe poses: they re-anchor the trajectory
+and correct the motion model; an empty message is the mapping node's reset) come back.
 
 Outputs: /nis_slam/pose (PoseStamped, frame "map", stamp = image stamp, one per tracked
 frame), /nis_slam/path (nav_msgs/Path with the refined poses, every ``path_period`` s), the
@@ -52,10 +53,9 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
+from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
 from nis_slam_core.geometry import Intrinsics
-from nis_slam_core.mapping import FrameError
-from nis_slam_core.slam import KeyframeSchedule, KeyframeTrajectory, Semantics2D, resize_semantics, semantic_size
-from nis_slam_core.tracking import Tracker
+from nis_slam_core.semantics2d import Semantics2D, resize_semantics, semantic_size
 from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
@@ -76,25 +76,19 @@ SYNC_REASONS = {
 }
 
 
-class Drop(Exception):
-    """A frame that cannot be used: ``reason`` (counter key) and a message."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
-
-
 class TrackingNode(Node):
     def __init__(self):
         super().__init__(NODE_NAME, **node_options())
         self.cfg, self.slam_cfg = declare_node_config(self, TrackingNodeConfig)
         cfg, t = self.cfg, self.cfg.topics
         set_threads(cfg.threads)
+        self.live = self.slam_cfg.schedule == "live"
         self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()  # frame set complete -> pose published (queueing included)
         self.step_time = Latency()  # decoding + tracking + publishing of one frame
-        inputs = [t.color.name, t.depth.name] + ([t.segmentation.name] if cfg.use_segmentation else [])
+        self.sync_semantics = cfg.use_segmentation and not self.live  # live: semantics join at the mapping node
+        inputs = [t.color.name, t.depth.name] + ([t.segmentation.name] if self.sync_semantics else [])
         self.sync = ApproximateTimeSync(inputs, slop=cfg.sync_slop, queue_size=cfg.sync_queue_size,
                                         camera_info=t.camera_info.name)
         self.sync_lock = threading.Lock()
@@ -107,26 +101,14 @@ class TrackingNode(Node):
         self.state = threading.Lock()  # the SLAM state below: worker vs services
         self.camera: Intrinsics | None = None
         self.n_classes: int | None = None
-        self.tracker: Tracker | None = None
-        self.have_map = False
-        self.map_floor = -1  # map versions <= this are ignored (after a reset)
-        self.keyframe_poses_version = -1
-        self.schedule = KeyframeSchedule(self.slam_cfg.mapping.keyframe_every)
-        self.path = KeyframeTrajectory()
-        self.stamps: dict[int, int] = {}  # frame index -> stamp (ns)
-        self.known_keyframes: dict[int, np.ndarray] = {}  # refined poses reported by the mapper
-        self.keyframe_sent = False
-        self.last_kf: int | None = None
-        self.last_keyframe_index = -1
-        self.unmapped: deque[int] = deque()  # keyframes sent that no applied map contains yet
-        self.poses_newest_kf: tuple[int, int] | None = None  # (map version, its newest keyframe)
-        self.map_stalled = False  # map_wait_timeout passed: track without waiting for the map
-        self.next_index = 0
+        self.front: TrackingFrontEnd | None = None
         self.start_pose = initial_pose(cfg)
-        self.last_pose: np.ndarray | None = None
+        self.map_floor = -1  # before the camera is known: resets seen (the front end keeps it after)
+        self.last_state: TrackingState | None = None
+        self.last_keyframe_index = -1
         self.path_dirty = False
         self.last_path = 0.0
-        self.waiting_since: float | None = None
+        self.waiting_since: float | None = None  # the first map: since when a frame waits for it
         self._undistort: tuple[Intrinsics, np.ndarray, np.ndarray] | None = None
 
         self.pose_pub = self.create_publisher(cv.PoseStamped, t.pose.name, qos_profile(t.pose))
@@ -138,7 +120,7 @@ class TrackingNode(Node):
             self.create_subscription(msg_type, topic.name, self._input_callback(topic.name), qos_profile(topic),
                                      callback_group=inputs_group)
         self.seg_sub = None
-        if cfg.use_segmentation:
+        if self.sync_semantics:
             self.seg_sub = self.create_subscription(
                 cv.SegmentationMsg, t.segmentation.name, self._input_callback(t.segmentation.name),
                 qos_profile(t.segmentation), callback_group=inputs_group)
@@ -152,9 +134,11 @@ class TrackingNode(Node):
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
         self._last_log = time.monotonic()
         self.worker = Worker("tracking", self._step, self.get_logger(), self.counter)
+        schedule = ("live: keyframes by need, never waiting for the map" if self.live else
+                    f"exact: keyframe every {self.slam_cfg.mapping.keyframe_every} frames")
         self.get_logger().info(
-            f"inputs {inputs} + {t.camera_info.name}; keyframe every {self.slam_cfg.mapping.keyframe_every} "
-            f"frames, {self.slam_cfg.tracking.iterations} tracking iterations, {cfg.threads} thread(s)")
+            f"inputs {inputs} + {t.camera_info.name}; {schedule}, {self.slam_cfg.tracking.method} tracking, "
+            f"{cfg.threads} thread(s)")
 
     def start(self) -> None:
         self.worker.start()
@@ -182,15 +166,20 @@ class TrackingNode(Node):
     def _enqueue(self, frame: SyncedFrame) -> None:
         self.counter.count("frames_synced")
         with self.cond:
-            if len(self.frames) >= self.cfg.frame_queue_size:
+            if self.live:  # the newest frame only: one that waits is overtaken
+                if self.frames:
+                    old = self.frames.popleft()[1]
+                    self.counter.drop("skipped_stale", f"frame @ {old.stamp_ns} ns overtaken by a newer one while "
+                                      "tracking was busy")
+            elif len(self.frames) >= self.cfg.frame_queue_size:
                 self._overflow()
             self.frames.append((time.monotonic(), frame))
             self.cond.notify()
 
     def _overflow(self) -> None:
-        """The frame queue is full (lock: cond). "thin": drop every other queued frame, so the
-        frames tracked stay evenly spaced (a run of consecutive drops is a jump that can take
-        the camera out of the tracker's reach); "oldest": drop the oldest one."""
+        """The exact schedule's frame queue is full (lock: cond). "thin": drop every other
+        queued frame, so the frames tracked stay evenly spaced (a run of consecutive drops is
+        a jump that can take the camera out of the tracker's reach); "oldest": the oldest."""
         queued = len(self.frames)
         if self.cfg.queue_overflow == "thin" and queued >= 2:
             frames = list(self.frames)
@@ -200,8 +189,9 @@ class TrackingNode(Node):
             dropped = [self.frames.popleft()]
         what = (f"{len(dropped)} of {queued} queued frames dropped ({self.cfg.queue_overflow}), "
                 f"{dropped[0][1].stamp_ns} .. {dropped[-1][1].stamp_ns} ns")
-        if self._map_behind():
-            keyframe = self.unmapped[-1] if self.unmapped else 0
+        front = self.front
+        if front is not None and (front.behind or not front.have_map) and front.keyframe_sent:
+            keyframe = front.unmapped[-1] if front.unmapped else 0
             self.counter.drop("waiting_for_map", f"waiting for the mapping node's map of keyframe {keyframe}: {what}",
                               len(dropped))
         else:
@@ -221,15 +211,20 @@ class TrackingNode(Node):
             self.cond.notify()
 
     # ------------------------------------------------------------------ worker
-    def _map_behind(self) -> bool:
-        """Whether the next frame must wait for a newer map (the first, or one containing
-        enough of the keyframes sent; see the module docstring)."""
-        if not self.keyframe_sent:
+    def _waits(self, now: float) -> bool:
+        """Whether the next frame must wait for a newer map (lock: cond)."""
+        front = self.front
+        if front is None:
             return False
-        if not self.have_map:
-            return True
-        limit = self.cfg.max_keyframes_ahead
-        return not self.map_stalled and 0 <= limit < len(self.unmapped)
+        stalled = front.map_stalled
+        waits = front.waits_for_map(now)
+        if front.map_stalled and not stalled:
+            self.counter.note("map_wait_timeout", f"no map with keyframe {front.unmapped[-1]} after "
+                              f"{self.cfg.map_wait_timeout:.1f} s (mapping node down or slow): tracking goes on "
+                              f"against map v{front.map_version}")
+        if waits and self.waiting_since is None:
+            self.waiting_since = now
+        return waits
 
     def _step(self) -> None:
         with self.cond:
@@ -241,7 +236,7 @@ class TrackingNode(Node):
                     if len(msg.frame_indices) == 0:
                         self._reset(msg.map_version)
                 with self.cond:
-                    update = self.pending_map if self.tracker is not None else None
+                    update = self.pending_map if self.front is not None else None
                     if update is not None:
                         self.pending_map = None
                 if update is not None:
@@ -250,14 +245,10 @@ class TrackingNode(Node):
                     if len(msg.frame_indices):
                         self._apply_poses(msg)
         with self.cond:
-            behind = self._map_behind()
-            if behind and self.frames:
-                behind = not self._map_wait_expired()
-            idle = not self.frames or behind
+            idle = not self.frames or self._waits(time.monotonic())
             if idle:
                 self.cond.wait(0.1)
             else:
-                self.waiting_since = None
                 received, frame = self.frames.popleft()
             self.busy = not idle
         if idle:
@@ -270,136 +261,86 @@ class TrackingNode(Node):
             try:
                 self._process(received, frame)
                 self.step_time.add(time.monotonic() - t0)
-            except Drop as drop:
+            except FrameDrop as drop:
                 self.counter.drop(drop.reason, str(drop))
             self._maybe_publish_path()
 
-    def _map_wait_expired(self) -> bool:
-        """A frame is waiting for the map: start the clock, or give up waiting after
-        ``map_wait_timeout`` s (not for the first map: there is nothing to track against)."""
-        now = time.monotonic()
-        if self.waiting_since is None:
-            self.waiting_since = now
-        if not self.have_map or now - self.waiting_since < self.cfg.map_wait_timeout:
-            return False
-        self.map_stalled = True
-        self.counter.note("map_wait_timeout", f"no map with keyframe {self.unmapped[-1]} after "
-                          f"{self.cfg.map_wait_timeout:.1f} s (mapping node down or slow): tracking goes on against "
-                          f"map v{self.tracker.map_version}")
-        return True
-
-    def _confirm_mapped(self) -> None:
-        """Drop the keyframes the applied map contains from ``unmapped``."""
-        if self.poses_newest_kf is None or self.tracker is None:
-            return
-        version, newest = self.poses_newest_kf
-        if self.tracker.map_version < version:
-            return  # the poses of a map that has not been applied yet
-        with self.cond:  # _enqueue reads it
-            n = len(self.unmapped)
-            while self.unmapped and self.unmapped[0] <= newest:
-                self.unmapped.popleft()
-            caught_up = len(self.unmapped) < n
-        if caught_up and self.map_stalled:
-            self.map_stalled = False
-            self.get_logger().info(f"map v{version} caught up with keyframe {newest}: tracking waits for the map again")
-
     def _apply_map(self, msg: MapUpdate) -> None:
-        if msg.version <= max(self.tracker.map_version, self.map_floor):
+        front = self.front
+        if msg.version <= max(front.tracker.map_version, front.map_floor):
             self.counter.count("map_updates_stale")
             return
+        had_map = front.have_map
         try:
-            snap = cv.map_update_to_snapshot(msg)
-            self.tracker.update_map(snap)
+            applied = front.apply_map(cv.map_update_to_snapshot(msg))
         except ValueError as exc:  # ConversionError or a layout / finiteness error of the core
             self.counter.drop("bad_map_update", f"map v{msg.version}: {exc} (same slam.* config on every node?)")
             return
+        if not applied:
+            self.counter.count("map_updates_stale")
+            return
         self.counter.count("map_updates_applied")
-        self._confirm_mapped()
-        if not self.have_map:
+        if not had_map:
             waited = time.monotonic() - self.waiting_since if self.waiting_since is not None else 0.0
             self.get_logger().info(f"map v{msg.version} received (waited {waited:.1f} s, {len(self.frames)} frames "
-                                   "queued): tracking")
-        self.have_map = True
-        self.waiting_since = None  # map_wait_timeout counts from the newest map
+                                   "queued): tracking against the map")
+        self.waiting_since = None
 
     def _apply_poses(self, msg: KeyframePoses) -> None:
-        if msg.map_version <= self.keyframe_poses_version:
+        if self.front is None:
             return
         try:
             poses = {int(i): cv.pose_to_matrix(p) for i, p in zip(msg.frame_indices, msg.poses, strict=True)}
         except (cv.ConversionError, ValueError) as exc:
             self.counter.drop("bad_keyframe_poses", f"keyframe poses of map v{msg.map_version}: {exc}")
             return
-        for index, pose in poses.items():
-            self.known_keyframes[index] = pose
-            if index not in self.path.keyframes:
-                continue
-            if index == self.last_kf and self.tracker is not None and self.tracker.prev is not None:
-                delta = pose @ np.linalg.inv(self.path.keyframes[index])
-                self.tracker.correct_last_pose(delta @ self.tracker.prev)
-            self.path.set_keyframe(index, pose)
-        self.keyframe_poses_version = msg.map_version
-        if poses:
-            self.poses_newest_kf = (msg.map_version, max(poses))
-            self._confirm_mapped()
-        self.path_dirty = True
+        if self.front.apply_keyframe_poses(msg.map_version, poses):
+            self.path_dirty = True
 
     def _reset(self, version: int) -> None:
         """The mapping node dropped its map (map versions <= ``version`` are the old one)."""
-        if version <= self.map_floor:
+        front = self.front
+        if front is None:
+            if version > self.map_floor:
+                self.map_floor = version
             return
-        self.map_floor = version
-        self.keyframe_poses_version = version
-        if self.last_pose is not None:
-            self.start_pose = self.last_pose
-        self.tracker = Tracker(self.slam_cfg, self.camera, self.n_classes) if self.camera is not None else None
-        self.have_map = False
-        self.schedule = KeyframeSchedule(self.slam_cfg.mapping.keyframe_every)
-        self.path = KeyframeTrajectory()
-        self.stamps.clear()
-        self.known_keyframes.clear()
-        self.keyframe_sent = False
-        self.last_kf = None
-        with self.cond:
-            self.unmapped.clear()
-        self.poses_newest_kf = None
-        self.map_stalled = False
+        if not front.reset(version):
+            return
         self.path_dirty = True
         self.counter.count("resets")
         self.get_logger().info(f"map reset by the mapping node (v{version}): the next frame starts a new map")
 
     def _decode(self, frame: SyncedFrame):
         """(colour [H,W,3] uint8, depth [H,W] m, pinhole camera, semantics at the semantic
-        resolution or None, class count) of a synchronised frame; Drop on bad input."""
+        resolution or None, class count) of a synchronised frame; FrameDrop on bad input."""
         t = self.cfg.topics
         try:
             camera = cv.camera_info_to_intrinsics(frame.camera_info)
         except cv.ConversionError as exc:
-            raise Drop("bad_camera_info", f"frame @ {frame.stamp_ns} ns: {exc}") from None
+            raise FrameDrop("bad_camera_info", f"frame @ {frame.stamp_ns} ns: {exc}") from None
         try:
             color = cv.image_to_rgb(frame.messages[t.color.name])
         except cv.ConversionError as exc:
-            raise Drop("bad_color", f"frame @ {frame.stamp_ns} ns: colour {exc}") from None
+            raise FrameDrop("bad_color", f"frame @ {frame.stamp_ns} ns: colour {exc}") from None
         try:
             depth = cv.image_to_depth(frame.messages[t.depth.name])
         except cv.ConversionError as exc:
-            raise Drop("bad_depth", f"frame @ {frame.stamp_ns} ns: depth {exc}") from None
+            raise FrameDrop("bad_depth", f"frame @ {frame.stamp_ns} ns: depth {exc}") from None
         if color.shape[:2] != depth.shape:
-            raise Drop("size_mismatch", f"frame @ {frame.stamp_ns} ns: colour {color.shape[1]}x{color.shape[0]} "
-                       f"but depth {depth.shape[1]}x{depth.shape[0]} (depth must be registered to colour)")
+            raise FrameDrop("size_mismatch", f"frame @ {frame.stamp_ns} ns: colour {color.shape[1]}x{color.shape[0]} "
+                            f"but depth {depth.shape[1]}x{depth.shape[0]} (depth must be registered to colour)")
         if (camera.width, camera.height) != (color.shape[1], color.shape[0]):
-            raise Drop("size_mismatch", f"frame @ {frame.stamp_ns} ns: camera info is for {camera.width}x"
-                       f"{camera.height}, images are {color.shape[1]}x{color.shape[0]}")
+            raise FrameDrop("size_mismatch", f"frame @ {frame.stamp_ns} ns: camera info is for {camera.width}x"
+                            f"{camera.height}, images are {color.shape[1]}x{color.shape[0]}")
         if camera.has_distortion:
             color, depth = self._undistorted(camera, color, depth)
             camera = camera.undistorted()
-        if not self.cfg.use_segmentation:
-            return color, depth, camera, None, self.slam_cfg.semantic.n_classes
+        if not self.sync_semantics:
+            return color, depth, camera, None, 0 if self.live else self.slam_cfg.semantic.n_classes
         try:
             result, names = cv.msg_to_segmentation(frame.messages[t.segmentation.name])
         except cv.ConversionError as exc:
-            raise Drop("bad_segmentation", f"frame @ {frame.stamp_ns} ns: {exc}") from None
+            raise FrameDrop("bad_segmentation", f"frame @ {frame.stamp_ns} ns: {exc}") from None
         n = len(names)
         probs = result.probabilities
         if probs is None:
@@ -420,114 +361,92 @@ class TrackingNode(Node):
 
     def _set_camera(self, camera: Intrinsics, n_classes: int) -> None:
         self.camera, self.n_classes = camera, n_classes
-        self.tracker = Tracker(self.slam_cfg, camera, n_classes)
-        self.tracker.map_version = self.map_floor
+        self.front = TrackingFrontEnd(self.slam_cfg, camera, n_classes, self.start_pose, self.cfg.map_wait_timeout,
+                                      self.cfg.max_keyframes_ahead)
+        self.front.reset(self.map_floor)
         self.get_logger().info(f"camera {camera.width}x{camera.height} fx {camera.fx:.2f} fy {camera.fy:.2f} "
                                f"cx {camera.cx:.2f} cy {camera.cy:.2f}; {n_classes} classes")
 
     def _process(self, received: float, frame: SyncedFrame) -> None:
-        index = self.next_index
-        self.next_index += 1
         self.counter.count("frames_processed")
         color, depth, camera, sem, n_classes = self._decode(frame)
-        if self.camera is None:
+        if self.front is None:
             self._set_camera(camera, n_classes)
             with self.cond:
                 update, self.pending_map = self.pending_map, None
             if update is not None:
                 self._apply_map(update)
         elif camera != self.camera:
-            raise Drop("camera_changed", f"frame @ {frame.stamp_ns} ns: intrinsics {camera} differ from the first "
-                       f"frame's {self.camera}")
+            raise FrameDrop("camera_changed", f"frame @ {frame.stamp_ns} ns: intrinsics {camera} differ from the "
+                            f"first frame's {self.camera}")
         elif n_classes != self.n_classes:
-            raise Drop("class_count_changed", f"frame @ {frame.stamp_ns} ns: {n_classes} classes, the map has "
-                       f"{self.n_classes}")
-        if not self.keyframe_sent and self.have_map and self.known_keyframes:
-            self._join(index)
-        first = not self.keyframe_sent
-        if first:
-            if not np.any(depth > 0):
-                raise Drop("no_valid_depth", f"frame @ {frame.stamp_ns} ns has no valid depth: cannot start a map")
-            pose, tracked = self.start_pose.copy(), True
-            self.tracker.set_pose(pose)
-        else:
-            try:
-                res = self.tracker.track(color, depth, None if sem is None else sem.confidence)
-            except FrameError as exc:
-                raise Drop("bad_frame", f"frame @ {frame.stamp_ns} ns: {exc}") from None
-            if res.valid_pixels < self.tracker.min_valid_pixels:
-                raise Drop("no_valid_depth", f"frame @ {frame.stamp_ns} ns: {res.valid_pixels} valid depth pixels")
-            pose, tracked = res.pose, res.ok
-            if 0 <= self.cfg.max_keyframes_ahead < len(self.unmapped):  # only after map_wait_timeout
-                self.counter.count("tracked_ahead_of_map")
-            if not tracked:
-                self.counter.note("lost", f"tracking lost at frame {index} @ {frame.stamp_ns} ns: residual "
-                                  f"{res.residual:.3f} m over {res.valid_pixels} valid pixels (pose still published)")
-        is_kf = self.schedule.step(tracked, first)
-        if is_kf:
-            self.kf_pub.publish(self._keyframe_msg(index, frame.stamp_ns, color, depth, pose, sem, n_classes, True))
-            self.schedule.keyframe_added()
-            self.path.set_keyframe(index, pose)
-            self.last_kf = index
-            self.keyframe_sent = True
-            with self.cond:
-                self.unmapped.append(index)
+            raise FrameDrop("class_count_changed", f"frame @ {frame.stamp_ns} ns: {n_classes} classes, the map has "
+                            f"{self.n_classes}")
+        front = self.front
+        joining = not front.keyframe_sent and front.have_map and bool(front.known_keyframes)
+        tracked = front.process(color, depth, frame.stamp_ns, time.monotonic(), sem)
+        if joining:
+            self.get_logger().info(f"joining the running map (v{front.map_version}) at keyframe {front.last_kf}")
+        self._count_state(tracked, front)
+        if tracked.keyframe:
+            self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, True))
             self.counter.count("keyframes_sent")
-            self.last_keyframe_index = index
-        elif sem is not None and tracked and self.slam_cfg.semantic.fusion:
-            self.kf_pub.publish(self._keyframe_msg(index, frame.stamp_ns, color, depth, pose, sem, n_classes, False))
+            self.last_keyframe_index = tracked.index
+        elif tracked.fusion_view:
+            self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, False))
             self.counter.count("semantic_frames_sent")
-        self.path.add(index, self.last_kf, pose)
-        self.stamps[index] = frame.stamp_ns
-        self.last_pose = pose
-        self.pose_pub.publish(cv.matrix_to_pose_stamped(pose, frame.stamp_ns))
+        self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
         self.counter.count("poses")
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True
 
-    def _join(self, index: int) -> None:
-        """Start from the mapping node's newest keyframe (this node restarted mid-run)."""
-        last = max(self.known_keyframes)
-        pose = self.known_keyframes[last]
-        self.tracker.set_pose(pose)
-        self.path.set_keyframe(last, pose)
-        self.last_kf = last
-        self.keyframe_sent = True
-        self.next_index = max(self.next_index, last + 2)
-        self.get_logger().info(f"joining the running map (v{self.tracker.map_version}) at keyframe {last}")
+    def _count_state(self, tracked: TrackedFrame, front: TrackingFrontEnd) -> None:
+        self.last_state = tracked.state
+        self.counter.count("state_" + tracked.state.value)
+        if front.map_stalled and front.behind:
+            self.counter.count("tracked_ahead_of_map")
+        if tracked.state is TrackingState.LOST:
+            self.counter.note("lost", f"tracking lost at frame {tracked.index} @ {tracked.stamp_ns} ns: residual "
+                              f"{tracked.residual:.3f} m (pose still published)")
+        elif tracked.state is TrackingState.RELOCALISED:
+            self.counter.count("relocalised")
 
-    def _keyframe_msg(self, index, stamp, color, depth, pose, sem, n_classes, is_kf: bool):
+    def _keyframe_msg(self, tracked: TrackedFrame, color, depth, sem, n_classes, is_kf: bool):
         camera = self.camera
         labels = conf = probs = None
         if sem is not None:
             labels, conf, probs = sem.probs.argmax(-1).astype(np.uint16), sem.confidence, sem.probs
-            if not is_kf:  # fusion only needs the semantic resolution
-                h, w = probs.shape[:2]
-                color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
-                depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-                camera = camera.resized(w, h)
-        data = cv.KeyframeData(index=index, stamp_ns=stamp, color=color, depth=depth, pose=pose, intrinsics=camera,
-                               is_keyframe=is_kf, num_classes=n_classes if sem is not None else 0, labels=labels,
-                               confidence=conf, probabilities=probs)
+        if not is_kf:  # fusion only needs the semantic resolution
+            w, h = semantic_size(camera, self.slam_cfg.semantic.downsample)
+            color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+            depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+            camera = camera.resized(w, h)
+        data = cv.KeyframeData(index=tracked.index, stamp_ns=tracked.stamp_ns, color=color, depth=depth,
+                               pose=tracked.pose, intrinsics=camera, is_keyframe=is_kf,
+                               num_classes=n_classes if sem is not None else 0, labels=labels, confidence=conf,
+                               probabilities=probs)
         return cv.keyframe_to_msg(data)
 
     def _maybe_publish_path(self) -> None:
         now = time.monotonic()
-        if not self.path_dirty or now - self.last_path < self.cfg.path_period:
+        if not self.path_dirty or now - self.last_path < self.cfg.path_period or self.front is None:
             return
         self.last_path, self.path_dirty = now, False
-        ids, poses = self.path.poses()
+        ids, stamps, poses = self.front.trajectory()
         keep = slice(max(0, len(ids) - self.cfg.path_max_length), len(ids))
-        msg = PathMsg(header=cv.make_header(self.stamps[ids[-1]] if ids else 0, cv.MAP_FRAME))
-        msg.poses = [cv.matrix_to_pose_stamped(p, self.stamps[i]) for i, p in zip(ids[keep], poses[keep])]
+        msg = PathMsg(header=cv.make_header(int(stamps[-1]) if len(ids) else 0, cv.MAP_FRAME))
+        msg.poses = [cv.matrix_to_pose_stamped(p, int(s)) for s, p in zip(stamps[keep], poses[keep])]
         self.path_pub.publish(msg)
 
     # ------------------------------------------------------------------ services, status
     def _save_trajectory(self, request, response):
         try:
             with self.state:
-                ids, poses = self.path.poses()
-                stamps = np.array([self.stamps[i] for i in ids], dtype=np.float64) / 1e9
+                if self.front is None:
+                    ids, stamps, poses = [], np.zeros(0), np.zeros((0, 4, 4))
+                else:
+                    ids, stamps, poses = self.front.trajectory()
+                stamps = np.asarray(stamps, dtype=np.float64) / 1e9
             out = Path(request.path)
             out.mkdir(parents=True, exist_ok=True)
             write_tum_trajectory(out / "trajectory.txt", Trajectory(stamps, poses))
@@ -538,18 +457,23 @@ class TrackingNode(Node):
         return response
 
     def _publish_status(self) -> None:
+        front = self.front
         with self.cond:
-            queued, busy, waiting = len(self.frames), self.busy, self._map_behind()
-            unmapped = len(self.unmapped)
-            pending = (self.pending_map is not None and self.tracker is not None) or bool(self.pending_poses)
+            queued, busy = len(self.frames), self.busy
+            waiting = front is not None and front.keyframe_sent and (not front.have_map or (
+                not front.live and not front.map_stalled and 0 <= front.max_keyframes_ahead < len(front.unmapped)))
+            unmapped = len(front.unmapped) if front is not None else 0
+            pending = (self.pending_map is not None and front is not None) or bool(self.pending_poses)
         with self.sync_lock:
             sync = self.sync.stats()
         counts = self.counter.snapshot()
         fields = counts | {
+            "schedule": self.slam_cfg.schedule,
             "queued": queued, "waiting_for_map": waiting, "idle": not (busy or queued or pending),
-            "map_version": self.tracker.map_version if self.have_map else -1,
-            "keyframe_poses_version": self.keyframe_poses_version,
+            "map_version": front.map_version if front is not None else -1,
+            "keyframe_poses_version": front.keyframe_poses_version if front is not None else -1,
             "last_keyframe_index": self.last_keyframe_index, "unmapped_keyframes": unmapped,
+            "tracking_state": self.last_state.value if self.last_state is not None else "waiting",
             "latency": self.latency.report(), "tracking_step": self.step_time.report(),
             "sync": {k: sync[k] for k in ("received", "matched", "queued")},
             # the mapping node listens and, with segmentation, the segmentation node is matched
@@ -563,9 +487,9 @@ class TrackingNode(Node):
             e = counts["events"]
             self.get_logger().info(
                 f"{e.get('poses', 0)} poses from {e.get('frames_synced', 0)} synchronised frames "
-                f"({e.get('keyframes_sent', 0)} keyframes, {e.get('lost', 0)} lost), {queued} queued, map "
-                f"v{fields['map_version']}, drops {counts['drops']}, per frame {self.step_time.report()}, latency "
-                f"{self.latency.report()}")
+                f"({e.get('keyframes_sent', 0)} keyframes, {e.get('lost', 0)} lost, state {fields['tracking_state']}), "
+                f"{queued} queued, map v{fields['map_version']}, drops {counts['drops']}, per frame "
+                f"{self.step_time.report()}, latency {self.latency.report()}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -190,8 +190,9 @@ class OnnxSegmenter:
             raise ModelOutputError(f"{self.model_path}: model produced non-finite values")
         return probs if self._matrix is None else map_classes(probs, self._matrix)
 
-    def segment(self, image: np.ndarray) -> SegmentationResult:
-        """[H, W, 3] uint8 RGB -> :class:`SegmentationResult` at the image's resolution."""
+    def segment(self, image: np.ndarray, probabilities_size: tuple[int, int] | None = None) -> SegmentationResult:
+        """[H, W, 3] uint8 RGB -> :class:`SegmentationResult` at the image's resolution; the
+        probabilities at ``probabilities_size`` (h, w) or 1 / ``probabilities_downsample`` of it."""
         image = check_image(image)
         size = image.shape[:2]
         probs = self.model_probabilities(image)
@@ -199,5 +200,6 @@ class OnnxSegmenter:
         out = None
         if self.config.return_probabilities:
             d = self.config.probabilities_downsample
-            out = resize_probabilities(probs, (max(1, size[0] // d), max(1, size[1] // d)))
+            target = probabilities_size or (max(1, size[0] // d), max(1, size[1] // d))
+            out = resize_probabilities(probs, target)
         return SegmentationResult(labels=labels, confidence=confidence, probabilities=out)

@@ -504,8 +504,9 @@ def test_full_frame_queue_drops_evenly(policy):
     from nis_slam_ros.sync import SyncedFrame
     from nis_slam_ros.tracking_node import TrackingNode
 
-    node = types.SimpleNamespace(cfg=TrackingNodeConfig(queue_overflow=policy), unmapped=deque([5]),
-                                 counter=DropCounter(logging.getLogger("test")), _map_behind=lambda: True,
+    front = types.SimpleNamespace(behind=True, have_map=True, keyframe_sent=True, unmapped=deque([5]))
+    node = types.SimpleNamespace(cfg=TrackingNodeConfig(queue_overflow=policy), front=front,
+                                 counter=DropCounter(logging.getLogger("test")),
                                  frames=deque((0.0, SyncedFrame(stamp, {}, {})) for stamp in range(10)))
     TrackingNode._overflow(node)
     left = [f.stamp_ns for _, f in node.frames]
@@ -520,7 +521,7 @@ def test_mapper_state_round_trip(tmp_path, scene_bag):
 
     from nis_slam_core.config import config_from_dict
     from nis_slam_core.mapping import KeyframeInput, Mapper
-    from nis_slam_ros.mapping_node import load_mapper_state, save_mapper_state
+    from nis_slam_core.mapper_state import load_mapper_state, save_mapper_state
 
     seq, _, stamps = scene_bag
     cfg = config_from_dict(tiny_slam() | {"mapping": tiny_slam()["mapping"] | {"first_frame_iterations": 5,
