@@ -53,6 +53,7 @@ class FrameOdometry:
 
     min_matched = 0.3
     max_residual = 0.02
+    damping = 1e-3  # times the diagonal of the normal equations
 
     def __init__(self, camera: Intrinsics, points: int = 1024, iterations: int = 8, max_distance: float = 0.1,
                  huber: float = 0.01, seed: int = 0):
@@ -100,8 +101,11 @@ class FrameOdometry:
             diag = np.diagonal(hess)
             if not diag.max() > 0:
                 break
-            step = -np.linalg.solve(hess + 1e-6 * np.diag(diag.clip(min=1e-9 * diag.max())), g)
-            pose = se3_exp_np(step) @ pose
+            # Levenberg-style damping keeps directions the planes leave free (a wall alone
+            # fixes three) where they are; a step is capped to the association radius
+            step = -np.linalg.solve(hess + self.damping * np.diag(diag.clip(min=1e-6 * diag.max())), g)
+            scale = max(np.linalg.norm(step[:3]) / (0.5 * self.max_distance), np.linalg.norm(step[3:]) / 0.1, 1.0)
+            pose = se3_exp_np(step / scale) @ pose
             residual = float(np.median(a))
             distance = max(0.5 * self.max_distance, distance * 0.8)  # tighter association as it converges
             if np.abs(step).max() < 1e-5:

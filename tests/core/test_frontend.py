@@ -1,0 +1,133 @@
+"""The tracking front end's policies without any middleware: keyframe schedules, waiting for
+the map, map versions and resets, refined keyframe poses, retraction, live odometry."""
+
+import numpy as np
+import pytest
+
+from nis_slam_core.config import config_from_dict
+from nis_slam_core.frontend import FrameDrop, KeyframePolicy, TrackingFrontEnd, TrackingState
+from nis_slam_core.mapping import KeyframeInput, Mapper
+
+from .corner_scene import CAM, look, render
+
+TINY = {"encoding": {"log2_hashmap_size": 10, "n_levels": 4}, "mapping": {"rays": 64, "first_frame_iterations": 2,
+                                                                           "iterations": 1, "keyframe_every": 3}}
+
+
+def cfg(schedule: str = "exact", **live):
+    return config_from_dict({**TINY, "schedule": schedule, "live": live})
+
+
+def frame(tx: float = 0.0):
+    pose = look(tx, 0.0, 0.0, 0.05, 0.03)
+    color, depth = render(pose)
+    return color, depth, pose
+
+
+def snapshot_with(c, index: int, pose: np.ndarray):
+    """A real map of one keyframe, as the mapping side would publish it (version 1)."""
+    mapper = Mapper(c, CAM, 2)
+    color, depth, _ = frame()
+    mapper.add_keyframe(KeyframeInput(index, color, depth, pose))
+    return mapper
+
+
+def test_exact_keyframes_every_k_frames_and_frames_wait_for_their_map():
+    c = cfg()
+    front = TrackingFrontEnd(c, CAM, 2, start_pose=look())
+    color, depth, pose = frame()
+    first = front.process(color, depth, 10, 0.0)
+    assert first.keyframe and first.state is TrackingState.TRACKING and np.allclose(first.pose, look())
+    assert front.waits_for_map(0.0)  # nothing to track against before the first map
+    mapper = snapshot_with(c, first.index, first.pose)
+    assert front.apply_map(mapper.snapshot())
+    assert front.waits_for_map(0.0)  # the map is there, the poses saying it holds keyframe 0 are not
+    refined = first.pose.copy()
+    refined[0, 3] += 0.01
+    front.apply_keyframe_poses(mapper.version, {0: refined})
+    assert not front.waits_for_map(0.0) and not front.behind
+    flags = [front.process(color, depth, 10 + i, 0.0, gt_pose=pose).keyframe for i in range(1, 7)]
+    assert flags == [False, False, True, False, False, True]
+    _, stamps, poses = front.trajectory()
+    assert list(stamps) == list(range(10, 17)) and np.allclose(poses[0], refined)  # re-anchored
+    assert not front.apply_map(mapper.snapshot())  # not newer: ignored
+
+
+def test_exact_wait_gives_up_after_the_timeout_and_resumes_when_the_map_catches_up():
+    c = cfg()
+    front = TrackingFrontEnd(c, CAM, 2, map_wait_timeout=5.0)
+    color, depth, pose = frame()
+    front.process(color, depth, 0, 0.0)
+    mapper = snapshot_with(c, 0, pose)
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {0: pose})
+    for i in range(1, 4):
+        front.process(color, depth, i, 0.0, gt_pose=pose)  # frame 3 is keyframe 3
+    assert front.waits_for_map(100.0) and front.waits_for_map(104.0)
+    assert not front.waits_for_map(105.5) and front.map_stalled  # the mapping side is down: go on
+    mapper.optimize(1)
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {0: pose, 3: pose})
+    assert not front.map_stalled and not front.behind
+
+
+def test_reset_starts_a_new_map_at_the_current_pose_and_ignores_old_versions():
+    c = cfg()
+    front = TrackingFrontEnd(c, CAM, 2)
+    color, depth, pose = frame()
+    front.process(color, depth, 0, 0.0)
+    mapper = snapshot_with(c, 0, pose)
+    old = mapper.snapshot()
+    moved = look(0.3)
+    front.process(color, depth, 1, 0.0, gt_pose=moved)
+    assert front.reset(old.version)
+    assert not front.reset(old.version)  # once
+    assert not front.apply_map(old)  # a version of the dropped map
+    again = front.process(color, depth, 2, 0.0)
+    assert again.keyframe and np.allclose(again.pose, moved)
+
+
+def test_retracted_keyframe_is_retried_on_the_next_frame():
+    front = TrackingFrontEnd(cfg(), CAM, 2)
+    color, depth, _ = frame()
+    first = front.process(color, depth, 0, 0.0)
+    front.retract_keyframe(first.index)
+    assert not front.keyframe_sent and len(front.path) == 0
+    assert front.process(color, depth, 1, 0.0).keyframe
+    with pytest.raises(ValueError):
+        front.retract_keyframe(0)
+
+
+def test_a_first_frame_without_depth_is_a_drop():
+    front = TrackingFrontEnd(cfg(), CAM, 2)
+    color, depth, _ = frame()
+    with pytest.raises(FrameDrop) as drop:
+        front.process(color, np.zeros_like(depth), 0, 0.0)
+    assert drop.value.reason == "no_valid_depth" and not front.keyframe_sent
+
+
+def test_live_keyframes_by_need_at_the_rate_mapping_absorbs():
+    c = cfg("live", keyframe_translation=0.1, keyframe_rotation=1.0, keyframe_interval=2.0,
+            min_keyframe_interval=0.25, max_pending_keyframes=1)
+    policy = KeyframePolicy(c)
+    assert policy.decide(True, True, look(), 0.0, 0)
+    policy.added(look(), 0.0)
+    assert not policy.decide(True, False, look(0.05), 0.5, 0)  # moved too little
+    assert not policy.decide(True, False, look(0.2), 0.1, 0)  # too soon
+    assert not policy.decide(True, False, look(0.2), 0.5, 1)  # mapping has not absorbed the last one
+    assert not policy.decide(False, False, look(0.2), 0.5, 0)  # not tracked
+    assert policy.decide(True, False, look(0.2), 0.5, 0)  # moved enough
+    assert policy.decide(True, False, look(0.01), 2.5, 0)  # and at least every keyframe_interval
+
+
+def test_live_tracks_frame_to_frame_before_the_first_map_and_never_waits():
+    front = TrackingFrontEnd(cfg("live", keyframe_translation=0.5, keyframe_interval=100.0), CAM, 2,
+                             start_pose=look(0.0, 0.0, 0.0, 0.05, 0.03))
+    states = []
+    for i, tx in enumerate((0.0, 0.01, 0.02, 0.03)):
+        color, depth, _ = frame(tx)
+        states.append(front.process(color, depth, i, 0.1 * i).state)
+        assert not front.waits_for_map(0.1 * i)
+    assert states[1:] == [TrackingState.ODOMETRY] * 3
+    _, _, poses = front.trajectory()
+    assert abs(poses[-1][0, 3] - 0.03) < 3e-3  # frame-to-frame odometry followed the camera
