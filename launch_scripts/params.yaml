@@ -22,11 +22,26 @@
         name: /camera/color/camera_info
         reliability: best_effort
         depth: 5
+    # The live schedule on two cores at 640x480, 30 Hz: tracking keeps pace with the camera
+    # (never waiting for mapping), keyframes come at the rate mapping absorbs, segmentation
+    # runs on keyframes and fusion views only. `schedule: exact` is the accuracy reference.
     slam:
-      threads: 2
+      threads: 1               # one core per node process: tracking and mapping each get one
+      schedule: live
       mapping:
-        keyframe_every: 5
+        keyframe_every: 5      # exact schedule only
+        rays: 1024             # per BA iteration: twice the iterations per CPU second
         mesh_voxel_size: 0.02
+      live:
+        keyframe_translation: 0.08
+        keyframe_rotation: 0.15
+        keyframe_interval: 2.0
+        max_pending_keyframes: 1
+        fusion_stride: 15      # a fusion view every 15 tracked frames: segmentation's CPU share
+        first_map_iterations: 10
+        iterations_per_version: 10
+        idle_iterations: 200
+        finish_iterations: 50
 
 segmentation_node:
   ros__parameters:
@@ -41,8 +56,8 @@ tracking_node:
     sync_queue_size: 10
     frame_queue_size: 30       # frames waiting for tracking / the first map
     queue_overflow: thin       # full queue: drop every other frame (thin) or the oldest (oldest)
-    max_keyframes_ahead: 0     # keyframes the map tracked against may lack; -1 = no limit
-    map_wait_timeout: 10.0     # s a frame waits for that map before tracking goes on without it
+    max_keyframes_ahead: 0     # exact schedule: keyframes the map tracked against may lack; -1 = no limit
+    map_wait_timeout: 10.0     # exact schedule: s a frame waits for that map before tracking goes on without it
     path_period: 1.0           # s between /nis_slam/path messages
     path_max_length: 10000
 
@@ -54,6 +69,7 @@ mapping_node:
     resume: true
     mesh_period: 5.0           # s; meshes only while /nis_slam/semantic_mesh(_marker) has subscribers
     mesh_voxel_size: 0.0       # m; 0 = slam.mapping.mesh_voxel_size
+    mesh_max_faces: 300000     # published meshes stay within what RViz draws smoothly (coarser grid beyond; saved meshes are full)
     marker_color_by: semantic  # semantic | rgb
     label_map: ""              # class names/colours of meshes; "" = the default model's label map if present
     render_max_pixels: 2073600 # largest width x height a render_view request may ask for (1920x1080)

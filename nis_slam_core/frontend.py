@@ -161,6 +161,8 @@ class TrackingFrontEnd:
     of the last keyframe before tracking goes on against the map it has; max_keyframes_ahead:
     keyframes the map tracked against may lack before an "exact" frame waits (-1: no limit)."""
 
+    odometry_reference_motion = 0.05  # metres; see _new_odometry_reference
+
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
                  map_wait_timeout: float = math.inf, max_keyframes_ahead: int = 0):
         self.cfg = cfg
@@ -328,7 +330,7 @@ class TrackingFrontEnd:
         self.path.add(index, self.last_kf, pose)
         self.stamps[index] = int(stamp_ns)
         self.last_pose = pose
-        if self.odometry is not None and tracked:
+        if self.odometry is not None and tracked and self._new_odometry_reference(pose):
             self.odometry.set_reference(sanitize_depth(depth, self.cfg.render.far), pose)
         return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view)
 
@@ -357,6 +359,18 @@ class TrackingFrontEnd:
             if state is TrackingState.ODOMETRY:
                 return pose, state, residual
         return res.pose, TrackingState.LOST, res.residual
+
+    def _new_odometry_reference(self, pose: np.ndarray) -> bool:
+        """Whether a tracked frame at ``pose`` replaces the odometry's reference frame: once the
+        camera moved ``odometry_reference_motion`` (metres, or that many radians x 1/2 of
+        rotation) from it. Aligning to a reference kept over several frames drifts less than
+        chaining every frame to the one before."""
+        ref = self.odometry.reference
+        if ref is None:
+            return True
+        rel = np.linalg.inv(ref.pose) @ pose
+        step = self.odometry_reference_motion
+        return bool(np.linalg.norm(rel[:3, 3]) >= step or rotation_angle(rel[:3, :3]) >= 0.5 * step)
 
     def _odometry(self, depth: np.ndarray, index: int) -> tuple[np.ndarray, TrackingState, float]:
         if self.odometry is None:

@@ -13,6 +13,7 @@ threads on the "live" schedule.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,14 +32,15 @@ log = logging.getLogger(__name__)
 
 
 def map_mesh(mapper: Mapper, class_names: list[str] | None = None, voxel_size: float | None = None,
-             class_colors: np.ndarray | None = None) -> SemanticMesh:
+             class_colors: np.ndarray | None = None, max_faces: int | None = None) -> SemanticMesh:
     """Marching-cubes mesh of the mapper's map over the observed box, coloured by the colour
-    decoder, labelled by the semantic decoder, culled to what some keyframe camera saw."""
+    decoder, labelled by the semantic decoder, culled to what some keyframe camera saw.
+    ``max_faces``: a mesh with more faces is extracted again on a coarser grid (faces grow as
+    1 / voxel^2), so viewers get a bounded triangle count."""
     model = mapper.model
     if model is None:
         raise RuntimeError("no map yet: map at least one keyframe")
     cfg = mapper.cfg
-    voxel = voxel_size or cfg.mapping.mesh_voxel_size
 
     def sdf(p: torch.Tensor) -> torch.Tensor:
         return model.sdf(p)
@@ -49,13 +51,20 @@ def map_mesh(mapper: Mapper, class_names: list[str] | None = None, voxel_size: f
     def labels(p: torch.Tensor) -> torch.Tensor:
         return model.query(p, color=False).sem_logits
 
-    mesh = extract_mesh(sdf, mapper.mesh_bounds(), voxel_size=voxel, color_fn=rgb,
-                        label_fn=labels, device=cfg.device, class_names=class_names)
-    if class_colors is not None:
-        mesh.class_colors = np.ascontiguousarray(class_colors, dtype=np.uint8).reshape(-1, 3)
-    if mesh.is_empty:
-        return mesh
-    return cull_mesh(mesh, mapper.keyframe_poses(), mapper.camera, max_depth=cfg.render.far)
+    def extract(voxel: float) -> SemanticMesh:
+        mesh = extract_mesh(sdf, mapper.mesh_bounds(), voxel_size=voxel, color_fn=rgb,
+                            label_fn=labels, device=cfg.device, class_names=class_names)
+        if class_colors is not None:
+            mesh.class_colors = np.ascontiguousarray(class_colors, dtype=np.uint8).reshape(-1, 3)
+        if mesh.is_empty:
+            return mesh
+        return cull_mesh(mesh, mapper.keyframe_poses(), mapper.camera, max_depth=cfg.render.far)
+
+    voxel = voxel_size or cfg.mapping.mesh_voxel_size
+    mesh = extract(voxel)
+    if max_faces is not None and mesh.num_faces > max_faces:
+        mesh = extract(voxel * 1.05 * math.sqrt(mesh.num_faces / max_faces))
+    return mesh
 
 
 @dataclass

@@ -116,6 +116,7 @@ class Launcher:
                    for name, cls in NODE_CONFIGS.items()}
         self.tracking_cfg: TrackingNodeConfig = configs["tracking_node"][0]
         self.use_segmentation = self.tracking_cfg.use_segmentation
+        self.live = configs["tracking_node"][1].schedule == "live"
         mapping_values = read_params_file(params, "mapping_node")
         overrides: dict[str, dict] = {}
         if "checkpoint_dir" not in mapping_values:
@@ -215,14 +216,16 @@ class Launcher:
 
     def drained(self, since: float) -> bool:
         """Every node idle in a status sent after ``since``, the mapping node has handled the
-        tracking node's last keyframe, and the tracking node applied the newest poses."""
+        tracking node's last keyframe, and (exact schedule) the tracking node applied the
+        newest poses. On the live schedule the mapping node's bundle adjustment may still run:
+        its save_map service finishes it."""
         trk, mp = self.monitor.latest("tracking_node", since), self.monitor.latest("mapping_node", since)
         seg = self.monitor.latest("segmentation_node", since) if self.use_segmentation else {"idle": True}
         if not (trk and mp and seg):
             return False
+        caught_up = self.live or trk.get("keyframe_poses_version", -1) >= mp.get("map_version", -1)
         return bool(seg.get("idle") and trk.get("idle") and mp.get("idle")
-                    and mp.get("last_index", -1) >= trk.get("last_keyframe_index", -1)
-                    and trk.get("keyframe_poses_version", -1) >= mp.get("map_version", -1))
+                    and mp.get("last_index", -1) >= trk.get("last_keyframe_index", -1) and caught_up)
 
     def wait_drained(self) -> bool:
         """Two successive drained observations, each on statuses newer than the previous one."""

@@ -365,14 +365,16 @@ class MappingNode(Node):
         self.published_version = m.version
 
     # ------------------------------------------------------------------ meshes
-    def _mesh(self):
-        """The map's semantic mesh (lock held); class names/colours when they fit the map."""
+    def _mesh(self, max_faces: int = 0):
+        """The map's semantic mesh (lock held); class names/colours when they fit the map;
+        ``max_faces`` > 0: at most about that many faces (a coarser grid when needed)."""
         voxel = self.cfg.mesh_voxel_size or None
         fits = self.class_names is not None and len(self.class_names) == self.mapper.n_classes
         if self.class_names is not None and not fits and not self.counter.events.get("label_map_mismatch"):
             self.counter.note("label_map_mismatch", f"label map has {len(self.class_names)} classes, the map "
                               f"{self.mapper.n_classes}: meshes carry class ids only")
-        return map_mesh(self.mapper, self.class_names if fits else None, voxel, self.class_colors if fits else None)
+        return map_mesh(self.mapper, self.class_names if fits else None, voxel, self.class_colors if fits else None,
+                        max_faces or None)
 
     def _mesh_tick(self) -> None:
         want_mesh = self.mesh_pub.get_subscription_count() > 0
@@ -383,7 +385,7 @@ class MappingNode(Node):
             if self.mapper is None or self.mapper.model is None or self.mapper.version == self.mesh_version:
                 return
             t0 = time.monotonic()
-            mesh, version = self._mesh(), self.mapper.version
+            mesh, version = self._mesh(self.cfg.mesh_max_faces), self.mapper.version
         stamp = self.get_clock().now().nanoseconds
         if want_mesh:
             self.mesh_pub.publish(cv.semantic_mesh_to_msg(mesh, version, stamp))
@@ -541,11 +543,13 @@ class MappingNode(Node):
     # ------------------------------------------------------------------ status
     def _publish_status(self) -> None:
         with self.cond:
-            queued, busy = len(self.queue), self.busy
+            queued, busy = len(self.queue) + len(self.seg_queue), self.busy
         m = self.mapper
         counts = self.counter.snapshot()
         fields = counts | {
-            "queued": queued, "idle": not (busy or queued), "map_version": self.published_version,
+            # live: idle once every message is taken in and no keyframe waits (BA may go on)
+            "queued": queued, "idle": not (queued or self.backend.pending) if self.live else not (busy or queued),
+            "map_version": self.published_version,
             "keyframes": len(m.frame_indices) if m is not None else 0, "last_index": self.backend.last_index,
             "pending_keyframes": len(self.backend.pending), "pending_views": len(self.backend.views),
             "resting": not self.backend.busy,

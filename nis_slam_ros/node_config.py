@@ -154,6 +154,7 @@ class MappingNodeConfig(NodeCommon):
     resume: bool = True  # start from checkpoint_dir's checkpoint when there is one
     mesh_period: float = 5.0  # seconds between semantic meshes (only while someone subscribes)
     mesh_voxel_size: float = 0.0  # metres; 0 = slam.mapping.mesh_voxel_size
+    mesh_max_faces: int = 300_000  # published meshes: more faces -> extracted again on a coarser grid (RViz budget)
     marker_color_by: Literal["semantic", "rgb"] = "semantic"
     label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
     render_max_pixels: int = 1920 * 1080  # largest width x height a render_view request may ask for
