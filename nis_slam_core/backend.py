@@ -27,6 +27,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from .config import SemanticConfig, SlamConfig
 from .geometry import Intrinsics
@@ -35,6 +36,12 @@ from .semantic_fusion import SemanticView, fuse_into
 from .semantics2d import Semantics2D, semantic_size, semantic_view
 
 log = logging.getLogger(__name__)
+
+
+def warm_up_optimiser() -> None:
+    """Construct one Adam optimiser: torch's first one imports its compiler stack (seconds on
+    a small CPU), which would otherwise delay the live schedule's first map."""
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
 class MappingDrop(Exception):
@@ -151,6 +158,10 @@ class MappingBackEnd:
         self.pending: deque[Keyframe] = deque()
         self.views: deque[View] = deque()
         self.iterations_since_keyframe = 0
+        # live: whether keyframes without semantics wait for a segmentation (a segmenter runs)
+        self.expect_semantics = True
+        if self.live:
+            warm_up_optimiser()
 
     def restore(self, mapper: Mapper, stamps: dict[int, int]) -> None:
         """Continue from a saved mapper (:func:`~nis_slam_core.mapper_state.load_mapper_state`)."""
@@ -264,13 +275,13 @@ class MappingBackEnd:
                               None if terms is None else float(terms.total.detach()))
 
     def step(self, now: float) -> StepReport:
-        """Live: map the keyframes that are ready (semantics in, or waited
+        """Live: map the keyframes that are ready (semantics in, none expected, or waited
         ``live.semantic_wait`` s; ``now`` on the clock of their ``arrived``), then one chunk of
         bundle adjustment unless mapping rests. Returns what was done."""
         report = StepReport()
         lc = self.cfg.live
-        while self.pending and (self.pending[0].semantics is not None or now - self.pending[0].arrived
-                                >= lc.semantic_wait):
+        while self.pending and (self.pending[0].semantics is not None or not self.expect_semantics
+                                or now - self.pending[0].arrived >= lc.semantic_wait):
             kf = self.pending.popleft()
             try:
                 report.mapped.append(self._map(kf, optimise=False))

@@ -234,6 +234,9 @@ class LiveConfig:
     semantic_wait: float = 1.5  # seconds a keyframe waits for its segmentation before it maps without
     odometry_points: int = 1024  # frame-to-frame point-to-plane pairs while no map is usable
     odometry_iterations: int = 8
+    # metres: a map-tracked pose further than this from the frame-to-frame estimate is not
+    # trusted (a young map, or one the camera has left), the odometry pose is taken; 0 = off
+    map_check: float = 0.03
 
 
 @dataclass

@@ -198,6 +198,7 @@ class TrackingFrontEnd:
         self.map_stalled = False
         self.waiting_since: float | None = None
         self.last_pose: np.ndarray | None = None
+        self.map_disagreements = 0  # live frames whose map pose the odometry overruled
 
     # ------------------------------------------------------------------ the map
     @property
@@ -236,6 +237,10 @@ class TrackingFrontEnd:
         before a reset. ValueError for a snapshot that does not fit the configuration."""
         if snap.version <= max(self.tracker.map_version, self.map_floor):
             return False
+        n = snap.n_classes
+        if n is not None and n != self.tracker.n_classes:  # live frames carry no semantics: the map says
+            self.n_classes = self.tracker.n_classes = n
+            self.tracker.model = None  # rebuilt with the map's layout
         self.tracker.update_map(snap)
         self.waiting_since = None
         self._confirm_mapped()
@@ -352,13 +357,31 @@ class TrackingFrontEnd:
             raise FrameDrop("bad_frame", f"frame {index}: {exc}") from None
         if res.valid_pixels < self.tracker.min_valid_pixels:
             raise FrameDrop("no_valid_depth", f"frame {index}: {res.valid_pixels} valid depth pixels")
-        if res.ok:
+        if self.odometry is None:
+            if res.ok:
+                return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
+            return res.pose, TrackingState.LOST, res.residual
+        # live: the map lags the camera and may be young; the frame-to-frame estimate checks it
+        # and stands in where the map cannot place the frame or disagrees with it
+        prior = self.tracker.initial_guess() if res.ok else None
+        odo = self.odometry.align(sanitize_depth(depth, self.cfg.render.far),
+                                  prior if prior is not None else res.pose)
+        if res.ok and not (odo.ok and self._disagree(res.pose, odo.pose)):
             return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
-        if self.odometry is not None:  # live: the map cannot place it, the last frame may
-            pose, state, residual = self._odometry(depth, index)
-            if state is TrackingState.ODOMETRY:
-                return pose, state, residual
+        if odo.ok:
+            self.map_disagreements += int(res.ok)
+            self.tracker.set_pose(odo.pose)
+            return odo.pose, TrackingState.ODOMETRY, odo.residual
         return res.pose, TrackingState.LOST, res.residual
+
+    def _disagree(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether two poses [4,4] differ by more than ``live.map_check`` metres (or that many
+        x 1/2 radians); 0 = never."""
+        limit = self.cfg.live.map_check
+        if limit <= 0:
+            return False
+        rel = np.linalg.inv(a) @ b
+        return bool(np.linalg.norm(rel[:3, 3]) > limit or rotation_angle(rel[:3, :3]) > 0.5 * limit)
 
     def _new_odometry_reference(self, pose: np.ndarray) -> bool:
         """Whether a tracked frame at ``pose`` replaces the odometry's reference frame: once the

@@ -66,6 +66,7 @@ class LiveSlam:
         self.semantic_size = semantic_size(camera, cfg.semantic.downsample)
         self.frontend = TrackingFrontEnd(cfg, camera, n_classes, initial_pose)
         self.backend = MappingBackEnd(cfg, bounds)
+        self.backend.expect_semantics = False  # the mapping thread segments before it takes a keyframe in
         self.stats = LiveStats()
         self.published: list[tuple[int, np.ndarray, str]] = []  # (frame index, pose as produced, state)
         self._lock = threading.Lock()

@@ -78,6 +78,13 @@ class MapSnapshot:
     data: np.ndarray
     bounds: np.ndarray
 
+    @property
+    def n_classes(self) -> int | None:
+        """The semantic classes of the map (the rows of the semantic MLP's last bias), or None."""
+        biases = [shape for name, shape in zip(self.names, self.shapes)
+                  if name.startswith("semantic.") and name.endswith(".bias")]
+        return int(biases[-1][0]) if biases else None
+
 
 class ImplicitMap(nn.Module):
     """Lattice-feature + PE implicit map of one scene.

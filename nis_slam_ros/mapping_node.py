@@ -143,8 +143,9 @@ class MappingNode(Node):
         self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         if self.live:  # the segmentation node segments the keyframes and views: their semantics join them here
-            self.create_subscription(cv.SegmentationMsg, t.segmentation.name, self._on_segmentation,
-                                     qos_profile(t.segmentation), callback_group=MutuallyExclusiveCallbackGroup())
+            self.seg_sub = self.create_subscription(
+                cv.SegmentationMsg, t.segmentation.name, self._on_segmentation, qos_profile(t.segmentation),
+                callback_group=MutuallyExclusiveCallbackGroup())
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(SaveMap, cfg.services.save_map, self._save_map, callback_group=services)
         self.create_service(Reset, cfg.services.reset, self._reset, callback_group=services)
@@ -256,6 +257,7 @@ class MappingNode(Node):
                 self._join_semantics(msg)
             if self.live:
                 t0 = time.monotonic()
+                self.backend.expect_semantics = self.seg_sub.get_publisher_count() > 0  # a segmenter runs
                 report = self.backend.step(time.monotonic())
                 self._after(report, time.monotonic() - t0)
 

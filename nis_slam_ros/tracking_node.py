@@ -474,6 +474,7 @@ class TrackingNode(Node):
             "keyframe_poses_version": front.keyframe_poses_version if front is not None else -1,
             "last_keyframe_index": self.last_keyframe_index, "unmapped_keyframes": unmapped,
             "tracking_state": self.last_state.value if self.last_state is not None else "waiting",
+            "map_disagreements": front.map_disagreements if front is not None else 0,
             "latency": self.latency.report(), "tracking_step": self.step_time.report(),
             "sync": {k: sync[k] for k in ("received", "matched", "queued")},
             # the mapping node listens and, with segmentation, the segmentation node is matched

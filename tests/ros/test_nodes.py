@@ -111,7 +111,7 @@ def write_params(path: Path, prefix: str, *, segmentation: tuple[Path, Path] | N
     services = {name: f"{prefix}/{name}" for name in ("save_map", "save_trajectory", "reset", "checkpoint")}
     slam_cfg = tiny_slam()
     for section, values in (slam or {}).items():
-        slam_cfg[section] = slam_cfg.get(section, {}) | values
+        slam_cfg[section] = slam_cfg.get(section, {}) | values if isinstance(values, dict) else values
     common = {"threads": 1, "status_period": 0.5, "log_period": 5.0, "topics": topics, "services": services,
               "slam": slam_cfg}
     sections = {
@@ -336,6 +336,60 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
                       "tracking_latency_ms": trk["latency"], "tracking_step_ms": trk["tracking_step"],
                       "segmentation_ms": seg["latency"], "mapping_step_ms": mp["mapping_step"],
                       "keyframes": mp["keyframes"], "mesh_faces": meshes[-1]["faces"], "wall_s": round(wall, 1)}))
+
+
+def test_launcher_live_schedule_tracks_without_waiting_for_mapping(tmp_path, scene_bag, segmenter):
+    """slam.schedule live: every frame is tracked or counted as overtaken (never queued
+    behind mapping), the segmentation node segments only keyframes and fusion views, their
+    semantics join the keyframes at the mapping node, and the saved map is finished."""
+    seq, bag_dir, stamps = scene_bag
+    prefix = f"/nis_test_{os.getpid()}_l"
+    params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4, slam={
+        "schedule": "live", "live": {"keyframe_translation": 0.01, "min_keyframe_interval": 0.0, "fusion_stride": 3,
+                                     "first_map_iterations": 40, "iterations_per_version": 5, "idle_iterations": 30,
+                                     "finish_iterations": 10, "semantic_wait": 5.0}})
+    out = tmp_path / "run"
+    events = tmp_path / "events.jsonl"
+    with Children(tmp_path, env_for(domain_id(6))) as kids:
+        kids.start("probe", probe_cmd(prefix, events, 170))
+        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
+        launcher = kids.start("launcher", [
+            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
+            "--params", str(params), "--rate", "0.25", "--domain-id", str(domain_id(6)),
+            "--drain-timeout", "120", "--startup-timeout", "60"])
+        try:
+            rc = launcher.wait(timeout=170)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
+        got = read_events(events)
+        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
+                                                     for f in os.listdir(out / "logs"))
+        assert kids.stop("probe") == 0, kids.log("probe")
+
+    summary = json.loads((out / "summary.json").read_text())
+    trk, seg, mp = summary["tracking_node"], summary["segmentation_node"], summary["mapping_node"]
+    assert summary["ok"] is True and trk["schedule"] == "live"
+    poses = poses_by_stamp(got)
+    skipped = trk["drops"].get("skipped_stale", 0)
+    assert set(poses) <= set(stamps) and len(poses) + skipped == N_FRAMES == trk["sync"]["matched"], trk
+    assert len(poses) >= N_FRAMES // 2, trk  # 7.5 Hz of 80x60 frames: tracking keeps pace
+    assert set(trk["drops"]) <= {"skipped_stale"}, trk
+    states = {k[6:]: v for k, v in trk["events"].items() if k.startswith("state_")}
+    assert sum(states.values()) == len(poses) and states.get("lost", 0) == 0, states
+    # segmentation ran on what the mapper uses, not on every camera frame
+    sent = trk["events"]["keyframes_sent"] + trk["events"].get("semantic_frames_sent", 0)
+    assert seg["events"]["received"] == sent < N_FRAMES, (seg, trk)
+    assert mp["events"]["semantics_joined"] >= 1 and mp["keyframes"] == trk["events"]["keyframes_sent"], mp
+    # the saved map holds every keyframe; the trajectory every published pose
+    from nis_slam_core.eval.ate import read_tum_trajectory
+    from nis_slam_core.model import load_checkpoint
+
+    traj = read_tum_trajectory(out / "trajectory.txt")
+    np.testing.assert_allclose(traj.timestamps, np.array(sorted(poses)) / 1e9, atol=1e-6)
+    assert ate_cm(dict(zip(sorted(poses), traj.poses)), seq) < ATE_BOUND_CM
+    assert ate_cm(poses, seq) < ATE_BOUND_CM  # as published
+    _, meta = load_checkpoint(out / "map.npz")
+    assert len(meta["extra"]["frame_indices"]) == mp["keyframes"]
 
 
 def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
