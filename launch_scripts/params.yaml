@@ -28,6 +28,8 @@
     slam:
       threads: 1               # one core per node process: tracking and mapping each get one
       schedule: live
+      tracking:
+        relocalise_radius: 0.0 # no grid search (seconds per lost frame): the odometry bridges, ORB + PnP re-localises
       mapping:
         keyframe_every: 5      # exact schedule only
         rays: 1024             # per BA iteration: twice the iterations per CPU second

@@ -8,7 +8,7 @@ from nis_slam_core.live import LiveSlam, replay
 
 from .corner_scene import CAM, look, render
 
-CFG = {"schedule": "live", "encoding": {"log2_hashmap_size": 10, "n_levels": 4},
+CFG = {"schedule": "live", "tracking": {"relocalise_radius": 0.0}, "encoding": {"log2_hashmap_size": 10, "n_levels": 4},
        "mapping": {"rays": 64, "first_frame_iterations": 50},
        "live": {"first_map_iterations": 2, "iterations_per_version": 2, "idle_iterations": 6, "finish_iterations": 3,
                 "keyframe_translation": 0.02, "min_keyframe_interval": 0.0}}
