@@ -54,6 +54,7 @@ class FrameOdometry:
     min_matched = 0.3
     max_residual = 0.02
     damping = 1e-3  # times the diagonal of the normal equations
+    consistent_residual = 0.006  # metres: median point-to-plane distance of a pose that fits
 
     def __init__(self, camera: Intrinsics, points: int = 1024, iterations: int = 8, max_distance: float = 0.1,
                  huber: float = 0.01, seed: int = 0):
@@ -71,6 +72,20 @@ class FrameOdometry:
     def set_reference(self, depth: np.ndarray, pose: np.ndarray) -> None:
         """The frame the next one is aligned to: depth [H,W] metres (sanitised) at pose [4,4]."""
         self.reference = PlaneTarget(depth, pose, self.camera)
+
+    def consistent(self, depth: np.ndarray, pose: np.ndarray) -> bool:
+        """Whether a frame with depth [H,W] (metres, sanitised) at ``pose`` [4,4] fits the
+        reference frame: most of a sub-sample of its points lie on the reference's planes
+        (one association, no iterations: the cheap check before :meth:`align`). True without
+        a reference."""
+        if self.reference is None:
+            return True
+        pts = sample_points(depth, self.camera, max(16, self.points // 2), self.rng)
+        if len(pts) < 16:
+            return False
+        m = self.reference.match(pts @ pose[:3, :3].T + pose[:3, 3], 0.5 * self.max_distance)
+        return bool(m.ok.mean() >= self.min_matched and len(m.r)
+                    and np.median(np.abs(m.r)) <= self.consistent_residual)
 
     def align(self, depth: np.ndarray, init: np.ndarray) -> OdometryResult:
         """Pose of a frame with depth [H,W] (metres, sanitised) starting from ``init`` [4,4]

@@ -351,6 +351,7 @@ class TrackingFrontEnd:
         self.policy.since_keyframe = self.cfg.mapping.keyframe_every
 
     def _track(self, color, depth, conf, index: int) -> tuple[np.ndarray, TrackingState, float]:
+        prediction = self.tracker.initial_guess()
         try:
             res = self.tracker.track(color, depth, conf)
         except FrameError as exc:
@@ -363,14 +364,18 @@ class TrackingFrontEnd:
             return res.pose, TrackingState.LOST, res.residual
         # live: the map lags the camera and may be young; the frame-to-frame estimate checks it
         # and stands in where the map cannot place the frame or disagrees with it
-        prior = self.tracker.initial_guess() if res.ok else None
-        odo = self.odometry.align(sanitize_depth(depth, self.cfg.render.far),
-                                  prior if prior is not None else res.pose)
+        d = sanitize_depth(depth, self.cfg.render.far)
+        if res.ok and (self.cfg.live.map_check <= 0 or self.odometry.consistent(d, res.pose)):
+            return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
+        odo = self.odometry.align(d, prediction)
         if res.ok and not (odo.ok and self._disagree(res.pose, odo.pose)):
             return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
         if odo.ok:
             self.map_disagreements += int(res.ok)
-            self.tracker.set_pose(odo.pose)
+            if res.ok:  # the tracker took its own pose: replace it, keeping the velocity
+                self.tracker.correct_last_pose(odo.pose)
+            else:
+                self.tracker.set_pose(odo.pose)
             return odo.pose, TrackingState.ODOMETRY, odo.residual
         return res.pose, TrackingState.LOST, res.residual
 
