@@ -1,7 +1,6 @@
-# CPU-light parameters for `make demo` (scripts/demo.py): a 160x120 synthetic sequence on a
-# 2-core machine in a few minutes. Smaller hash tables, fewer samples and iterations than the
-# paper; every frame is kept (queues larger than the bag: 600 frames of 160x120 are ~80 MB) so
-# the run is as accurate as the machine allows, however far behind real time it falls.
+# CPU-light parameters for `make demo` (scripts/demo.py): a 160x120 synthetic sequence played
+# at its recorded 30 Hz on the live schedule (as launch_scripts/params.yaml), on a 2-core
+# machine in a minute or two. Smaller hash tables, fewer samples and iterations than the paper.
 /**:
   ros__parameters:
     threads: 1
@@ -14,9 +13,16 @@
     slam:
       seed: 0
       threads: 1
+      schedule: live
+      live:
+        first_map_iterations: 40
+        iterations_per_version: 10
+        idle_iterations: 150
+        finish_iterations: 50
+        fusion_stride: 8
       encoding: {log2_hashmap_size: 14, n_levels: 8}
       render: {far: 8.0, n_uniform: 16, n_surface: 8}
-      tracking: {iterations: 15, rays: 384}
+      tracking: {iterations: 15, rays: 384, relocalise_radius: 0.0}
       mapping:
         iterations: 15
         first_frame_iterations: 100

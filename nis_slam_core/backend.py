@@ -191,7 +191,13 @@ class MappingBackEnd:
 
     # ------------------------------------------------------------------ intake
     def _check(self, index: int, camera: Intrinsics, n_classes: int, what: str) -> None:
-        if index <= self.last_index:
+        """Live keyframes may come out of order (deferred ones at the end): only one already
+        taken is stale; exact ones must be newer than every frame taken."""
+        if self.live:
+            taken = set(self.mapper.frame_indices if self.mapper is not None else ()) | {k.index for k in self.pending}
+            if index in taken:
+                raise MappingDrop("stale_keyframe", f"{what} {index} was already mapped")
+        elif index <= self.last_index:
             raise MappingDrop("stale_keyframe", f"{what} {index} is not newer than frame {self.last_index} (already "
                               "mapped or out of order)")
         if self.mapper is not None and (camera != self.mapper.camera or n_classes != self.mapper.n_classes):
@@ -207,7 +213,7 @@ class MappingBackEnd:
             log.info("new map from frame %d: camera %dx%d, %d classes", kf.index, camera.width, camera.height,
                      n_classes)
         self.ensure_mapper(camera, n_classes)
-        self.last_index = kf.index
+        self.last_index = max(self.last_index, kf.index)
         if not self.live:
             report = StepReport()
             report.mapped.append(self._map(kf, optimise=True))

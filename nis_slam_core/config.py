@@ -224,6 +224,9 @@ class LiveConfig:
     keyframe_interval: float = 2.0  # seconds: a keyframe at least this often while tracking
     min_keyframe_interval: float = 0.25  # seconds between keyframes, whatever the motion
     max_pending_keyframes: int = 1  # keyframes sent that no received map holds yet
+    # keyframes wanted while mapping was busy, kept (newest) and mapped when the input ends
+    max_deferred_keyframes: int = 16
+    input_end: float = 1.0  # seconds without a frame: the input ended, deferred keyframes are mapped
     fusion_stride: int = 4  # every n-th tracked non-keyframe is a fusion view (segmented)
     # The first map: few iterations so tracking can use it within about a second; the
     # chunks that follow continue its fit.

@@ -47,6 +47,26 @@ class TrackingState(str, Enum):
     LOST = "lost"  # neither: the prediction, published flagged
 
 
+class KeyframeDecision(Enum):
+    """What the keyframe policy makes of a frame."""
+
+    NONE = "none"
+    KEYFRAME = "keyframe"  # map it now
+    DEFER = "defer"  # live: wanted, but mapping has not absorbed the last keyframe: keep it for later
+
+
+@dataclass
+class DeferredKeyframe:
+    """A live keyframe the mapper could not take when it was wanted: color [H,W,3] uint8,
+    depth [H,W] metres, pose [4,4]; sent when the input ends so the final map covers it."""
+
+    index: int
+    stamp_ns: int
+    color: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+
+
 class FrameDrop(Exception):
     """A frame that cannot be used: ``reason`` (a counter key) and a message."""
 
@@ -83,11 +103,12 @@ class KeyframePolicy:
     """Which tracked frame becomes a keyframe.
 
     "exact": the first frame, then every ``every``-th processed frame once tracked (a refused
-    keyframe leaves the count, so the next tracked frame is tried). "live": the first frame,
-    then a tracked frame when the mapper can absorb one (``pending`` below
-    ``max_pending_keyframes``), at least ``min_keyframe_interval`` s after the last, and the
-    camera moved ``keyframe_translation`` m / turned ``keyframe_rotation`` rad since it, or
-    ``keyframe_interval`` s passed."""
+    keyframe leaves the count, so the next tracked frame is tried). "live": a tracked frame is
+    wanted at least ``min_keyframe_interval`` s after the last keyframe (or deferred one) when
+    the camera moved ``keyframe_translation`` m / turned ``keyframe_rotation`` rad since it, or
+    ``keyframe_interval`` s passed; it is a keyframe when the mapper can absorb one (``pending``
+    below ``max_pending_keyframes``), else deferred. Once the mapper can absorb again, a frame
+    after a deferred one is a keyframe at once (the map is wanted where the camera is)."""
 
     def __init__(self, cfg: SlamConfig):
         self.live = cfg.schedule == "live"
@@ -96,27 +117,36 @@ class KeyframePolicy:
         self.since_keyframe = 0
         self.last_pose: np.ndarray | None = None
         self.last_time = -math.inf
+        self.deferred_since_keyframe = False
 
-    def decide(self, tracked: bool, first: bool, pose: np.ndarray, now: float, pending: int) -> bool:
-        """Count one processed frame (at ``now`` s, pose [4,4]); whether it becomes a keyframe."""
+    def decide(self, tracked: bool, first: bool, pose: np.ndarray, now: float, pending: int) -> KeyframeDecision:
+        """Count one processed frame (at ``now`` s, pose [4,4]): what it becomes."""
         self.since_keyframe += 1
+        none, keyframe = KeyframeDecision.NONE, KeyframeDecision.KEYFRAME
         if first:
-            return tracked
+            return keyframe if tracked else none
         if not tracked:
-            return False
+            return none
         if not self.live:
-            return self.since_keyframe >= self.every
+            return keyframe if self.since_keyframe >= self.every else none
         lc = self.lc
-        if pending >= lc.max_pending_keyframes or now - self.last_time < lc.min_keyframe_interval:
-            return False
+        absorbs = pending < lc.max_pending_keyframes
+        if absorbs and self.deferred_since_keyframe:
+            return keyframe
+        if now - self.last_time < lc.min_keyframe_interval:
+            return none
         rel = np.linalg.inv(self.last_pose) @ pose
-        moved = (np.linalg.norm(rel[:3, 3]) >= lc.keyframe_translation
-                 or rotation_angle(rel[:3, :3]) >= lc.keyframe_rotation)
-        return moved or now - self.last_time >= lc.keyframe_interval
+        wanted = (np.linalg.norm(rel[:3, 3]) >= lc.keyframe_translation
+                  or rotation_angle(rel[:3, :3]) >= lc.keyframe_rotation or now - self.last_time >= lc.keyframe_interval)
+        if not wanted:
+            return none
+        return keyframe if absorbs else KeyframeDecision.DEFER
 
-    def added(self, pose: np.ndarray, now: float) -> None:
-        """A keyframe was taken at ``pose`` [4,4], ``now`` s."""
+    def added(self, pose: np.ndarray, now: float, deferred: bool = False) -> None:
+        """A keyframe was taken (or, ``deferred``, kept for later) at ``pose`` [4,4], ``now`` s:
+        the next one is measured from here."""
         self.since_keyframe = 0
+        self.deferred_since_keyframe = deferred
         self.last_pose = np.asarray(pose, np.float64)
         self.last_time = now
 
@@ -199,6 +229,8 @@ class TrackingFrontEnd:
         self.waiting_since: float | None = None
         self.last_pose: np.ndarray | None = None
         self.map_disagreements = 0  # live frames whose map pose the odometry overruled
+        self.deferred: deque[DeferredKeyframe] = deque(maxlen=cfg.live.max_deferred_keyframes)
+        self.deferred_dropped = 0  # deferred keyframes pushed out by newer ones
 
     # ------------------------------------------------------------------ the map
     @property
@@ -320,8 +352,14 @@ class TrackingFrontEnd:
         else:
             pose, state, residual = self._track(color, depth, conf, index)
         tracked = state is not TrackingState.LOST
-        keyframe = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
+        decision = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
+        keyframe = decision is KeyframeDecision.KEYFRAME
         fusion_view = False
+        if decision is KeyframeDecision.DEFER:
+            if len(self.deferred) == self.deferred.maxlen:
+                self.deferred_dropped += 1
+            self.deferred.append(DeferredKeyframe(index, int(stamp_ns), color, depth, pose))
+            self.policy.added(pose, now, deferred=True)
         if keyframe:
             self.path.set_keyframe(index, pose)
             self._kf_undo = (self.last_kf, self.keyframe_sent)
@@ -338,6 +376,12 @@ class TrackingFrontEnd:
         if self.odometry is not None and tracked and self._new_odometry_reference(pose):
             self.odometry.set_reference(sanitize_depth(depth, self.cfg.render.far), pose)
         return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view)
+
+    def flush_deferred(self) -> list[DeferredKeyframe]:
+        """The deferred keyframes, oldest first, now to be mapped (the input ended); forgotten."""
+        out = list(self.deferred)
+        self.deferred.clear()
+        return out
 
     def retract_keyframe(self, index: int) -> None:
         """The mapper refused keyframe ``index``, the newest frame: forget that frame, so the

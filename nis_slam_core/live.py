@@ -173,11 +173,16 @@ class LiveSlam:
         return f
 
     def finish(self) -> None:
-        """The input ended: the mapping thread stops, the pending keyframes are mapped and
+        """The input ended: the mapping thread stops, the pending and deferred keyframes are mapped and
         ``live.finish_iterations`` of bundle adjustment run; the front end takes the final
         keyframe poses, so :meth:`trajectory` is refined like an exact run's."""
+        now = time.monotonic()
+        deferred = [Keyframe(d.index, d.stamp_ns, d.color, d.depth, d.pose, None, now)
+                    for d in self.frontend.flush_deferred()]
+        self.stats.keyframes += len(deferred)
         self._stop.set()
         with self._wake:
+            self._inbox.extend(deferred)
             self._wake.notify()
         self._thread.join()
         if self._error is not None:

@@ -109,6 +109,7 @@ class TrackingNode(Node):
         self.path_dirty = False
         self.last_path = 0.0
         self.waiting_since: float | None = None  # the first map: since when a frame waits for it
+        self.last_frame = 0.0  # monotonic time the newest frame was taken for tracking
         self._undistort: tuple[Intrinsics, np.ndarray, np.ndarray] | None = None
 
         self.pose_pub = self.create_publisher(cv.PoseStamped, t.pose.name, qos_profile(t.pose))
@@ -252,9 +253,10 @@ class TrackingNode(Node):
                 received, frame = self.frames.popleft()
             self.busy = not idle
         if idle:
-            if self.path_dirty:  # the newest poses and refinements, also when no frame comes
-                with self.state:
+            with self.state:
+                if self.path_dirty:  # the newest poses and refinements, also when no frame comes
                     self._maybe_publish_path()
+                self._maybe_flush_deferred()
             return
         with self.state:
             t0 = time.monotonic()
@@ -264,6 +266,21 @@ class TrackingNode(Node):
             except FrameDrop as drop:
                 self.counter.drop(drop.reason, str(drop))
             self._maybe_publish_path()
+
+    def _maybe_flush_deferred(self) -> None:
+        """Live: once no frame came for ``slam.live.input_end`` s (the bag ended, the camera
+        stopped), send the keyframes deferred while mapping was busy, so the final map covers
+        them (lock: state)."""
+        front = self.front
+        if front is None or not front.deferred or time.monotonic() - self.last_frame < self.slam_cfg.live.input_end:
+            return
+        deferred = front.flush_deferred()
+        for d in deferred:
+            tracked = TrackedFrame(d.index, d.stamp_ns, d.pose, TrackingState.TRACKING, 0.0, True, False)
+            self.kf_pub.publish(self._keyframe_msg(tracked, d.color, d.depth, None, 0, True))
+        self.counter.count("deferred_keyframes_sent", len(deferred))
+        self.get_logger().info(f"input ended: {len(deferred)} deferred keyframes sent to mapping "
+                               f"({front.deferred_dropped} pushed out by newer ones)")
 
     def _apply_map(self, msg: MapUpdate) -> None:
         front = self.front
@@ -369,6 +386,7 @@ class TrackingNode(Node):
 
     def _process(self, received: float, frame: SyncedFrame) -> None:
         self.counter.count("frames_processed")
+        self.last_frame = time.monotonic()
         color, depth, camera, sem, n_classes = self._decode(frame)
         if self.front is None:
             self._set_camera(camera, n_classes)
@@ -463,7 +481,8 @@ class TrackingNode(Node):
             waiting = front is not None and front.keyframe_sent and (not front.have_map or (
                 not front.live and not front.map_stalled and 0 <= front.max_keyframes_ahead < len(front.unmapped)))
             unmapped = len(front.unmapped) if front is not None else 0
-            pending = (self.pending_map is not None and front is not None) or bool(self.pending_poses)
+            pending = (self.pending_map is not None and front is not None) or bool(self.pending_poses) or (
+                front is not None and bool(front.deferred))
         with self.sync_lock:
             sync = self.sync.stats()
         counts = self.counter.snapshot()

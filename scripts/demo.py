@@ -2,7 +2,7 @@
 """`make demo`: NIS-SLAM as a ROS 2 node system on a small synthetic sequence, end to end.
 
     .venv/bin/python scripts/demo.py --out out/demo [--frames 80] [--width 160 --height 120]
-                                     [--rate 0.25] [--params launch_scripts/demo_params.yaml]
+                                     [--rate 1.0] [--params launch_scripts/demo_params.yaml]
 
 1. renders a furnished room and a hand-held RGB-D sequence with ground truth
    (``nis_slam_core.synthetic.generate_scene``; reused when already there),
@@ -146,7 +146,7 @@ def main() -> int:
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rate", type=float, default=0.25, help="bag playback speed factor")
+    parser.add_argument("--rate", type=float, default=1.0, help="bag playback speed factor (1 = recorded 30 Hz)")
     parser.add_argument("--params", default=str(REPO / "launch_scripts" / "demo_params.yaml"))
     parser.add_argument("--no-segmentation", action="store_true")
     parser.add_argument("--domain-id", type=int, default=None,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from nis_slam_core.config import config_from_dict
-from nis_slam_core.frontend import FrameDrop, KeyframePolicy, TrackingFrontEnd, TrackingState
+from nis_slam_core.frontend import FrameDrop, KeyframeDecision, KeyframePolicy, TrackingFrontEnd, TrackingState
 from nis_slam_core.mapping import KeyframeInput, Mapper
 
 from .corner_scene import CAM, look, render
@@ -110,14 +110,32 @@ def test_live_keyframes_by_need_at_the_rate_mapping_absorbs():
     c = cfg("live", keyframe_translation=0.1, keyframe_rotation=1.0, keyframe_interval=2.0,
             min_keyframe_interval=0.25, max_pending_keyframes=1)
     policy = KeyframePolicy(c)
-    assert policy.decide(True, True, look(), 0.0, 0)
+    none, key, defer = KeyframeDecision.NONE, KeyframeDecision.KEYFRAME, KeyframeDecision.DEFER
+    assert policy.decide(True, True, look(), 0.0, 0) is key
     policy.added(look(), 0.0)
-    assert not policy.decide(True, False, look(0.05), 0.5, 0)  # moved too little
-    assert not policy.decide(True, False, look(0.2), 0.1, 0)  # too soon
-    assert not policy.decide(True, False, look(0.2), 0.5, 1)  # mapping has not absorbed the last one
-    assert not policy.decide(False, False, look(0.2), 0.5, 0)  # not tracked
-    assert policy.decide(True, False, look(0.2), 0.5, 0)  # moved enough
-    assert policy.decide(True, False, look(0.01), 2.5, 0)  # and at least every keyframe_interval
+    assert policy.decide(True, False, look(0.05), 0.5, 0) is none  # moved too little
+    assert policy.decide(True, False, look(0.2), 0.1, 0) is none  # too soon
+    assert policy.decide(False, False, look(0.2), 0.5, 0) is none  # not tracked
+    assert policy.decide(True, False, look(0.2), 0.5, 0) is key  # moved enough
+    assert policy.decide(True, False, look(0.01), 2.5, 0) is key  # and at least every keyframe_interval
+    # mapping has not absorbed the last keyframe: wanted frames are deferred, spaced like keyframes
+    assert policy.decide(True, False, look(0.2), 0.5, 1) is defer
+    policy.added(look(0.2), 0.5, deferred=True)
+    assert policy.decide(True, False, look(0.25), 0.8, 1) is none
+    assert policy.decide(True, False, look(0.22), 0.6, 0) is key  # absorbs again: a keyframe where the camera is
+
+
+def test_live_deferred_keyframes_are_kept_for_the_end():
+    front = TrackingFrontEnd(cfg("live", keyframe_translation=0.005, min_keyframe_interval=0.0,
+                                 max_deferred_keyframes=2), CAM, 2, start_pose=look(0.0, 0.0, 0.0, 0.05, 0.03))
+    decisions = []
+    for i, tx in enumerate((0.0, 0.01, 0.02, 0.03, 0.04)):
+        color, depth, _ = frame(tx)
+        decisions.append(front.process(color, depth, 100 + i, 0.1 * i).keyframe)
+    assert decisions == [True, False, False, False, False]  # no map yet: the first is unconfirmed
+    deferred = front.flush_deferred()
+    assert [d.index for d in deferred] == [3, 4] and front.deferred_dropped == 2  # the newest two
+    assert [d.stamp_ns for d in deferred] == [103, 104] and not front.deferred
 
 
 def test_live_tracks_frame_to_frame_before_the_first_map_and_never_waits():

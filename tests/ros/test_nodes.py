@@ -237,6 +237,30 @@ def ate_cm(poses: dict[int, np.ndarray], scene) -> float:
     return evaluate_ate(est, gt).rmse_cm
 
 
+def launch_probed(tmp_path: Path, prefix: str, bag_dir: Path, params: Path, out: Path, rate: float,
+                  domain: int) -> list[dict]:
+    """``nis-slam-launch`` on the bag at ``rate`` with a probe process listening on ``prefix``'s
+    topics; the probe's events once the launcher exited 0 (the test fails with the logs
+    otherwise)."""
+    events = tmp_path / "events.jsonl"
+    with Children(tmp_path, env_for(domain)) as kids:
+        kids.start("probe", probe_cmd(prefix, events, 170))
+        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
+        launcher = kids.start("launcher", [
+            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
+            "--params", str(params), "--rate", str(rate), "--domain-id", str(domain),
+            "--drain-timeout", "120", "--startup-timeout", "60"])
+        try:
+            rc = launcher.wait(timeout=170)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
+        got = read_events(events)
+        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
+                                                     for f in os.listdir(out / "logs"))
+        assert kids.stop("probe") == 0, kids.log("probe")
+    return got
+
+
 # --------------------------------------------------------------------------- fixtures
 
 
@@ -269,24 +293,9 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4,
                           tracking={"map_wait_timeout": 60.0})  # never gives up on a slow (loaded) mapper
     out = tmp_path / "run"
-    events = tmp_path / "events.jsonl"
     t0 = time.monotonic()
-    with Children(tmp_path, env_for(domain_id(1))) as kids:
-        kids.start("probe", probe_cmd(prefix, events, 170))
-        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
-        launcher = kids.start("launcher", [
-            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
-            "--params", str(params), "--rate", "1.0", "--domain-id", str(domain_id(1)),
-            "--drain-timeout", "120", "--startup-timeout", "60"])
-        try:
-            rc = launcher.wait(timeout=170)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
-        wall = time.monotonic() - t0
-        got = read_events(events)
-        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
-                                                     for f in os.listdir(out / "logs"))
-        assert kids.stop("probe") == 0, kids.log("probe")
+    got = launch_probed(tmp_path, prefix, bag_dir, params, out, rate=1.0, domain=domain_id(1))
+    wall = time.monotonic() - t0
 
     # every frame got exactly one pose, stamped like its image, in the "map" frame
     poses = poses_by_stamp(got)
@@ -349,22 +358,7 @@ def test_launcher_live_schedule_tracks_without_waiting_for_mapping(tmp_path, sce
                                      "first_map_iterations": 40, "iterations_per_version": 5, "idle_iterations": 30,
                                      "finish_iterations": 10, "semantic_wait": 5.0}})
     out = tmp_path / "run"
-    events = tmp_path / "events.jsonl"
-    with Children(tmp_path, env_for(domain_id(6))) as kids:
-        kids.start("probe", probe_cmd(prefix, events, 170))
-        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
-        launcher = kids.start("launcher", [
-            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
-            "--params", str(params), "--rate", "0.25", "--domain-id", str(domain_id(6)),
-            "--drain-timeout", "120", "--startup-timeout", "60"])
-        try:
-            rc = launcher.wait(timeout=170)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
-        got = read_events(events)
-        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
-                                                     for f in os.listdir(out / "logs"))
-        assert kids.stop("probe") == 0, kids.log("probe")
+    got = launch_probed(tmp_path, prefix, bag_dir, params, out, rate=0.25, domain=domain_id(6))
 
     summary = json.loads((out / "summary.json").read_text())
     trk, seg, mp = summary["tracking_node"], summary["segmentation_node"], summary["mapping_node"]
