@@ -132,6 +132,10 @@ class MappingConfig:
     pose_lr: float = 1e-4
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
+    # How an iteration renders and differentiates: "fused" = the compiled CPU kernels
+    # (fused_mapping.py; needs them built and a CPU float32 map), "reference" = the torch path
+    # (render.py + losses.py), "auto" = fused where it applies, else the reference.
+    kernels: Literal["auto", "fused", "reference"] = "auto"
 
 
 @dataclass

@@ -11,8 +11,11 @@ in its own process and feed a tracker elsewhere through :class:`~nis_slam_core.m
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from dataclasses import dataclass
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -21,6 +24,7 @@ from .config import SlamConfig
 from .datasets.base import sanitize_depth
 from .geometry import Intrinsics
 from .lie import se3_exp
+from .fused_mapping import fused_applies, fused_mapping_loss
 from .losses import LossTerms, distance_scale, smoothness_loss, total_loss
 from .model import ImplicitMap, MapSnapshot
 from .render import pixel_rays, render_rays, sample_depths
@@ -43,6 +47,30 @@ class KeyframeInput:
     pose: np.ndarray
     sem_prob: np.ndarray | None = None
     sem_fused: np.ndarray | None = None
+
+
+@dataclass
+class StageClock:
+    """Wall time of the mapping iterations by stage (seconds, summed over iterations), for the
+    profile benchmark: a :class:`Mapper` times its iterations while its ``clock`` is set.
+    Stages: batch (ray draw), sample (poses, rays, sample depths), smoothness (L_reg), forward
+    (rendering + losses), backward, step (the optimisers)."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
+
+    @contextlib.contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _untimed(name: str) -> contextlib.nullcontext:
+    """The stage context of a mapper without a clock."""
+    return contextlib.nullcontext()
 
 
 class FrameError(ValueError):
@@ -131,6 +159,7 @@ class Mapper:
         self._last_scale: np.ndarray | None = None
         self.observed_min = np.full(3, np.inf)
         self.observed_max = np.full(3, -np.inf)
+        self.clock: StageClock | None = None  # set: optimize times its stages (profile mode)
 
     # --- keyframes -------------------------------------------------------------------
     @property
@@ -272,39 +301,66 @@ class Mapper:
         cam, lc = self.camera, self.cfg.loss
         trunc = self.cfg.model.truncation
         terms = None
+        fused = self.uses_fused_kernels()
+        stage = _untimed if self.clock is None else self.clock.stage
         self.model.train()
         for _ in range(iterations):
-            b = self._batch(m.rays)
-            c2w = se3_exp(delta[b["kf"]]) @ poses0[b["kf"]]
-            rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
-            z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
-                              inner_range=r.surface_inner_range)
+            with stage("batch"):
+                b = self._batch(m.rays)
+            with stage("sample"):
+                c2w = se3_exp(delta[b["kf"]]) @ poses0[b["kf"]]
+                rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
+                z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
+                                  inner_range=r.surface_inner_range)
             has_sem = bool(b["has_sem"].any())
-            res = render_rays(self.model, rays, z, r.delta, semantics=has_sem)  # no targets: no semantic pass
             sem_target = sem_fused = None
             if has_sem:
                 sem_target = b["sem"]
                 if self.cfg.semantic.fusion and bool(b["has_fused"].any()):
                     sem_fused = b["fused"]
             smooth = None
-            if lc.smoothness > 0:
-                smooth = smoothness_loss(self.model, lc.smoothness_points, lc.smoothness_epsilon, 4 * lc.smoothness_epsilon, self.gen)
-            terms = total_loss(lc, res, b["color"], b["depth"], trunc, sem_target, sem_fused,
-                               sem_valid=b["has_sem"], smoothness=smooth,
-                               sdf_scale=b["scale"] if lc.sdf_distance == "normal" else None)
-            self.optimizer.zero_grad(set_to_none=True)
-            if pose_opt is not None:
-                pose_opt.zero_grad(set_to_none=True)
-            terms.total.backward()
-            self.optimizer.step()
-            if pose_opt is not None:
-                with torch.no_grad():
-                    delta.grad[0] = 0.0  # the first keyframe anchors the world frame
-                pose_opt.step()
+            with stage("smoothness"):
+                if lc.smoothness > 0:
+                    smooth = smoothness_loss(self.model, lc.smoothness_points, lc.smoothness_epsilon,
+                                             4 * lc.smoothness_epsilon, self.gen)
+            scale = b["scale"] if lc.sdf_distance == "normal" else None
+            with stage("forward"):
+                if fused:
+                    terms = fused_mapping_loss(self.model, rays, z, r.delta, lc, b["color"], b["depth"],
+                                               sem_target, sem_fused, b["has_sem"], smooth, scale)
+                else:
+                    res = render_rays(self.model, rays, z, r.delta, semantics=has_sem)  # no targets: no semantic pass
+                    terms = total_loss(lc, res, b["color"], b["depth"], trunc, sem_target, sem_fused,
+                                       sem_valid=b["has_sem"], smoothness=smooth, sdf_scale=scale)
+            with stage("backward"):
+                self.optimizer.zero_grad(set_to_none=True)
+                if pose_opt is not None:
+                    pose_opt.zero_grad(set_to_none=True)
+                terms.total.backward()
+            with stage("step"):
+                self.optimizer.step()
+                if pose_opt is not None:
+                    with torch.no_grad():
+                        delta.grad[0] = 0.0  # the first keyframe anchors the world frame
+                    pose_opt.step()
+            if self.clock is not None:
+                self.clock.iterations += 1
         self.model.eval()
         self.pose_delta = delta.detach().cpu()
         self.version += 1
         return terms
+
+    def uses_fused_kernels(self) -> bool:
+        """Whether the iterations run the fused CPU kernels (``mapping.kernels``: "auto" where
+        they apply, "fused" insists and raises RuntimeError where they do not)."""
+        choice = self.cfg.mapping.kernels
+        if choice == "reference" or self.model is None:
+            return False
+        ok = fused_applies(self.model)
+        if choice == "fused" and not ok:
+            raise RuntimeError("mapping.kernels is 'fused' but the fused kernels do not apply to this map "
+                               "(not built, the encoding's reference backend, or not a CPU float32 map)")
+        return ok
 
     def snapshot(self) -> MapSnapshot:
         """The current map parameters with this mapper's version number."""

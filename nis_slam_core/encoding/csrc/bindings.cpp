@@ -2,6 +2,7 @@
 #include <torch/extension.h>
 
 #include "common.h"
+#include "mapping_step.h"
 #include "sdf_head.h"
 
 #ifndef NIS_ENC_BUILD_ID
@@ -139,6 +140,169 @@ std::vector<at::Tensor> sdf_head_py(const at::Tensor& x, const at::Tensor& table
   return nis_enc::sdf_head(p, fn, bwd, x, lo, extent, powers, phase, w1, b1, w2, b2, need_grad);
 }
 
+
+void check_pe(const at::Tensor& lo, const at::Tensor& extent, const at::Tensor& powers,
+              const at::Tensor& phase) {
+  const char* names[] = {"lo", "extent", "powers", "phase"};
+  const at::Tensor* ts[] = {&lo, &extent, &powers, &phase};
+  for (int i = 0; i < 4; ++i) check_f32_cpu(*ts[i], names[i]);
+  TORCH_CHECK(lo.numel() == 3 && extent.numel() == 3, "lo and extent must have 3 elements");
+  TORCH_CHECK(powers.dim() == 1 && phase.sizes() == powers.sizes() && powers.size(0) % 2 == 0,
+              "powers and phase must be [2n]");
+  const float* pw = powers.data_ptr<float>();
+  const float* ph = phase.data_ptr<float>();
+  for (int64_t c = 0; c < powers.size(0); c += 2) {
+    TORCH_CHECK(pw[c] == pw[c + 1] && ph[c] == 0.0f && std::abs(ph[c + 1] - (float)(M_PI / 2)) < 1e-6f,
+                "the PE channels must come as (sine, cosine) pairs of one power");
+  }
+}
+
+void check_mlp(const nis_enc::Problem& p, const at::Tensor& powers, const at::Tensor& w1,
+               const at::Tensor& w2) {
+  check_f32_cpu(w1, "w1");
+  check_f32_cpu(w2, "w2");
+  const int64_t D = 3 * powers.size(0) + (int64_t)p.n_levels * p.n_features;
+  TORCH_CHECK(w1.dim() == 2 && w1.size(1) == D, "w1 must be [H, 3 * 2n + L*F]");
+  TORCH_CHECK(w2.dim() == 2 && w2.size(1) == w1.size(0), "w2 must be [O, H]");
+}
+
+template <ForwardFn fn>
+std::vector<at::Tensor> geometry_forward_py(const at::Tensor& x, const at::Tensor& table,
+                                            const at::Tensor& offsets, const at::Tensor& scale,
+                                            const at::Tensor& shift, const at::Tensor& lo,
+                                            const at::Tensor& extent, const at::Tensor& powers,
+                                            const at::Tensor& phase, const at::Tensor& w1,
+                                            const at::Tensor& b1, const at::Tensor& w2,
+                                            const at::Tensor& b2) {
+  const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
+  check_pe(lo, extent, powers, phase);
+  check_mlp(p, powers, w1, w2);
+  check_f32_cpu(b1, "b1");
+  check_f32_cpu(b2, "b2");
+  TORCH_CHECK(b1.dim() == 1 && b1.size(0) == w1.size(0) && b2.dim() == 1 && b2.size(0) == w2.size(0),
+              "b1 must be [H] and b2 [O]");
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::geometry_forward(p, fn, x, lo, extent, powers, phase, w1, b1, w2, b2);
+}
+
+template <BackwardFn fn>
+std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_geo,
+                                             const c10::optional<at::Tensor>& g_feats_opt,
+                                             const at::Tensor& x, const at::Tensor& table,
+                                             const at::Tensor& offsets, const at::Tensor& scale,
+                                             const at::Tensor& shift, const at::Tensor& extent,
+                                             const at::Tensor& powers, const at::Tensor& w1,
+                                             const at::Tensor& w2, const at::Tensor& pe,
+                                             const at::Tensor& feats, const at::Tensor& hr,
+                                             bool need_x) {
+  const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
+  check_mlp(p, powers, w1, w2);
+  const at::Tensor g_feats = g_feats_opt.has_value() ? *g_feats_opt : at::Tensor();
+  const int64_t N = x.size(0), LF = (int64_t)p.n_levels * p.n_features;
+  check_f32_cpu(g_geo, "g_geo");
+  TORCH_CHECK(g_geo.dim() == 2 && g_geo.size(0) == N && g_geo.size(1) == w2.size(0), "g_geo must be [N,O]");
+  if (g_feats.defined()) {
+    check_f32_cpu(g_feats, "g_feats");
+    TORCH_CHECK(g_feats.dim() == 2 && g_feats.size(0) == N && g_feats.size(1) == LF, "g_feats must be [N,L*F]");
+  }
+  check_f32_cpu(pe, "pe");
+  check_f32_cpu(feats, "feats");
+  check_f32_cpu(hr, "hr");
+  TORCH_CHECK(pe.dim() == 2 && pe.size(0) == N && pe.size(1) == 3 * powers.size(0), "pe must be [N,6n]");
+  TORCH_CHECK(feats.dim() == 2 && feats.size(0) == N && feats.size(1) == LF, "feats must be [N,L*F]");
+  TORCH_CHECK(hr.dim() == 2 && hr.size(0) == N && hr.size(1) == w1.size(0), "hr must be [N,H]");
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::geometry_backward(p, fn, g_geo, g_feats, extent, powers, w1, w2, pe, feats, hr,
+                                    need_x);
+}
+
+void check_rays(const at::Tensor& sdf, const at::Tensor& z) {
+  check_f32_cpu(sdf, "sdf");
+  check_f32_cpu(z, "z");
+  TORCH_CHECK(sdf.dim() == 2 && z.sizes() == sdf.sizes(), "sdf and z must be [R,M]");
+}
+
+std::vector<at::Tensor> bell_weights_py(const at::Tensor& sdf, const at::Tensor& z,
+                                        double truncation, double delta, double min_weight) {
+  check_rays(sdf, z);
+  TORCH_CHECK(truncation > 0 && delta > 0, "truncation and delta must be positive");
+  const int nt = std::max(1, at::get_num_threads());
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::bell_weights(sdf, z, truncation, delta, min_weight, nt);
+}
+
+void check_render_loss(const at::Tensor& sdf, const at::Tensor& z, const at::Tensor& w,
+                       const at::Tensor& used, const at::Tensor& ray_start,
+                       const at::Tensor& rgb_used, const at::Tensor& color,
+                       const at::Tensor& depth, const at::Tensor& scale) {
+  check_rays(sdf, z);
+  const int64_t R = sdf.size(0), M = sdf.size(1);
+  check_f32_cpu(w, "w");
+  TORCH_CHECK(w.sizes() == sdf.sizes(), "w must be [R,M]");
+  for (const at::Tensor* t : {&used, &ray_start}) {
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == at::kLong && t->is_contiguous() && t->dim() == 1,
+                "used and ray_start must be contiguous int64 CPU vectors");
+  }
+  TORCH_CHECK(ray_start.size(0) == R + 1, "ray_start must be [R+1]");
+  const int64_t* rs = ray_start.data_ptr<int64_t>();
+  TORCH_CHECK(rs[0] == 0 && rs[R] == used.size(0), "ray_start must run from 0 to len(used)");
+  const int64_t* up = used.data_ptr<int64_t>();
+  for (int64_t r = 0; r < R; ++r) {
+    TORCH_CHECK(rs[r + 1] >= rs[r], "ray_start must not decrease");
+    for (int64_t k = rs[r]; k < rs[r + 1]; ++k) {
+      TORCH_CHECK(up[k] >= r * M && up[k] < (r + 1) * M, "used entries must lie in their ray");
+    }
+  }
+  check_f32_cpu(rgb_used, "rgb_used");
+  TORCH_CHECK(rgb_used.dim() == 2 && rgb_used.size(0) == used.size(0) && rgb_used.size(1) == 3,
+              "rgb_used must be [U,3]");
+  check_f32_cpu(color, "color");
+  check_f32_cpu(depth, "depth");
+  TORCH_CHECK(color.dim() == 2 && color.size(0) == R && color.size(1) == 3, "color must be [R,3]");
+  TORCH_CHECK(depth.dim() == 1 && depth.size(0) == R, "depth must be [R]");
+  if (scale.defined()) {
+    check_f32_cpu(scale, "scale");
+    TORCH_CHECK(scale.dim() == 1 && scale.size(0) == R, "scale must be [R]");
+  }
+}
+
+std::vector<at::Tensor> render_loss_forward_py(const at::Tensor& sdf, const at::Tensor& z,
+                                               const at::Tensor& w, const at::Tensor& used,
+                                               const at::Tensor& ray_start,
+                                               const at::Tensor& rgb_used, const at::Tensor& color,
+                                               const at::Tensor& depth,
+                                               const c10::optional<at::Tensor>& scale,
+                                               double truncation) {
+  const at::Tensor sc = scale.has_value() ? *scale : at::Tensor();
+  check_render_loss(sdf, z, w, used, ray_start, rgb_used, color, depth, sc);
+  const int nt = std::max(1, at::get_num_threads());
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::render_loss_forward(sdf, z, w, used, ray_start, rgb_used, color, depth, sc,
+                                      truncation, nt);
+}
+
+std::vector<at::Tensor> render_loss_backward_py(
+    const at::Tensor& g_terms, const at::Tensor& sdf, const at::Tensor& z, const at::Tensor& w,
+    const at::Tensor& used, const at::Tensor& ray_start, const at::Tensor& rgb_used,
+    const at::Tensor& color, const at::Tensor& depth, const c10::optional<at::Tensor>& scale,
+    const at::Tensor& rgb, const at::Tensor& depth_r, const at::Tensor& counts, double truncation,
+    double delta) {
+  const at::Tensor sc = scale.has_value() ? *scale : at::Tensor();
+  check_render_loss(sdf, z, w, used, ray_start, rgb_used, color, depth, sc);
+  const int64_t R = sdf.size(0);
+  check_f32_cpu(g_terms, "g_terms");
+  check_f32_cpu(rgb, "rgb");
+  check_f32_cpu(depth_r, "depth_r");
+  check_f32_cpu(counts, "counts");
+  TORCH_CHECK(g_terms.numel() == 4 && counts.numel() == 3, "g_terms must be [4] and counts [3]");
+  TORCH_CHECK(rgb.dim() == 2 && rgb.size(0) == R && rgb.size(1) == 3 && depth_r.dim() == 1 &&
+                  depth_r.size(0) == R, "rgb must be [R,3] and depth_r [R]");
+  const int nt = std::max(1, at::get_num_threads());
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::render_loss_backward(g_terms, sdf, z, w, used, ray_start, rgb_used, color, depth,
+                                       sc, rgb, depth_r, counts, truncation, delta, nt);
+}
+
 constexpr const char* kSdfHeadDoc =
     "x [N,3], table, offsets, scale, shift, lo [3], extent [3], powers [2n], phase [2n], "
     "w1 [H,D], b1 [H], w2 [H], b2, need_grad -> [sdf [N], grad [N,3] or None]: the geometry "
@@ -161,4 +325,22 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         &sdf_head_py<nis_enc::permutohedral_forward, nis_enc::permutohedral_backward>, kSdfHeadDoc);
   m.def("hashgrid_sdf_head", &sdf_head_py<nis_enc::hashgrid_forward, nis_enc::hashgrid_backward>,
         kSdfHeadDoc);
+  m.def("permutohedral_geometry_forward", &geometry_forward_py<nis_enc::permutohedral_forward>,
+        "x, table, offsets, scale, shift, lo, extent, powers, phase, w1, b1, w2, b2 -> "
+        "[geo [N,O], feats [N,L*F], pe [N,6n], relu(h) [N,H]]");
+  m.def("hashgrid_geometry_forward", &geometry_forward_py<nis_enc::hashgrid_forward>,
+        "as permutohedral_geometry_forward");
+  m.def("permutohedral_geometry_backward", &geometry_backward_py<nis_enc::permutohedral_backward>,
+        "g_geo, g_feats or None, x, table, offsets, scale, shift, extent, powers, w1, w2, pe, "
+        "feats, relu(h), need_x -> [g_x or None, g_table, g_w1, g_b1, g_w2, g_b2]");
+  m.def("hashgrid_geometry_backward", &geometry_backward_py<nis_enc::hashgrid_backward>,
+        "as permutohedral_geometry_backward");
+  m.def("bell_weights", &bell_weights_py,
+        "sdf [R,M], z [R,M], truncation, delta, min_weight -> [w [R,M], used [U], ray_start [R+1]]");
+  m.def("render_loss_forward", &render_loss_forward_py,
+        "sdf, z, w, used, ray_start, rgb_used [U,3], color [R,3], depth [R], scale [R] or None, "
+        "truncation -> [terms [4], rgb [R,3], depth [R], counts [3]]");
+  m.def("render_loss_backward", &render_loss_backward_py,
+        "g_terms [4], sdf, z, w, used, ray_start, rgb_used, color, depth, scale or None, rgb, "
+        "depth_r, counts, truncation, delta -> [g_sdf [R,M], g_rgb_used [U,3]]");
 }

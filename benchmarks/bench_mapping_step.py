@@ -1,0 +1,154 @@
+"""Profile of one mapping iteration: ms per iteration by stage, reference and fused path side by side.
+
+Maps a few keyframes of a synthetic room (GT poses) at the default config, then times
+``Mapper.optimize`` iterations with ``mapping.kernels`` = reference and fused alternately on the
+same map (blocks of iterations interleaved, so load drift on a shared machine hits both), with
+the mapper's stage clock (batch, sample, smoothness, forward, backward, step). ``--ops`` adds a
+torch.profiler count of the operators one iteration of each path runs. Also reports how many of
+the samples per ray carry weight (> 1e-4, the decoders' cut; and > 1e-2). Last line: one JSON
+object.
+
+    .venv/bin/python benchmarks/bench_mapping_step.py                 # 640x480, 2048 rays, 2 threads
+    .venv/bin/python benchmarks/bench_mapping_step.py --ops --iterations 10
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP (see bench_tracking.py)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from nis_slam_core.config import SlamConfig, apply_overrides  # noqa: E402
+from nis_slam_core.datasets import open_sequence  # noqa: E402
+from nis_slam_core.mapping import KeyframeInput, Mapper, StageClock  # noqa: E402
+from nis_slam_core.render import pixel_rays, render_rays, sample_depths  # noqa: E402
+from nis_slam_core.slam import Semantics2D  # noqa: E402
+from nis_slam_core.synthetic import generate_scene  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PATHS = ("reference", "fused")
+
+
+def build_mapper(args, cfg: SlamConfig) -> tuple[Mapper, object]:
+    """A mapper over ``--keyframes`` keyframes (every ``--keyframe-every`` frames) of the room."""
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    n_frames = args.keyframes * args.keyframe_every
+    scene_dir = Path(args.work) / f"scene_s{args.seed}_{n_frames}_{width}x{height}"
+    if not (scene_dir / "scene.yaml").is_file():
+        generate_scene(scene_dir, seed=args.seed, n_frames=n_frames, width=width, height=height)
+    seq = open_sequence(scene_dir, kind="synthetic")
+    cfg.semantic.n_classes = len(seq.class_names)
+    room = seq.room_bounds
+    mapper = Mapper(cfg, seq.intrinsics, len(seq.class_names), bounds=np.stack([room[0] - 0.5, room[1] + 0.5]))
+    for k in range(args.keyframes):
+        f = seq[k * args.keyframe_every]
+        sem = Semantics2D.from_labels(f.labels_gt, len(seq.class_names)).probs
+        mapper.add_keyframe(KeyframeInput(k * args.keyframe_every, f.color, f.depth, f.pose_gt, sem))
+        if k > 0:
+            mapper.optimize(args.fit_iterations)
+    return mapper, seq
+
+
+def weighted_samples(mapper: Mapper) -> dict[str, float]:
+    """Mean samples per ray (of M_c + M_f) whose normalised weight exceeds 1e-4 and 1e-2, and
+    those (and the weight mass) beyond the depth-guided band, over one batch of the mapper's rays."""
+    cfg, cam = mapper.cfg, mapper.camera
+    r = cfg.render
+    with torch.no_grad():
+        b = mapper._batch(cfg.mapping.rays)
+        c2w = torch.stack(mapper.poses0)[b["kf"]]
+        rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
+        z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, mapper.gen,
+                          inner_range=r.surface_inner_range)
+        w = render_rays(mapper.model, rays, z, r.delta, color=False, semantics=False).weights
+        outside = (z - b["depth"][:, None]).abs() > r.surface_range  # beyond the depth-guided band
+    return {"samples": int(w.shape[1]),
+            "weight_gt_1e-4": round(float((w > 1e-4).sum(1).float().mean()), 2),
+            "weight_gt_1e-2": round(float((w > 1e-2).sum(1).float().mean()), 2),
+            "outside_band_weight_gt_1e-4": round(float(((w > 1e-4) & outside).sum(1).float().mean()), 3),
+            "weight_mass_outside_band": round(float((w * outside).sum(1).mean()), 4)}
+
+
+def op_counts(mapper: Mapper) -> dict[str, object]:
+    """Operators (count, self CPU ms) of one iteration, by torch.profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    mapper.optimize(1)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        mapper.optimize(1)
+    events = [e for e in prof.key_averages() if not e.key.startswith("ProfilerStep")]
+    top = sorted(events, key=lambda e: e.self_cpu_time_total, reverse=True)[:8]
+    return {"ops": int(sum(e.count for e in events if e.key.startswith("aten::"))),
+            "top_self_ms": {e.key: round(e.self_cpu_time_total / 1000.0, 2) for e in top}}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", default="640x480")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--keyframes", type=int, default=4)
+    p.add_argument("--keyframe-every", type=int, default=5)
+    p.add_argument("--init-iterations", type=int, default=100, help="first keyframe's iterations")
+    p.add_argument("--fit-iterations", type=int, default=20, help="iterations after each later keyframe")
+    p.add_argument("--iterations", type=int, default=20, help="timed iterations per path")
+    p.add_argument("--block", type=int, default=5, help="iterations per interleaved block")
+    p.add_argument("--ops", action="store_true", help="count the operators per iteration (torch.profiler)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--work", default=str(ROOT / "out" / "bench_mapping_step"))
+    args = p.parse_args()
+    cfg = apply_overrides(SlamConfig(), args.set)
+    cfg.threads = args.threads
+    cfg.mapping.first_frame_iterations = args.init_iterations
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    mapper, _ = build_mapper(args, cfg)
+    setup_s = time.perf_counter() - t0
+    mapper.cfg.mapping.kernels = "fused"
+    if not mapper.uses_fused_kernels():
+        raise SystemExit("the fused kernels do not apply (build them: python -m nis_slam_core.encoding._build)")
+
+    clocks = {k: StageClock() for k in PATHS}
+    for k in PATHS:  # warm-up
+        mapper.cfg.mapping.kernels = k
+        mapper.optimize(2)
+    done = 0
+    while done < args.iterations:
+        n = min(args.block, args.iterations - done)
+        for k in PATHS:
+            mapper.cfg.mapping.kernels = k
+            mapper.clock = clocks[k]
+            mapper.optimize(n)
+        done += n
+    mapper.clock = None
+    ms = {k: {s: round(1000.0 * v / c.iterations, 2) for s, v in c.seconds.items()} for k, c in clocks.items()}
+    total = {k: round(sum(v.values()), 2) for k, v in ms.items()}
+    for k in PATHS:
+        print(f"{k:>9}: {total[k]:7.1f} ms/iteration  " + "  ".join(f"{s} {v:.1f}" for s, v in ms[k].items()))
+    result = {
+        "benchmark": "mapping_step", "size": args.size, "rays": cfg.mapping.rays, "threads": args.threads,
+        "samples_per_ray": cfg.render.n_uniform + cfg.render.n_surface,
+        "ms_per_iteration": total, "stages_ms": ms,
+        "speedup": round(total["reference"] / total["fused"], 2),
+        "weighted": weighted_samples(mapper),
+        "iterations": args.iterations, "setup_s": round(setup_s, 1),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
+    }
+    if args.ops:
+        for k in PATHS:
+            mapper.cfg.mapping.kernels = k
+            result[f"ops_{k}"] = op_counts(mapper)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

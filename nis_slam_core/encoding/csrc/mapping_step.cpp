@@ -1,0 +1,320 @@
+// The mapping iteration's hot path, forward and backward, in a handful of compiled calls instead
+// of ~200 small autograd operations: the geometry head (encoding + PE -> MLP -> SDF and latent)
+// with its gradients w.r.t. the table, the MLP weights and the points; the normalised bell
+// weights; the composited colour and depth with the depth / colour / SDF / free-space losses
+// and their gradients w.r.t. the SDF and the decoded colours. Dense products go through ATen
+// (BLAS); everything per sample or per ray is a plain OpenMP loop. Mirrors model.py (geometry),
+// render.py (bell_weights, render_rays) and losses.py (total_loss) up to float rounding: sums
+// run in another order and the reductions accumulate in double.
+#include "mapping_step.h"
+
+#include <omp.h>
+
+#include <cmath>
+#include <limits>
+
+namespace nis_enc {
+namespace {
+
+// Per-thread partial sums reduced in thread order: deterministic for a given thread count.
+struct Partials {
+  explicit Partials(int n_threads, int n_values) : n(n_values), v((size_t)n_threads * n_values, 0.0) {}
+  double* of(int t) { return v.data() + (size_t)t * n; }
+  double total(int k, int n_threads) const {
+    double s = 0.0;
+    for (int t = 0; t < n_threads; ++t) s += v[(size_t)t * n + k];
+    return s;
+  }
+  int n;
+  std::vector<double> v;
+};
+
+}  // namespace
+
+std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, const at::Tensor& x,
+                                         const at::Tensor& lo, const at::Tensor& extent,
+                                         const at::Tensor& powers, const at::Tensor& phase,
+                                         const at::Tensor& w1, const at::Tensor& b1,
+                                         const at::Tensor& w2, const at::Tensor& b2) {
+  const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
+  const int64_t C = powers.size(0), P = 3 * C;
+  const float pi = (float)M_PI;
+  const float* xp = x.data_ptr<float>();
+  const float* lop = lo.data_ptr<float>();
+  const float* ext = extent.data_ptr<float>();
+  const float* pw = powers.data_ptr<float>();
+  const float* ph = phase.data_ptr<float>();
+  at::Tensor pe = at::empty({N, P}, x.options());
+  float* a = pe.data_ptr<float>();
+#pragma omp parallel for schedule(static) num_threads(p.n_threads)
+  for (int64_t n = 0; n < N; ++n) {
+    for (int ax = 0; ax < 3; ++ax) {
+      const float xn = (xp[3 * n + ax] - lop[ax]) / ext[ax];
+      float* row = a + n * P + ax * C;
+      for (int64_t c = 0; c < C; ++c) row[c] = (xn * pw[c]) * pi + ph[c];
+    }
+  }
+  pe.sin_();
+  at::Tensor feats = at::empty({N, LF}, x.options());
+  forward(p, feats.data_ptr<float>());
+  at::Tensor h = at::addmm(b1, pe, w1.narrow(1, 0, P).t());
+  h.addmm_(feats, w1.narrow(1, P, LF).t());
+  h.relu_();
+  at::Tensor geo = at::addmm(b2, h, w2.t());
+  return {geo, feats, pe, h};
+}
+
+std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
+                                          const at::Tensor& g_geo, const at::Tensor& g_feats,
+                                          const at::Tensor& extent, const at::Tensor& powers,
+                                          const at::Tensor& w1, const at::Tensor& w2,
+                                          const at::Tensor& pe, const at::Tensor& feats,
+                                          const at::Tensor& hr, bool need_x) {
+  const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
+  const int64_t C = powers.size(0), P = 3 * C, H = w1.size(0);
+  at::Tensor g_w2 = at::mm(g_geo.t(), hr);
+  at::Tensor g_b2 = g_geo.sum(0);
+  at::Tensor g_h = at::mm(g_geo, w2);  // [N,H], then through the ReLU
+  {
+    float* gh = g_h.data_ptr<float>();
+    const float* hp = hr.data_ptr<float>();
+#pragma omp parallel for schedule(static) num_threads(p.n_threads)
+    for (int64_t n = 0; n < N; ++n) {
+      for (int64_t j = 0; j < H; ++j) gh[n * H + j] *= (float)(hp[n * H + j] > 0.0f);
+    }
+  }
+  const at::Tensor g_ht = g_h.t();
+  at::Tensor g_w1 = at::cat({at::mm(g_ht, pe), at::mm(g_ht, feats)}, 1);
+  at::Tensor g_b1 = g_h.sum(0);
+  at::Tensor g_in = at::mm(g_h, w1.narrow(1, P, LF));  // [N,LF]: d loss / d features
+  if (g_feats.defined()) g_in.add_(g_feats);
+  at::Tensor g_table = at::zeros({(int64_t)p.offsets[p.n_levels], p.n_features}, g_geo.options());
+  at::Tensor g_x = need_x ? at::empty({N, 3}, g_geo.options()) : at::Tensor();
+  backward(p, g_in.data_ptr<float>(), LF, g_table.data_ptr<float>(),
+           need_x ? g_x.data_ptr<float>() : nullptr);
+  if (need_x) {
+    const at::Tensor g_pe = at::mm(g_h, w1.narrow(1, 0, P));
+    const float pi = (float)M_PI;
+    const float* gi = g_pe.data_ptr<float>();
+    const float* pp = pe.data_ptr<float>();
+    const float* pw = powers.data_ptr<float>();
+    const float* ext = extent.data_ptr<float>();
+    float* gp = g_x.data_ptr<float>();
+#pragma omp parallel for schedule(static) num_threads(p.n_threads)
+    for (int64_t n = 0; n < N; ++n) {
+      for (int ax = 0; ax < 3; ++ax) {
+        const float* g = gi + n * P + ax * C;
+        const float* v = pp + n * P + ax * C;
+        float s = 0.0f;  // channels (sin a, cos a) per power: d/da = (cos a, -sin a)
+        for (int64_t c = 0; c < C; c += 2) s += (g[c] * v[c + 1] - g[c + 1] * v[c]) * pi * pw[c];
+        gp[3 * n + ax] += s / ext[ax];
+      }
+    }
+  }
+  return {g_x, g_table, g_w1, g_b1, g_w2, g_b2};
+}
+
+std::vector<at::Tensor> bell_weights(const at::Tensor& sdf, const at::Tensor& z, double truncation,
+                                     double delta, double min_weight, int n_threads) {
+  const int64_t R = sdf.size(0), M = sdf.size(1);
+  const float tr = (float)truncation, d2 = (float)(delta * delta), mw = (float)min_weight;
+  const bool all = min_weight <= 0.0;
+  at::Tensor w = at::empty({R, M}, sdf.options());
+  at::Tensor ray_start = at::empty({R + 1}, sdf.options().dtype(at::kLong));
+  const float* sp = sdf.data_ptr<float>();
+  const float* zp = z.data_ptr<float>();
+  float* wp = w.data_ptr<float>();
+  int64_t* rs = ray_start.data_ptr<int64_t>();
+  rs[0] = 0;
+#pragma omp parallel for schedule(static) num_threads(n_threads)
+  for (int64_t r = 0; r < R; ++r) {
+    const float* s = sp + r * M;
+    const float* zz = zp + r * M;
+    float* wr = wp + r * M;
+    float limit = std::numeric_limits<float>::infinity();
+    for (int64_t i = 0; i + 1 < M; ++i) {
+      if (s[i] > 0.0f && s[i + 1] <= 0.0f) {
+        limit = zz[i] + tr;
+        break;
+      }
+    }
+    float sum = 0.0f;
+    for (int64_t i = 0; i < M; ++i) {
+      const float sv = s[i] * tr;
+      const bool keep = std::fabs(s[i]) < 1.0f && zz[i] <= limit;
+      const float b = keep ? std::exp(-(sv * sv) / d2) : 0.0f;
+      wr[i] = b;
+      sum += b;
+    }
+    const float den = sum + 1e-8f;
+    int64_t count = 0;
+    for (int64_t i = 0; i < M; ++i) {
+      wr[i] /= den;
+      count += all || wr[i] > mw;
+    }
+    rs[r + 1] = count;
+  }
+  for (int64_t r = 0; r < R; ++r) rs[r + 1] += rs[r];
+  at::Tensor used = at::empty({rs[R]}, ray_start.options());
+  int64_t* up = used.data_ptr<int64_t>();
+#pragma omp parallel for schedule(static) num_threads(n_threads)
+  for (int64_t r = 0; r < R; ++r) {
+    int64_t k = rs[r];
+    for (int64_t i = 0; i < M; ++i) {
+      if (all || wp[r * M + i] > mw) up[k++] = r * M + i;
+    }
+  }
+  return {w, used, ray_start};
+}
+
+namespace {
+
+// Pointers and sizes shared by the render-loss forward and backward.
+struct RenderLossArgs {
+  RenderLossArgs(const at::Tensor& sdf, const at::Tensor& z, const at::Tensor& w,
+                 const at::Tensor& used, const at::Tensor& ray_start, const at::Tensor& rgb_used,
+                 const at::Tensor& color, const at::Tensor& depth, const at::Tensor& scale,
+                 double truncation)
+      : R(sdf.size(0)), M(sdf.size(1)), tr((float)truncation), s(sdf.data_ptr<float>()),
+        z(z.data_ptr<float>()), w(w.data_ptr<float>()), used(used.data_ptr<int64_t>()),
+        rs(ray_start.data_ptr<int64_t>()), rgb_used(rgb_used.data_ptr<float>()),
+        color(color.data_ptr<float>()), depth(depth.data_ptr<float>()),
+        scale(scale.defined() ? scale.data_ptr<float>() : nullptr) {}
+  // The sample's distance to the surface (metres, losses.py::sdf_losses): > tr in front of the
+  // band, |.| <= tr inside it.
+  float dist(int64_t r, int64_t i) const {
+    float d = depth[r] - z[r * M + i];
+    if (scale != nullptr) d = d * scale[r];
+    return d;
+  }
+  int64_t R, M;
+  float tr;
+  const float *s, *z, *w;
+  const int64_t *used, *rs;
+  const float *rgb_used, *color, *depth, *scale;
+};
+
+}  // namespace
+
+std::vector<at::Tensor> render_loss_forward(const at::Tensor& sdf, const at::Tensor& z,
+                                            const at::Tensor& w, const at::Tensor& used,
+                                            const at::Tensor& ray_start,
+                                            const at::Tensor& rgb_used, const at::Tensor& color,
+                                            const at::Tensor& depth, const at::Tensor& scale,
+                                            double truncation, int n_threads) {
+  const RenderLossArgs a(sdf, z, w, used, ray_start, rgb_used, color, depth, scale, truncation);
+  const int64_t R = a.R, M = a.M;
+  at::Tensor rgb = at::empty({R, 3}, sdf.options());
+  at::Tensor depth_r = at::empty({R}, sdf.options());
+  float* rgbp = rgb.data_ptr<float>();
+  float* dp = depth_r.data_ptr<float>();
+  const int nt = std::max(1, n_threads);
+  Partials part(nt, 7);  // color, depth, sdf, fs sums; valid, near, front counts
+#pragma omp parallel num_threads(nt)
+  {
+    double* acc = part.of(omp_get_thread_num());
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < R; ++r) {
+      float c[3] = {0.0f, 0.0f, 0.0f};
+      for (int64_t k = a.rs[r]; k < a.rs[r + 1]; ++k) {
+        const float wk = a.w[a.used[k]];
+        for (int j = 0; j < 3; ++j) c[j] += wk * a.rgb_used[3 * k + j];
+      }
+      float d = 0.0f;
+      for (int64_t i = 0; i < M; ++i) d += a.w[r * M + i] * a.z[r * M + i];
+      for (int j = 0; j < 3; ++j) {
+        rgbp[3 * r + j] = c[j];
+        const double e = (double)c[j] - a.color[3 * r + j];
+        acc[0] += e * e;
+      }
+      dp[r] = d;
+      if (!(a.depth[r] > 0.0f)) continue;
+      const double ed = (double)d - a.depth[r];
+      acc[1] += ed * ed;
+      acc[4] += 1.0;
+      for (int64_t i = 0; i < M; ++i) {
+        const float dist = a.dist(r, i);
+        const float sv = a.s[r * M + i];
+        if (dist > a.tr) {
+          const double e = (double)sv - 1.0;
+          acc[3] += e * e;
+          acc[6] += 1.0;
+        } else if (std::fabs(dist) <= a.tr) {
+          const double e = (double)(sv * a.tr) - dist;
+          acc[2] += e * e;
+          acc[5] += 1.0;
+        }
+      }
+    }
+  }
+  at::Tensor terms = at::empty({4}, sdf.options());
+  at::Tensor counts = at::empty({3}, sdf.options());
+  float* tp = terms.data_ptr<float>();
+  float* cp = counts.data_ptr<float>();
+  for (int k = 0; k < 3; ++k) cp[k] = (float)part.total(4 + k, nt);
+  tp[0] = (float)(part.total(0, nt) / (3.0 * std::max<int64_t>(R, 1)));
+  tp[1] = (float)(part.total(1, nt) / std::max(1.0f, cp[0]));
+  tp[2] = (float)(part.total(2, nt) / std::max(1.0f, cp[1]));
+  tp[3] = (float)(part.total(3, nt) / std::max(1.0f, cp[2]));
+  return {terms, rgb, depth_r, counts};
+}
+
+std::vector<at::Tensor> render_loss_backward(
+    const at::Tensor& g_terms, const at::Tensor& sdf, const at::Tensor& z, const at::Tensor& w,
+    const at::Tensor& used, const at::Tensor& ray_start, const at::Tensor& rgb_used,
+    const at::Tensor& color, const at::Tensor& depth, const at::Tensor& scale,
+    const at::Tensor& rgb, const at::Tensor& depth_r, const at::Tensor& counts, double truncation,
+    double delta, int n_threads) {
+  const RenderLossArgs a(sdf, z, w, used, ray_start, rgb_used, color, depth, scale, truncation);
+  const int64_t R = a.R, M = a.M;
+  const float* gt = g_terms.data_ptr<float>();
+  const float* cp = counts.data_ptr<float>();
+  const float kc = 2.0f * gt[0] / (3.0f * (float)std::max<int64_t>(R, 1));
+  const float kd = 2.0f * gt[1] / std::max(1.0f, cp[0]);
+  const float ks = 2.0f * a.tr * gt[2] / std::max(1.0f, cp[1]);
+  const float kf = 2.0f * gt[3] / std::max(1.0f, cp[2]);
+  const float kb = -2.0f * a.tr * a.tr / (float)(delta * delta);  // d log bell / d sdf per sdf
+  at::Tensor g_sdf = at::empty({R, M}, sdf.options());
+  at::Tensor g_rgb_used = at::empty_like(rgb_used);
+  float* gs = g_sdf.data_ptr<float>();
+  float* gc = g_rgb_used.data_ptr<float>();
+  const float* rgbp = rgb.data_ptr<float>();
+  const float* dp = depth_r.data_ptr<float>();
+#pragma omp parallel num_threads(std::max(1, n_threads))
+  {
+    std::vector<float> gw(M);
+#pragma omp for schedule(static)
+    for (int64_t r = 0; r < R; ++r) {
+      const bool valid = a.depth[r] > 0.0f;
+      float g_rgb[3];
+      for (int j = 0; j < 3; ++j) g_rgb[j] = kc * (rgbp[3 * r + j] - a.color[3 * r + j]);
+      const float g_dep = valid ? kd * (dp[r] - a.depth[r]) : 0.0f;
+      for (int64_t i = 0; i < M; ++i) gw[i] = g_dep * a.z[r * M + i];
+      for (int64_t k = a.rs[r]; k < a.rs[r + 1]; ++k) {
+        const int64_t i = a.used[k] - r * M;
+        const float wk = a.w[a.used[k]];
+        const float* ck = a.rgb_used + 3 * k;
+        gw[i] += g_rgb[0] * ck[0] + g_rgb[1] * ck[1] + g_rgb[2] * ck[2];
+        for (int j = 0; j < 3; ++j) gc[3 * k + j] = g_rgb[j] * wk;
+      }
+      float dot = 0.0f;
+      for (int64_t i = 0; i < M; ++i) dot += gw[i] * a.w[r * M + i];
+      for (int64_t i = 0; i < M; ++i) {
+        const float sv = a.s[r * M + i];
+        float g = a.w[r * M + i] * (gw[i] - dot) * (kb * sv);
+        if (valid) {
+          const float dist = a.dist(r, i);
+          if (dist > a.tr) {
+            g += kf * (sv - 1.0f);
+          } else if (std::fabs(dist) <= a.tr) {
+            g += ks * (sv * a.tr - dist);
+          }
+        }
+        gs[r * M + i] = g;
+      }
+    }
+  }
+  return {g_sdf, g_rgb_used};
+}
+
+}  // namespace nis_enc

@@ -1,0 +1,138 @@
+"""The fused CPU path of a mapping iteration: rendering and losses in a few compiled calls.
+
+Same objective as :func:`~nis_slam_core.render.render_rays` followed by
+:func:`~nis_slam_core.losses.total_loss` (the torch reference, and the path on CUDA or other
+dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp``:
+
+- :class:`_Geometry`: sample points [N,3] -> lattice features + PE -> geometry MLP -> (SDF,
+  latent), with the backward to the hash table, the MLP weights and (for pose optimisation)
+  the points in one call;
+- ``bell_weights``: the normalised Gaussian-bell weights (no gradient needed: the backward of
+  :class:`_RenderLoss` differentiates them analytically) and the samples that weigh;
+- :class:`_RenderLoss`: composited colour and depth, the colour / depth / SDF / free-space
+  terms, and their gradients w.r.t. the SDF and the decoded colours.
+
+The colour and semantic decoders stay torch modules, run on the weighing samples only (as the
+reference does). Values and gradients agree with the reference to float rounding
+(tests/core/test_fused_mapping.py).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .config import LossConfig
+from .encoding._kernels import kernel_applies, load_extension
+from .losses import LossTerms, semantic_loss
+from .model import ImplicitMap
+from .render import Rays
+
+
+def fused_applies(model: ImplicitMap) -> bool:
+    """Whether the fused kernels can run this map: built, compiled encoding backend, CPU float32."""
+    grid = model.grid
+    return (load_extension() is not None and grid.backend == "compiled"
+            and kernel_applies(grid.table, grid.table) and model.geo[0].weight.dtype == torch.float32)
+
+
+class _Geometry(torch.autograd.Function):
+    """points [N,3], table, w1, b1, w2, b2 -> (geo [N,1+latent], feats [N,L*F], pe [N,6n]);
+    pe is returned without gradient (the semantic decoder detaches it)."""
+
+    @staticmethod
+    def forward(ctx, points, table, w1, b1, w2, b2, model):
+        grid, pe = model.grid, model.pe
+        lo = model.bounds[0].contiguous()
+        extent = (model.bounds[1] - model.bounds[0]).contiguous()
+        geo, feats, pe_t, hr = getattr(load_extension(), f"{grid.kernel}_geometry_forward")(
+            points, table, grid.offsets, grid.level_scale, grid.shift, lo, extent, pe.powers, pe.phase,
+            w1, b1, w2, b2)
+        ctx.save_for_backward(points, table, w1, w2, pe_t, feats, hr, extent)
+        ctx.model = model
+        ctx.mark_non_differentiable(pe_t)
+        ctx.set_materialize_grads(False)
+        return geo, feats, pe_t
+
+    @staticmethod
+    def backward(ctx, g_geo, g_feats, _g_pe):
+        points, table, w1, w2, pe_t, feats, hr, extent = ctx.saved_tensors
+        grid, pe = ctx.model.grid, ctx.model.pe
+        if g_geo is None:
+            g_geo = torch.zeros(points.shape[0], w2.shape[0])
+        g_x, g_table, g_w1, g_b1, g_w2, g_b2 = getattr(load_extension(), f"{grid.kernel}_geometry_backward")(
+            g_geo.contiguous(), None if g_feats is None else g_feats.contiguous(), points, table, grid.offsets,
+            grid.level_scale, grid.shift, extent, pe.powers, w1, w2, pe_t, feats, hr, ctx.needs_input_grad[0])
+        return g_x, g_table, g_w1, g_b1, g_w2, g_b2, None
+
+
+class _RenderLoss(torch.autograd.Function):
+    """(sdf [R,M], rgb_used [U,3]) -> (terms [4] = L_color, L_depth, L_sdf, L_fs; rgb [R,3];
+    depth [R] metres); rgb and depth are returned without gradient."""
+
+    @staticmethod
+    def forward(ctx, sdf, rgb_used, z, w, used, ray_start, color, depth, scale, truncation, delta):
+        ext = load_extension()
+        terms, rgb, depth_r, counts = ext.render_loss_forward(sdf, z, w, used, ray_start, rgb_used, color, depth,
+                                                              scale, truncation)
+        ctx.save_for_backward(sdf, rgb_used, z, w, used, ray_start, color, depth, rgb, depth_r, counts)
+        ctx.scale, ctx.truncation, ctx.delta = scale, truncation, delta
+        ctx.mark_non_differentiable(rgb, depth_r)
+        return terms, rgb, depth_r
+
+    @staticmethod
+    def backward(ctx, g_terms, _g_rgb, _g_depth):
+        sdf, rgb_used, z, w, used, ray_start, color, depth, rgb, depth_r, counts = ctx.saved_tensors
+        g_sdf, g_rgb_used = load_extension().render_loss_backward(
+            g_terms.contiguous(), sdf, z, w, used, ray_start, rgb_used, color, depth, ctx.scale, rgb, depth_r,
+            counts, ctx.truncation, ctx.delta)
+        return g_sdf, g_rgb_used, None, None, None, None, None, None, None, None, None
+
+
+def fused_mapping_loss(
+    model: ImplicitMap,
+    rays: Rays,
+    z: torch.Tensor,
+    delta: float,
+    cfg: LossConfig,
+    color: torch.Tensor,
+    depth: torch.Tensor,
+    sem_target: torch.Tensor | None = None,
+    sem_fused: torch.Tensor | None = None,
+    sem_valid: torch.Tensor | None = None,
+    smoothness: torch.Tensor | None = None,
+    sdf_scale: torch.Tensor | None = None,
+    min_weight: float = 1e-4,
+) -> LossTerms:
+    """The weighted loss of :func:`~nis_slam_core.losses.total_loss` on
+    :func:`~nis_slam_core.render.render_rays` of R rays at sample depths z [R,M] (metres),
+    through the fused kernels (``fused_applies(model)`` must hold). color [R,3] 0..1; depth
+    [R] metres (0 = invalid); sem_target / sem_fused [R,C] or None (None: no semantic pass);
+    sem_valid [R] bool; smoothness: a precomputed L_reg; sdf_scale [R] or None (projective
+    distance); min_weight: as render_rays'. Differentiable w.r.t. the map parameters and,
+    through ``rays``, the poses."""
+    r, m = z.shape
+    trunc = model.cfg.model.truncation
+    z = z.contiguous()
+    points = (rays.origins[:, None, :] + z[..., None] * rays.directions[:, None, :]).reshape(-1, 3).contiguous()
+    lin1, lin2 = model.geo[0], model.geo[2]
+    geo, feats, pe = _Geometry.apply(points, model.grid.table, lin1.weight, lin1.bias, lin2.weight, lin2.bias, model)
+    sdf = geo[:, 0].reshape(r, m).contiguous()
+    latent = geo[:, 1:]
+    ext = load_extension()
+    w, used, ray_start = ext.bell_weights(sdf.detach(), z, trunc, delta, min_weight)
+    rgb_used = model.decode_color(feats.index_select(0, used), latent.index_select(0, used)).contiguous()
+    scale = None if sdf_scale is None else sdf_scale.contiguous()
+    terms, _, _ = _RenderLoss.apply(sdf, rgb_used, z, w, used, ray_start, color.contiguous(), depth.contiguous(),
+                                    scale, trunc, delta)
+    l_c, l_d, l_sdf, l_fs = terms.unbind(0)
+    zero = depth.new_zeros(())
+    l_sem = zero
+    if cfg.semantic > 0 and sem_target is not None:
+        probs = torch.softmax(model.decode_semantics(pe.index_select(0, used), latent.index_select(0, used)), dim=-1)
+        ray_of = torch.div(used, m, rounding_mode="floor")
+        sem = probs.new_zeros(r, probs.shape[1]).index_add_(0, ray_of, w.reshape(-1)[used, None] * probs)
+        l_sem = semantic_loss(sem, sem_target, sem_fused, cfg.fusion_alpha, sem_valid)
+    l_reg = smoothness if smoothness is not None else zero
+    total = (cfg.color * l_c + cfg.depth * l_d + cfg.free_space * l_fs + cfg.sdf * l_sdf
+             + cfg.semantic * l_sem + cfg.smoothness * l_reg)
+    return LossTerms(color=l_c, depth=l_d, sdf=l_sdf, free_space=l_fs, semantic=l_sem, smoothness=l_reg, total=total)
