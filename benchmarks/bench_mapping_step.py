@@ -37,17 +37,63 @@ ROOT = Path(__file__).resolve().parents[1]
 PATHS = ("reference", "fused")
 
 
-def build_mapper(args, cfg: SlamConfig) -> tuple[Mapper, object]:
-    """A mapper over ``--keyframes`` keyframes (every ``--keyframe-every`` frames) of the room."""
+def open_scene(args):
+    """The synthetic room's sequence (generated once under ``--work``)."""
     width, height = (int(v) for v in args.size.lower().split("x"))
     n_frames = args.keyframes * args.keyframe_every
     scene_dir = Path(args.work) / f"scene_s{args.seed}_{n_frames}_{width}x{height}"
     if not (scene_dir / "scene.yaml").is_file():
         generate_scene(scene_dir, seed=args.seed, n_frames=n_frames, width=width, height=height)
-    seq = open_sequence(scene_dir, kind="synthetic")
+    return open_sequence(scene_dir, kind="synthetic")
+
+
+def new_mapper(cfg: SlamConfig, seq) -> Mapper:
+    """An empty mapper over the room's box padded by 0.5 m."""
     cfg.semantic.n_classes = len(seq.class_names)
     room = seq.room_bounds
-    mapper = Mapper(cfg, seq.intrinsics, len(seq.class_names), bounds=np.stack([room[0] - 0.5, room[1] + 0.5]))
+    return Mapper(cfg, seq.intrinsics, len(seq.class_names), bounds=np.stack([room[0] - 0.5, room[1] + 0.5]))
+
+
+def first_map(args, cfg: SlamConfig) -> dict[str, object]:
+    """Time to the first usable map: the first keyframe's iterations run in steps; after each
+    the tracker (default "sdf" mode, started at the keyframe's pose) tracks frame
+    ``--keyframe-every``; usable = its residual under the tracker's lost threshold
+    (``max_surface_residual`` truncations) and the pose within 1 cm of the ground truth."""
+    from nis_slam_core.tracking import Tracker
+
+    seq = open_scene(args)
+    mapper = new_mapper(cfg, seq)
+    f0, f1 = seq[0], seq[args.keyframe_every]
+    mapper.add_keyframe(KeyframeInput(0, f0.color, f0.depth, f0.pose_gt,
+                                      Semantics2D.from_labels(f0.labels_gt, len(seq.class_names)).probs))
+    rows, spent, done = [], 0.0, 0
+    limit = Tracker.max_surface_residual * cfg.model.truncation
+    for n in (5, 10, 15, 20, 30, 40, 60, 80, 100):
+        t0 = time.perf_counter()
+        mapper.optimize(n - done, optimize_poses=False)
+        spent += time.perf_counter() - t0
+        done = n
+        tracker = Tracker(cfg, seq.intrinsics, len(seq.class_names))
+        tracker.update_map(mapper.snapshot())
+        tracker.set_pose(f0.pose_gt)
+        res = tracker.track(f1.color, f1.depth)
+        err_cm = 100.0 * float(np.linalg.norm(res.pose[:3, 3] - f1.pose_gt[:3, 3]))
+        usable = bool(res.ok and res.residual < limit and err_cm < 1.0)
+        rows.append({"iterations": n, "seconds": round(spent, 2), "residual_mm": round(1000 * res.residual, 2),
+                     "pose_error_cm": round(err_cm, 3), "usable": usable})
+        print(rows[-1])
+        if usable and len([r for r in rows if r["usable"]]) >= 2:
+            break
+    first = next((r for r in rows if r["usable"]), None)
+    return {"lost_threshold_mm": round(1000 * limit, 1), "steps": rows,
+            "usable_after_s": None if first is None else first["seconds"],
+            "usable_after_iterations": None if first is None else first["iterations"]}
+
+
+def build_mapper(args, cfg: SlamConfig) -> tuple[Mapper, object]:
+    """A mapper over ``--keyframes`` keyframes (every ``--keyframe-every`` frames) of the room."""
+    seq = open_scene(args)
+    mapper = new_mapper(cfg, seq)
     for k in range(args.keyframes):
         f = seq[k * args.keyframe_every]
         sem = Semantics2D.from_labels(f.labels_gt, len(seq.class_names)).probs
@@ -59,7 +105,8 @@ def build_mapper(args, cfg: SlamConfig) -> tuple[Mapper, object]:
 
 def weighted_samples(mapper: Mapper) -> dict[str, float]:
     """Mean samples per ray (of M_c + M_f) whose normalised weight exceeds 1e-4 and 1e-2, and
-    those (and the weight mass) beyond the depth-guided band, over one batch of the mapper's rays."""
+    those (and the weight mass) beyond the depth-guided band, and the samples behind it (no loss
+term reaches them), over one batch of the mapper's rays."""
     cfg, cam = mapper.cfg, mapper.camera
     r = cfg.render
     with torch.no_grad():
@@ -67,14 +114,15 @@ def weighted_samples(mapper: Mapper) -> dict[str, float]:
         c2w = torch.stack(mapper.poses0)[b["kf"]]
         rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
         z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, mapper.gen,
-                          inner_range=r.surface_inner_range)
+                          inner_range=r.surface_inner_range, uniform_to_depth=r.mapping_uniform_span == "depth")
         w = render_rays(mapper.model, rays, z, r.delta, color=False, semantics=False).weights
         outside = (z - b["depth"][:, None]).abs() > r.surface_range  # beyond the depth-guided band
     return {"samples": int(w.shape[1]),
             "weight_gt_1e-4": round(float((w > 1e-4).sum(1).float().mean()), 2),
             "weight_gt_1e-2": round(float((w > 1e-2).sum(1).float().mean()), 2),
             "outside_band_weight_gt_1e-4": round(float(((w > 1e-4) & outside).sum(1).float().mean()), 3),
-            "weight_mass_outside_band": round(float((w * outside).sum(1).mean()), 4)}
+            "weight_mass_outside_band": round(float((w * outside).sum(1).mean()), 4),
+            "behind_band": round(float((z > b["depth"][:, None] + r.surface_range).sum(1).float().mean()), 2)}
 
 
 def op_counts(mapper: Mapper) -> dict[str, object]:
@@ -102,6 +150,8 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=20, help="timed iterations per path")
     p.add_argument("--block", type=int, default=5, help="iterations per interleaved block")
     p.add_argument("--ops", action="store_true", help="count the operators per iteration (torch.profiler)")
+    p.add_argument("--first-map", action="store_true",
+                   help="only measure the time to the first usable map (first keyframe, next frame tracked)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_mapping_step"))
     args = p.parse_args()
@@ -110,6 +160,12 @@ def main() -> None:
     cfg.mapping.first_frame_iterations = args.init_iterations
     torch.set_num_threads(args.threads)
     torch.manual_seed(cfg.seed)
+    if args.first_map:
+        result = {"benchmark": "mapping_first_map", "size": args.size, "threads": args.threads,
+                  "kernels": cfg.mapping.kernels, **first_map(args, cfg),
+                  "load_avg": [round(x, 2) for x in os.getloadavg()]}
+        print(json.dumps(result))
+        return
     t0 = time.perf_counter()
     mapper, _ = build_mapper(args, cfg)
     setup_s = time.perf_counter() - t0

@@ -68,6 +68,10 @@ class RenderConfig:
     near: float = 0.1  # metres
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
+    # Mapping: where the M_c stratified samples of a ray with a measured depth end: "far" (the
+    # paper's [near, far]) or "depth" ([near, depth + surface_range]: none behind the band,
+    # where no loss term reaches and a fitted map gives no weight). Tracking keeps "far".
+    mapping_uniform_span: Literal["far", "depth"] = "far"
 
 
 @dataclass

@@ -5,10 +5,10 @@ Same objective as :func:`~nis_slam_core.render.render_rays` followed by
 dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp``:
 
 - :class:`_Geometry`: sample points [N,3] -> lattice features + PE -> geometry MLP -> (SDF,
-  latent), with the backward to the hash table, the MLP weights and (for pose optimisation)
-  the points in one call;
-- ``bell_weights``: the normalised Gaussian-bell weights (no gradient needed: the backward of
-  :class:`_RenderLoss` differentiates them analytically) and the samples that weigh;
+  latent), then the normalised Gaussian-bell weights (no gradient needed: the backward of
+  :class:`_RenderLoss` differentiates them analytically) and the samples that weigh, with
+  the backward to the hash table, the MLP weights and (for pose optimisation) the points in
+  one call;
 - :class:`_RenderLoss`: composited colour and depth, the colour / depth / SDF / free-space
   terms, and their gradients w.r.t. the SDF and the decoded colours.
 
@@ -36,33 +36,42 @@ def fused_applies(model: ImplicitMap) -> bool:
 
 
 class _Geometry(torch.autograd.Function):
-    """points [N,3], table, w1, b1, w2, b2 -> (geo [N,1+latent], feats [N,L*F], pe [N,6n]);
-    pe is returned without gradient (the semantic decoder detaches it)."""
+    """(points [R*M,3], table, w1, b1, w2, b2) at sample depths z [R,M] -> (sdf [R,M]; the
+    bell weights w [R,M]; the weighing samples used [U] (flat indices, ray by ray) and
+    ray_start [R+1]; at those samples the features [U,L*F], latent [U,latent] and PE [U,6n]).
+    Only the SDF, the features and the latent carry gradients: the backward takes them at the
+    used rows alone, so no dense [R*M, ...] gradient is ever built."""
 
     @staticmethod
-    def forward(ctx, points, table, w1, b1, w2, b2, model):
+    def forward(ctx, points, table, w1, b1, w2, b2, model, z, delta, min_weight):
+        ext = load_extension()
         grid, pe = model.grid, model.pe
         lo = model.bounds[0].contiguous()
         extent = (model.bounds[1] - model.bounds[0]).contiguous()
-        geo, feats, pe_t, hr = getattr(load_extension(), f"{grid.kernel}_geometry_forward")(
+        geo, feats, pe_t, hr = getattr(ext, f"{grid.kernel}_geometry_forward")(
             points, table, grid.offsets, grid.level_scale, grid.shift, lo, extent, pe.powers, pe.phase,
             w1, b1, w2, b2)
-        ctx.save_for_backward(points, table, w1, w2, pe_t, feats, hr, extent)
+        sdf = geo[:, 0].reshape(z.shape).contiguous()
+        w, used, ray_start = ext.bell_weights(sdf, z, model.cfg.model.truncation, delta, min_weight)
+        feats_u = feats.index_select(0, used)
+        latent_u = geo.index_select(0, used)[:, 1:].contiguous()
+        pe_u = pe_t.index_select(0, used)
+        ctx.save_for_backward(points, table, w1, w2, pe_t, feats, hr, extent, used)
         ctx.model = model
-        ctx.mark_non_differentiable(pe_t)
+        ctx.mark_non_differentiable(w, used, ray_start, pe_u)
         ctx.set_materialize_grads(False)
-        return geo, feats, pe_t
+        return sdf, w, used, ray_start, feats_u, latent_u, pe_u
 
     @staticmethod
-    def backward(ctx, g_geo, g_feats, _g_pe):
-        points, table, w1, w2, pe_t, feats, hr, extent = ctx.saved_tensors
+    def backward(ctx, g_sdf, _g_w, _g_used, _g_rs, g_feats_u, g_latent_u, _g_pe):
+        points, table, w1, w2, pe_t, feats, hr, extent, used = ctx.saved_tensors
         grid, pe = ctx.model.grid, ctx.model.pe
-        if g_geo is None:
-            g_geo = torch.zeros(points.shape[0], w2.shape[0])
+        g_sdf = points.new_zeros(points.shape[0]) if g_sdf is None else g_sdf.contiguous()
         g_x, g_table, g_w1, g_b1, g_w2, g_b2 = getattr(load_extension(), f"{grid.kernel}_geometry_backward")(
-            g_geo.contiguous(), None if g_feats is None else g_feats.contiguous(), points, table, grid.offsets,
-            grid.level_scale, grid.shift, extent, pe.powers, w1, w2, pe_t, feats, hr, ctx.needs_input_grad[0])
-        return g_x, g_table, g_w1, g_b1, g_w2, g_b2, None
+            g_sdf, used, None if g_latent_u is None else g_latent_u.contiguous(),
+            None if g_feats_u is None else g_feats_u.contiguous(), points, table, grid.offsets, grid.level_scale,
+            grid.shift, extent, pe.powers, w1, w2, pe_t, feats, hr, ctx.needs_input_grad[0])
+        return g_x, g_table, g_w1, g_b1, g_w2, g_b2, None, None, None, None
 
 
 class _RenderLoss(torch.autograd.Function):
@@ -115,12 +124,9 @@ def fused_mapping_loss(
     z = z.contiguous()
     points = (rays.origins[:, None, :] + z[..., None] * rays.directions[:, None, :]).reshape(-1, 3).contiguous()
     lin1, lin2 = model.geo[0], model.geo[2]
-    geo, feats, pe = _Geometry.apply(points, model.grid.table, lin1.weight, lin1.bias, lin2.weight, lin2.bias, model)
-    sdf = geo[:, 0].reshape(r, m).contiguous()
-    latent = geo[:, 1:]
-    ext = load_extension()
-    w, used, ray_start = ext.bell_weights(sdf.detach(), z, trunc, delta, min_weight)
-    rgb_used = model.decode_color(feats.index_select(0, used), latent.index_select(0, used)).contiguous()
+    sdf, w, used, ray_start, feats_u, latent_u, pe_u = _Geometry.apply(
+        points, model.grid.table, lin1.weight, lin1.bias, lin2.weight, lin2.bias, model, z, delta, min_weight)
+    rgb_used = model.decode_color(feats_u, latent_u).contiguous()
     scale = None if sdf_scale is None else sdf_scale.contiguous()
     terms, _, _ = _RenderLoss.apply(sdf, rgb_used, z, w, used, ray_start, color.contiguous(), depth.contiguous(),
                                     scale, trunc, delta)
@@ -128,7 +134,7 @@ def fused_mapping_loss(
     zero = depth.new_zeros(())
     l_sem = zero
     if cfg.semantic > 0 and sem_target is not None:
-        probs = torch.softmax(model.decode_semantics(pe.index_select(0, used), latent.index_select(0, used)), dim=-1)
+        probs = torch.softmax(model.decode_semantics(pe_u, latent_u), dim=-1)
         ray_of = torch.div(used, m, rounding_mode="floor")
         sem = probs.new_zeros(r, probs.shape[1]).index_add_(0, ray_of, w.reshape(-1)[used, None] * probs)
         l_sem = semantic_loss(sem, sem_target, sem_fused, cfg.fusion_alpha, sem_valid)

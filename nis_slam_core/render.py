@@ -57,6 +57,7 @@ def sample_depths(
     generator: torch.Generator | None = None,
     perturb: bool = True,
     inner_range: float = 0.0,
+    uniform_to_depth: bool = False,
 ) -> torch.Tensor:
     """Depth-guided sample depths [R, M_c + M_f], sorted, in metres.
 
@@ -64,15 +65,22 @@ def sample_depths(
     samples spread uniformly over [near, far] too. ``inner_range`` > 0 (metres) draws the
     first half of the M_f samples from ``depth +- inner_range`` instead of
     ``depth +- surface_range``: denser near the surface, the band still covered.
+    ``uniform_to_depth``: the M_c stratified samples of rays with a depth span [near,
+    min(far, depth + surface_range)] instead of [near, far]: none lands behind the band,
+    where no loss term reaches and a fitted map gives no rendering weight.
     """
     r = depth.shape[0]
     dev = depth.device
+    valid = depth > 0
     bins = torch.linspace(0.0, 1.0, n_uniform + 1, device=dev)[:-1]
     jitter = torch.rand(r, n_uniform, device=dev, generator=generator) if perturb else torch.full((r, n_uniform), 0.5, device=dev)
-    z_uniform = near + (far - near) * (bins + jitter / n_uniform)
+    if uniform_to_depth:
+        end = torch.where(valid, (depth + surface_range).clamp(min=near, max=far), torch.full_like(depth, far))
+        z_uniform = near + (end - near)[:, None] * (bins + jitter / n_uniform)
+    else:
+        z_uniform = near + (far - near) * (bins + jitter / n_uniform)
     if n_surface == 0:
         return z_uniform
-    valid = depth > 0
     t = torch.rand(r, n_surface, device=dev, generator=generator) if perturb else torch.linspace(0, 1, n_surface, device=dev).expand(r, -1)
     half = torch.full((n_surface,), float(surface_range), device=dev)
     if inner_range > 0:

@@ -186,7 +186,8 @@ std::vector<at::Tensor> geometry_forward_py(const at::Tensor& x, const at::Tenso
 }
 
 template <BackwardFn fn>
-std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_geo,
+std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_sdf, const at::Tensor& used,
+                                             const c10::optional<at::Tensor>& g_latent_opt,
                                              const c10::optional<at::Tensor>& g_feats_opt,
                                              const at::Tensor& x, const at::Tensor& table,
                                              const at::Tensor& offsets, const at::Tensor& scale,
@@ -197,13 +198,25 @@ std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_geo,
                                              bool need_x) {
   const nis_enc::Problem p = make_problem(x, table, offsets, scale, shift);
   check_mlp(p, powers, w1, w2);
+  const at::Tensor g_latent = g_latent_opt.has_value() ? *g_latent_opt : at::Tensor();
   const at::Tensor g_feats = g_feats_opt.has_value() ? *g_feats_opt : at::Tensor();
-  const int64_t N = x.size(0), LF = (int64_t)p.n_levels * p.n_features;
-  check_f32_cpu(g_geo, "g_geo");
-  TORCH_CHECK(g_geo.dim() == 2 && g_geo.size(0) == N && g_geo.size(1) == w2.size(0), "g_geo must be [N,O]");
+  const int64_t N = x.size(0), LF = (int64_t)p.n_levels * p.n_features, O = w2.size(0);
+  check_f32_cpu(g_sdf, "g_sdf");
+  TORCH_CHECK(g_sdf.numel() == N, "g_sdf must have N elements");
+  TORCH_CHECK(used.device().is_cpu() && used.scalar_type() == at::kLong && used.is_contiguous() && used.dim() == 1,
+              "used must be a contiguous int64 CPU vector");
+  const int64_t U = used.size(0);
+  const int64_t* up = used.data_ptr<int64_t>();
+  for (int64_t k = 0; k < U; ++k) TORCH_CHECK(up[k] >= 0 && up[k] < N, "used entries must index the points");
+  if (g_latent.defined()) {
+    check_f32_cpu(g_latent, "g_latent_used");
+    TORCH_CHECK(g_latent.dim() == 2 && g_latent.size(0) == U && g_latent.size(1) == O - 1,
+                "g_latent_used must be [U,O-1]");
+  }
   if (g_feats.defined()) {
-    check_f32_cpu(g_feats, "g_feats");
-    TORCH_CHECK(g_feats.dim() == 2 && g_feats.size(0) == N && g_feats.size(1) == LF, "g_feats must be [N,L*F]");
+    check_f32_cpu(g_feats, "g_feats_used");
+    TORCH_CHECK(g_feats.dim() == 2 && g_feats.size(0) == U && g_feats.size(1) == LF,
+                "g_feats_used must be [U,L*F]");
   }
   check_f32_cpu(pe, "pe");
   check_f32_cpu(feats, "feats");
@@ -212,8 +225,8 @@ std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_geo,
   TORCH_CHECK(feats.dim() == 2 && feats.size(0) == N && feats.size(1) == LF, "feats must be [N,L*F]");
   TORCH_CHECK(hr.dim() == 2 && hr.size(0) == N && hr.size(1) == w1.size(0), "hr must be [N,H]");
   pybind11::gil_scoped_release no_gil;
-  return nis_enc::geometry_backward(p, fn, g_geo, g_feats, extent, powers, w1, w2, pe, feats, hr,
-                                    need_x);
+  return nis_enc::geometry_backward(p, fn, g_sdf, used, g_latent, g_feats, extent, powers, w1, w2, pe,
+                                    feats, hr, need_x);
 }
 
 void check_rays(const at::Tensor& sdf, const at::Tensor& z) {
@@ -331,8 +344,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("hashgrid_geometry_forward", &geometry_forward_py<nis_enc::hashgrid_forward>,
         "as permutohedral_geometry_forward");
   m.def("permutohedral_geometry_backward", &geometry_backward_py<nis_enc::permutohedral_backward>,
-        "g_geo, g_feats or None, x, table, offsets, scale, shift, extent, powers, w1, w2, pe, "
-        "feats, relu(h), need_x -> [g_x or None, g_table, g_w1, g_b1, g_w2, g_b2]");
+        "g_sdf [N], used [U], g_latent_used [U,O-1] or None, g_feats_used [U,L*F] or None, x, "
+        "table, offsets, scale, shift, extent, powers, w1, w2, pe, feats, relu(h), need_x -> "
+        "[g_x or None, g_table, g_w1, g_b1, g_w2, g_b2]");
   m.def("hashgrid_geometry_backward", &geometry_backward_py<nis_enc::hashgrid_backward>,
         "as permutohedral_geometry_backward");
   m.def("bell_weights", &bell_weights_py,

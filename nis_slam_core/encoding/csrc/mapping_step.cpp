@@ -65,13 +65,30 @@ std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, co
 }
 
 std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
-                                          const at::Tensor& g_geo, const at::Tensor& g_feats,
+                                          const at::Tensor& g_sdf, const at::Tensor& used,
+                                          const at::Tensor& g_latent_used,
+                                          const at::Tensor& g_feats_used,
                                           const at::Tensor& extent, const at::Tensor& powers,
                                           const at::Tensor& w1, const at::Tensor& w2,
                                           const at::Tensor& pe, const at::Tensor& feats,
                                           const at::Tensor& hr, bool need_x) {
   const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
-  const int64_t C = powers.size(0), P = 3 * C, H = w1.size(0);
+  const int64_t C = powers.size(0), P = 3 * C, H = w1.size(0), O = w2.size(0);
+  const int64_t U = used.size(0);
+  const int64_t* up = used.data_ptr<int64_t>();
+  // g_geo [N,O]: the SDF column everywhere, the latent columns at the used rows.
+  at::Tensor g_geo = at::zeros({N, O}, g_sdf.options());
+  {
+    float* gg = g_geo.data_ptr<float>();
+    const float* gs = g_sdf.data_ptr<float>();
+    for (int64_t n = 0; n < N; ++n) gg[n * O] = gs[n];
+    if (g_latent_used.defined()) {
+      const float* gl = g_latent_used.data_ptr<float>();
+      for (int64_t k = 0; k < U; ++k) {
+        for (int64_t j = 1; j < O; ++j) gg[up[k] * O + j] = gl[k * (O - 1) + j - 1];
+      }
+    }
+  }
   at::Tensor g_w2 = at::mm(g_geo.t(), hr);
   at::Tensor g_b2 = g_geo.sum(0);
   at::Tensor g_h = at::mm(g_geo, w2);  // [N,H], then through the ReLU
@@ -87,9 +104,15 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
   at::Tensor g_w1 = at::cat({at::mm(g_ht, pe), at::mm(g_ht, feats)}, 1);
   at::Tensor g_b1 = g_h.sum(0);
   at::Tensor g_in = at::mm(g_h, w1.narrow(1, P, LF));  // [N,LF]: d loss / d features
-  if (g_feats.defined()) g_in.add_(g_feats);
-  at::Tensor g_table = at::zeros({(int64_t)p.offsets[p.n_levels], p.n_features}, g_geo.options());
-  at::Tensor g_x = need_x ? at::empty({N, 3}, g_geo.options()) : at::Tensor();
+  if (g_feats_used.defined()) {
+    float* gi = g_in.data_ptr<float>();
+    const float* gf = g_feats_used.data_ptr<float>();
+    for (int64_t k = 0; k < U; ++k) {
+      for (int64_t j = 0; j < LF; ++j) gi[up[k] * LF + j] += gf[k * LF + j];
+    }
+  }
+  at::Tensor g_table = at::zeros({(int64_t)p.offsets[p.n_levels], p.n_features}, g_sdf.options());
+  at::Tensor g_x = need_x ? at::empty({N, 3}, g_sdf.options()) : at::Tensor();
   backward(p, g_in.data_ptr<float>(), LF, g_table.data_ptr<float>(),
            need_x ? g_x.data_ptr<float>() : nullptr);
   if (need_x) {

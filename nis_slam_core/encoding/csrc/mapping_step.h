@@ -20,10 +20,13 @@ std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, co
                                          const at::Tensor& w1, const at::Tensor& b1,
                                          const at::Tensor& w2, const at::Tensor& b2);
 
-// Its backward from g_geo [N,O] and g_feats [N,L*F] (undefined: none) -> {g_x [N,3] (undefined
-// unless need_x), g_table [R,F], g_w1, g_b1, g_w2, g_b2}.
+// Its backward from the gradients of the SDF g_sdf [N] and of the latent and the features at
+// the used rows used [U] int64 (g_latent_used [U,O-1], g_feats_used [U,L*F]; undefined: none)
+// -> {g_x [N,3] (undefined unless need_x), g_table [R,F], g_w1, g_b1, g_w2, g_b2}.
 std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
-                                          const at::Tensor& g_geo, const at::Tensor& g_feats,
+                                          const at::Tensor& g_sdf, const at::Tensor& used,
+                                          const at::Tensor& g_latent_used,
+                                          const at::Tensor& g_feats_used,
                                           const at::Tensor& extent, const at::Tensor& powers,
                                           const at::Tensor& w1, const at::Tensor& w2,
                                           const at::Tensor& pe, const at::Tensor& feats,
