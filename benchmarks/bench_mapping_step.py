@@ -56,14 +56,14 @@ def new_mapper(cfg: SlamConfig, seq) -> Mapper:
 
 def first_map(args, cfg: SlamConfig) -> dict[str, object]:
     """Time to the first usable map: the first keyframe's iterations run in steps; after each
-    the tracker (default "sdf" mode, started at the keyframe's pose) tracks frame
-    ``--keyframe-every``; usable = its residual under the tracker's lost threshold
-    (``max_surface_residual`` truncations) and the pose within 1 cm of the ground truth."""
+    the tracker (default "sdf" mode, started at the keyframe's pose) tracks the next frame;
+    usable = tracked (ok), its residual under the tracker's lost threshold
+    (``max_surface_residual`` truncations) and its pose within 1 cm of the ground truth."""
     from nis_slam_core.tracking import Tracker
 
     seq = open_scene(args)
     mapper = new_mapper(cfg, seq)
-    f0, f1 = seq[0], seq[args.keyframe_every]
+    f0, f1 = seq[0], seq[1]
     mapper.add_keyframe(KeyframeInput(0, f0.color, f0.depth, f0.pose_gt,
                                       Semantics2D.from_labels(f0.labels_gt, len(seq.class_names)).probs))
     rows, spent, done = [], 0.0, 0
@@ -80,7 +80,7 @@ def first_map(args, cfg: SlamConfig) -> dict[str, object]:
         err_cm = 100.0 * float(np.linalg.norm(res.pose[:3, 3] - f1.pose_gt[:3, 3]))
         usable = bool(res.ok and res.residual < limit and err_cm < 1.0)
         rows.append({"iterations": n, "seconds": round(spent, 2), "residual_mm": round(1000 * res.residual, 2),
-                     "pose_error_cm": round(err_cm, 3), "usable": usable})
+                     "pose_error_cm": round(err_cm, 3), "ok": bool(res.ok), "usable": usable})
         print(rows[-1])
         if usable and len([r for r in rows if r["usable"]]) >= 2:
             break
@@ -113,7 +113,7 @@ term reaches them), over one batch of the mapper's rays."""
         b = mapper._batch(cfg.mapping.rays)
         c2w = torch.stack(mapper.poses0)[b["kf"]]
         rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
-        z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, mapper.gen,
+        z = sample_depths(b["depth"], r.mapping_n_uniform, r.n_surface, r.near, r.far, r.surface_range, mapper.gen,
                           inner_range=r.surface_inner_range, uniform_to_depth=r.mapping_uniform_span == "depth")
         w = render_rays(mapper.model, rays, z, r.delta, color=False, semantics=False).weights
         outside = (z - b["depth"][:, None]).abs() > r.surface_range  # beyond the depth-guided band
@@ -192,7 +192,7 @@ def main() -> None:
         print(f"{k:>9}: {total[k]:7.1f} ms/iteration  " + "  ".join(f"{s} {v:.1f}" for s, v in ms[k].items()))
     result = {
         "benchmark": "mapping_step", "size": args.size, "rays": cfg.mapping.rays, "threads": args.threads,
-        "samples_per_ray": cfg.render.n_uniform + cfg.render.n_surface,
+        "samples_per_ray": cfg.render.mapping_n_uniform + cfg.render.n_surface,
         "ms_per_iteration": total, "stages_ms": ms,
         "speedup": round(total["reference"] / total["fused"], 2),
         "weighted": weighted_samples(mapper),

@@ -52,7 +52,7 @@ class ModelConfig:
 class RenderConfig:
     """SDF volume rendering (paper Sec. SDF-based Volume Rendering)."""
 
-    n_uniform: int = 32  # M_c samples between near and far
+    n_uniform: int = 32  # M_c samples between near and far (tracking's "render" modes; mapping: below)
     n_surface: int = 11  # M_f samples around the measured depth
     # metres: half-width of the near-surface sample interval (the paper gives none). Samples
     # out to one truncation (0.05) reach where single-ray targets overstate the distance most
@@ -68,10 +68,17 @@ class RenderConfig:
     near: float = 0.1  # metres
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
-    # Mapping: where the M_c stratified samples of a ray with a measured depth end: "far" (the
-    # paper's [near, far]) or "depth" ([near, depth + surface_range]: none behind the band,
-    # where no loss term reaches and a fitted map gives no weight). Tracking keeps "far".
-    mapping_uniform_span: Literal["far", "depth"] = "far"
+    # Mapping rays: M_c and where their stratified samples end for a ray with a measured depth:
+    # "far" (the paper's [near, far]) or "depth" ([near, depth + surface_range]). With 32 over
+    # [near, far] a fitted map gives weight (> 1e-4) to 6.6 of the 43 samples per ray, 0.01 of
+    # them outside the depth-guided band, and 12.6 lie behind the band, where no loss term
+    # reaches (bench_mapping_step.py, 640x480, far 5). 16 up to the depth keep the density in
+    # front of a surface 2.5 m away and drop those: 27 samples instead of 43, and mesh Acc /
+    # Comp / ratio 1.139 / 1.204 cm / 99.10 % vs 1.117 / 1.188 / 99.03 (fused kernels) and
+    # 1.179 / 1.213 / 99.01 (reference path) with 32 over [near, far] (bench_mapping.py, 100
+    # frames 320x240, 20 iterations, 100 first, far 8).
+    mapping_n_uniform: int = 16
+    mapping_uniform_span: Literal["far", "depth"] = "depth"
 
 
 @dataclass

@@ -310,7 +310,7 @@ class Mapper:
             with stage("sample"):
                 c2w = se3_exp(delta[b["kf"]]) @ poses0[b["kf"]]
                 rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
-                z = sample_depths(b["depth"], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
+                z = sample_depths(b["depth"], r.mapping_n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
                                   inner_range=r.surface_inner_range,
                                   uniform_to_depth=r.mapping_uniform_span == "depth")
             has_sem = bool(b["has_sem"].any())
