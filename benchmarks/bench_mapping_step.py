@@ -2,8 +2,10 @@
 
 Maps a few keyframes of a synthetic room (GT poses) at the default config, then times
 ``Mapper.optimize`` iterations with ``mapping.kernels`` = reference and fused alternately on the
-same map (blocks of iterations interleaved, so load drift on a shared machine hits both), with
-the mapper's stage clock (batch, sample, smoothness, forward, backward, step). ``--ops`` adds a
+same map (blocks of iterations interleaved, so load drift on a shared machine hits both; also
+the reference path at the former sampling, 32 stratified samples over [near, far]), with
+the mapper's stage clock (batch, sample, smoothness, forward, backward, step) and the process
+CPU time per iteration (all threads; less distorted than wall time on a shared machine). ``--ops`` adds a
 torch.profiler count of the operators one iteration of each path runs. Also reports how many of
 the samples per ray carry weight (> 1e-4, the decoders' cut; and > 1e-2). Last line: one JSON
 object.
@@ -35,6 +37,9 @@ from nis_slam_core.synthetic import generate_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = ("reference", "fused")
+# The mapping rays' stratified samples before render.mapping_n_uniform / mapping_uniform_span:
+# 32 over [near, far] (43 per ray), run on the reference path as the baseline.
+BASELINE = "reference_paper_samples"
 
 
 def open_scene(args):
@@ -149,6 +154,8 @@ def main() -> None:
     p.add_argument("--fit-iterations", type=int, default=20, help="iterations after each later keyframe")
     p.add_argument("--iterations", type=int, default=20, help="timed iterations per path")
     p.add_argument("--block", type=int, default=5, help="iterations per interleaved block")
+    p.add_argument("--no-baseline", dest="baseline", action="store_false",
+                   help="skip the reference path at the former 43 samples per ray")
     p.add_argument("--ops", action="store_true", help="count the operators per iteration (torch.profiler)")
     p.add_argument("--first-map", action="store_true",
                    help="only measure the time to the first usable map (first keyframe, next frame tracked)")
@@ -173,29 +180,47 @@ def main() -> None:
     if not mapper.uses_fused_kernels():
         raise SystemExit("the fused kernels do not apply (build them: python -m nis_slam_core.encoding._build)")
 
-    clocks = {k: StageClock() for k in PATHS}
-    for k in PATHS:  # warm-up
-        mapper.cfg.mapping.kernels = k
+    r = mapper.cfg.render
+    own = (r.mapping_n_uniform, r.mapping_uniform_span)
+    runs = (BASELINE, *PATHS) if args.baseline else PATHS
+
+    def use(run: str) -> None:
+        mapper.cfg.mapping.kernels = "reference" if run == BASELINE else run
+        r.mapping_n_uniform, r.mapping_uniform_span = (32, "far") if run == BASELINE else own
+
+    clocks = {k: StageClock() for k in runs}
+    for k in runs:  # warm-up
+        use(k)
         mapper.optimize(2)
+    cpu = {k: 0.0 for k in runs}  # process CPU seconds (all threads): less hit by a shared machine
     done = 0
     while done < args.iterations:
         n = min(args.block, args.iterations - done)
-        for k in PATHS:
-            mapper.cfg.mapping.kernels = k
+        for k in runs:
+            use(k)
             mapper.clock = clocks[k]
+            c0 = time.process_time()
             mapper.optimize(n)
+            cpu[k] += time.process_time() - c0
         done += n
     mapper.clock = None
+    use(BASELINE)
+    weighted_paper = weighted_samples(mapper)
+    use("fused")
     ms = {k: {s: round(1000.0 * v / c.iterations, 2) for s, v in c.seconds.items()} for k, c in clocks.items()}
     total = {k: round(sum(v.values()), 2) for k, v in ms.items()}
-    for k in PATHS:
-        print(f"{k:>9}: {total[k]:7.1f} ms/iteration  " + "  ".join(f"{s} {v:.1f}" for s, v in ms[k].items()))
+    for k in runs:
+        print(f"{k:>23}: {total[k]:7.1f} ms/iteration  " + "  ".join(f"{s} {v:.1f}" for s, v in ms[k].items()))
     result = {
         "benchmark": "mapping_step", "size": args.size, "rays": cfg.mapping.rays, "threads": args.threads,
         "samples_per_ray": cfg.render.mapping_n_uniform + cfg.render.n_surface,
         "ms_per_iteration": total, "stages_ms": ms,
         "speedup": round(total["reference"] / total["fused"], 2),
-        "weighted": weighted_samples(mapper),
+        "cpu_ms_per_iteration": {k: round(1000.0 * cpu[k] / args.iterations, 2) for k in runs},
+        "cpu_speedup": round(cpu["reference"] / cpu["fused"], 2),
+        **({"speedup_vs_baseline": round(total[BASELINE] / total["fused"], 2),
+            "cpu_speedup_vs_baseline": round(cpu[BASELINE] / cpu["fused"], 2)} if args.baseline else {}),
+        "weighted": weighted_samples(mapper), "weighted_paper_samples": weighted_paper,
         "iterations": args.iterations, "setup_s": round(setup_s, 1),
         "load_avg": [round(x, 2) for x in os.getloadavg()],
     }
