@@ -35,6 +35,7 @@ from nis_slam_core.config import SlamConfig
 from nis_slam_core.encoding import HashGridEncoding, PermutohedralEncoding
 from nis_slam_core.encoding._kernels import BUILD_HINT, load_extension
 from nis_slam_core.model import ImplicitMap
+from results_file import record_result
 
 ROOM_BOUNDS = torch.tensor([[-4.0, -3.5, -2.0], [4.0, 3.5, 2.0]])  # 7 x 6 x 3 m + 0.5 m margins
 
@@ -139,6 +140,7 @@ def main() -> None:
           f"{figures['map_bytes_room_uniform'] / 1e6:.2f} MB uniform")
     figures["load_average"] = round(os.getloadavg()[0], 2)
     print(json.dumps(figures))
+    record_result("encoding", figures, parser, args)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ from nis_slam_core.mesh import read_ply, semantic_colored, write_ply  # noqa: E4
 from nis_slam_core.model import save_checkpoint  # noqa: E402
 from nis_slam_core.slam import Semantics2D, Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from results_file import record_result, small_image  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,6 +104,7 @@ def main() -> None:
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
+    record_result("mapping", result, p, args, lab=small_image(width, height))
 
 
 if __name__ == "__main__":

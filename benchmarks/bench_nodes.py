@@ -68,6 +68,7 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_ros import dds  # noqa: E402
 from nis_slam_ros.bag import bag_info  # noqa: E402
 from nis_slam_ros.node_config import config_from_params_file, qos_profile  # noqa: E402
+from results_file import record_result, small_image  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("demo", ROOT / "scripts" / "demo.py")
 demo = importlib.util.module_from_spec(_spec)
@@ -510,6 +511,9 @@ def main() -> int:
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(table(result))
     print(json.dumps(result), flush=True)
+    demo_params = Path(args.params).resolve() == (ROOT / "launch_scripts" / "demo_params.yaml").resolve()
+    record_result("nodes", result, parser, args,
+                  lab=(["demo params (CPU-light mapping, deep queues)"] if demo_params else []) + small_image(args.width, args.height))
     return 0
 
 

@@ -47,6 +47,7 @@ from nis_slam_core.synthetic import generate_scene
 from nis_slam_core.synthetic.classes import CLASS_IDS
 from nis_slam_core.synthetic.generate import depth_image_rgb, label_image_rgb
 from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_view
+from results_file import record_result, small_image
 
 ROOT = Path(__file__).resolve().parents[1]
 LIGHT = {  # CPU-light mapping: fewer iterations and rays than the paper's Replica setting
@@ -225,6 +226,7 @@ def main() -> None:
         result["ar_demo"] = {"frame": frame, "at": [round(float(x), 3) for x in at], "out": args.ar_demo}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
+    record_result("render", result, p, args, lab=["CPU-light mapping config", *small_image(width, height)])
 
 
 if __name__ == "__main__":

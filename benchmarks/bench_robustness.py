@@ -44,6 +44,7 @@ from nis_slam_core.datasets import open_sequence  # noqa: E402
 from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_core.slam import Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from results_file import record_result, small_image  # noqa: E402
 
 SMALL_BUDGET = ["mapping.first_frame_iterations=100", "mapping.iterations=15", "mapping.rays=1024"]
 
@@ -132,10 +133,12 @@ def main() -> int:
     for name, r in results.items():
         print(f"{name:<14}{r['frames_fed']:>5}{r['largest_step_cm']:>9.1f}{r['poses']:>7}{r['dropped']:>9}{r['lost']:>6}{r['relocalised']:>7}"
               f"{r['ate_cm']:>9.2f}{r['max_error_cm']:>9.2f}{str(r['derailed']):>10}")
-    print(json.dumps({"scene": str(scene), "size": [a.width, a.height], "frames": a.frames, "at": a.at,
-                      "config": "configs/synthetic.yaml + " + ", ".join(SMALL_BUDGET + a.set),
-                      "machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, "
-                                 f"{cfg.threads} thread(s)", "scenarios": results}))
+    figures = {"scene": str(scene), "size": [a.width, a.height], "frames": a.frames, "at": a.at,
+               "config": "configs/synthetic.yaml + " + ", ".join(SMALL_BUDGET + a.set),
+               "machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, "
+                          f"{cfg.threads} thread(s)", "scenarios": results}
+    print(json.dumps(figures))
+    record_result("robustness", figures, p, a, lab=["small mapping budget", *small_image(a.width, a.height)])
     return 0
 
 

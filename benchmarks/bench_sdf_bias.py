@@ -40,6 +40,7 @@ from nis_slam_core.datasets.base import sanitize_depth  # noqa: E402
 from nis_slam_core.geometry import Intrinsics  # noqa: E402
 from nis_slam_core.mapping import KeyframeInput, Mapper  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from results_file import record_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUDGETS = {  # as benchmarks/bench_tracking.py
@@ -204,6 +205,7 @@ def main() -> None:
         for row in rows:
             print(f"{row['lo']:>5.2f}-{row['hi']:<6.2f} {row['n']:>8} {mm(row, 'mean_m')} {mm(row, 'median_m')}")
     print(json.dumps(result))
+    record_result("sdf_bias", result, p, args, lab=["mapping budget below the shipped configs'"] if BUDGETS[args.mapping_budget] else [])
 
 
 if __name__ == "__main__":

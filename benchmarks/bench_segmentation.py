@@ -26,6 +26,7 @@ import numpy as np
 
 from nis_slam_core.segmentation import OnnxSegmenter, SegmenterConfig, load_label_map
 from nis_slam_core.segmentation.frames import evaluate, load_scene_frames
+from results_file import record_result
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_MS_320 = 20.0
@@ -124,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     print(json.dumps(out))
+    record_result("segmentation", out, p, a)
     return 0
 
 

@@ -43,6 +43,7 @@ import yaml
 
 from nis_slam_core.cli import main as cli_main
 from nis_slam_core.synthetic import generate_scene
+from results_file import record_result, small_image
 
 ROOT = Path(__file__).resolve().parents[1]
 LIGHT = {  # CPU-light mapping, as bench_render.py; meshes are not scored here, so coarse
@@ -153,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             "seconds": round(seconds, 1),
             "load_average_1min_start": round(load_start, 2), "load_average_1min_end": round(os.getloadavg()[0], 2)}
     print(json.dumps(out))
+    record_result("semantic_slam", out, p, a, lab=["CPU-light mapping config", *small_image(width, height)])
     return 0
 
 

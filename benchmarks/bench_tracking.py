@@ -47,6 +47,7 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_core.geometry import Intrinsics  # noqa: E402
 from nis_slam_core.slam import Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from results_file import record_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = ("sdf", "sdf+render", "render")
@@ -282,6 +283,8 @@ def main() -> None:
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),  # whole process
     }
     print(json.dumps(result))
+    record_result("tracking", result, p, args,
+                  lab=["mapping budget below the shipped configs'"] if BUDGETS[args.mapping_budget] else [])
 
 
 if __name__ == "__main__":

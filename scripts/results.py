@@ -1,0 +1,572 @@
+#!/usr/bin/env python3
+"""Render docs/results.md, its plots and the README's headline table from results/*.jsonl.
+
+    .venv/bin/python scripts/results.py           # rewrite the page, its plots, the README block(s)
+    .venv/bin/python scripts/results.py --check   # exit 1 (saying what) when any of them is stale
+
+Every benchmark appends one record per run to ``results/<bench>.jsonl``
+(``benchmarks/results_file.py`` documents a record's keys). The page shows, per benchmark, the
+newest record of each configuration (``config``: the arguments that differed from the
+benchmark's defaults), standard runs ("default") before lab runs ("lab"), each with its commit,
+date, machine and load. The headline table holds one row per benchmark: its newest default
+record, or its newest lab record where it has none. It is written between the markers
+``<!-- results:begin -->`` and ``<!-- results:end -->`` of every file in ``--readme`` that has
+them (files without them are left alone). Plots are PNGs named after a digest of the figures
+they draw, so a stale plot shows as a changed page. Nothing here reads the clock: the same
+records give the same page.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BEGIN, END = "<!-- results:begin", "<!-- results:end -->"
+BLOCK_RE = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+PLOT_DIR = "results_plots"  # beside the page
+
+
+class ResultsError(ValueError):
+    """A results file that cannot be read as records."""
+
+
+@dataclass(frozen=True)
+class Machine:
+    cores: int | None
+    cpu: str
+    memory_gib: float | None
+
+    def describe(self) -> str:
+        memory = f", {self.memory_gib:g} GiB" if self.memory_gib else ""
+        return f"{self.cores} cores, {self.cpu}{memory}"
+
+
+@dataclass(frozen=True)
+class Record:
+    """One benchmark run as ``benchmarks/results_file.py`` wrote it."""
+
+    bench: str
+    config: str
+    label: str
+    lab_reasons: tuple[str, ...]
+    commit: str | None
+    uncommitted_changes: bool
+    date: str  # UTC, ISO 8601 ("2026-12-19T00:40:00Z"): sorts as text
+    machine: Machine
+    load_average: tuple[float, ...]
+    figures: dict
+    order: int  # line number in its file: breaks ties between equal dates
+
+    @property
+    def when(self) -> str:
+        return self.date.replace("T", " ").replace("Z", " UTC")
+
+    @property
+    def code(self) -> str:
+        c = (self.commit or "unknown")[:7]
+        return c + " (uncommitted changes)" if self.uncommitted_changes else c
+
+
+def parse_record(line: str, where: str, order: int) -> Record:
+    try:
+        d = json.loads(line)
+        m = d["machine"]
+        return Record(bench=str(d["bench"]), config=str(d["config"]), label=str(d["label"]),
+                      lab_reasons=tuple(d.get("lab_reasons", ())), commit=d.get("commit"),
+                      uncommitted_changes=bool(d.get("uncommitted_changes")), date=str(d["date"]),
+                      machine=Machine(m.get("cores"), str(m.get("cpu", "unknown")), m.get("memory_gib")),
+                      load_average=tuple(m.get("load_average", ())), figures=dict(d["figures"]), order=order)
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+        raise ResultsError(f"{where}: not a results record ({exc.__class__.__name__}: {exc})") from None
+
+
+def load_records(results_dir: Path) -> dict[str, list[Record]]:
+    """bench -> its records, oldest first, from every ``*.jsonl`` in ``results_dir``."""
+    out: dict[str, list[Record]] = {}
+    for path in sorted(results_dir.glob("*.jsonl")):
+        recs = []
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if line.strip():
+                rec = parse_record(line, f"{path}:{n}", n)
+                if rec.bench != path.stem:
+                    raise ResultsError(f"{path}:{n}: record of benchmark {rec.bench!r} in {path.name}")
+                recs.append(rec)
+        if recs:
+            out[path.stem] = sorted(recs, key=lambda r: (r.date, r.order))
+    return out
+
+
+def newest_per_config(records: Sequence[Record]) -> list[Record]:
+    """The newest record of each config: default runs first, then lab runs, newest first."""
+    newest: dict[str, Record] = {}
+    for r in records:  # oldest first: later ones replace earlier ones
+        newest[r.config] = r
+    newest_first = sorted(newest.values(), key=lambda r: (r.date, r.order), reverse=True)
+    return sorted(newest_first, key=lambda r: r.label != "default")  # stable: keeps newest first
+
+
+def headline_record(records: Sequence[Record]) -> Record:
+    """The newest default record, or the newest record where none is default."""
+    default = [r for r in records if r.label == "default"]
+    return (default or list(records))[-1]
+
+
+# ---- formatting -------------------------------------------------------------------------------
+
+def fmt(value: object, digits: int = 2) -> str:
+    """A figure as table text: '-' for missing, fixed decimals for floats."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def get(figures: dict, path: str) -> object:
+    """figures['a']['b'] for path 'a.b'; None where any part is missing."""
+    value: object = figures
+    for part in path.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
+def pct(value: object, digits: int = 1) -> str:
+    return "-" if value is None else f"{100 * float(value):.{digits}f}"
+
+
+def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    def cell(text: str) -> str:
+        return str(text).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(cell(h) for h in header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+# ---- per-benchmark views ----------------------------------------------------------------------
+
+Column = tuple[str, Callable[[dict], str]]
+
+
+@dataclass(frozen=True)
+class Plot:
+    """A picture of one record's figures: ``draw(figures, path)`` writes a PNG."""
+
+    title: str
+    data: Callable[[dict], object]  # what is drawn (JSON-able): names the file by its digest
+    draw: Callable[[object, Path], None]
+
+
+@dataclass(frozen=True)
+class View:
+    """How docs/results.md shows one benchmark."""
+
+    script: str
+    about: str
+    headline: Callable[[dict], str]
+    columns: Sequence[Column] = ()  # one row per record ...
+    detail: Callable[[dict], tuple[Sequence[str], list[list[str]]]] | None = None  # ... or a table per record
+    plot: Plot | None = None
+    notes: str = ""
+
+
+def c(header: str, path: str, digits: int = 2, scale: float = 1.0) -> Column:
+    def read(f: dict) -> str:
+        v = get(f, path)
+        return fmt(v * scale if isinstance(v, (int, float)) and not isinstance(v, bool) and scale != 1.0 else v,
+                   digits)
+    return header, read
+
+
+def tracking_detail(f: dict) -> tuple[list[str], list[list[str]]]:
+    modes = f.get("modes", [])
+    header = ["sequence", "frames", "Open3D ATE cm / ms"] + [f"{m} ATE cm / ms" for m in modes] + \
+        [f"{m} map ms per keyframe" for m in modes[:1]] + [f"{m} wall / duration" for m in modes[:1]]
+    rows = []
+    for name, row in f.get("sequences", {}).items():
+        cells = [name, fmt(row.get("frames")),
+                 f"{fmt(get(row, 'open3d.ate_cm'))} / {fmt(get(row, 'open3d.ms_per_frame'), 1)}"]
+        for m in modes:
+            e = row.get(m, {})
+            cells.append(f"{fmt(e.get('ate_cm'))} / {fmt(e.get('track_ms_per_frame'), 1)}"
+                         + (f" ({e['frames']} frames)" if e.get("frames") != row.get("frames") else ""))
+        if modes:
+            e = row.get(modes[0], {})
+            cells += [fmt(e.get("mapping_ms_per_keyframe"), 0), fmt(e.get("wall_over_duration"), 1)]
+        rows.append(cells)
+    return header, rows
+
+
+def tracking_headline(f: dict) -> str:
+    seqs = f.get("sequences", {})
+    mode = "sdf" if "sdf" in f.get("modes", []) else (f.get("modes") or [None])[0]
+    parts = []
+    for name, row in seqs.items():
+        e = row.get(mode, {})
+        parts.append(f"{name} {fmt(e.get('ate_cm'))} cm / {fmt(e.get('track_ms_per_frame'), 1)} ms "
+                     f"(Open3D {fmt(get(row, 'open3d.ate_cm'))} / {fmt(get(row, 'open3d.ms_per_frame'), 1)})")
+    return f"ATE / tracking per frame, {mode}: " + "; ".join(parts)
+
+
+def tracking_plot_data(f: dict) -> dict:
+    modes = [m for m in f.get("modes", []) if m != "render"]  # 'render' runs fewer frames: not comparable
+    return {name: {"open3d": [get(row, "open3d.ate_cm"), get(row, "open3d.ms_per_frame")]}
+            | {m: [get(row, f"{m}.ate_cm"), get(row, f"{m}.track_ms_per_frame")] for m in modes}
+            for name, row in f.get("sequences", {}).items()}
+
+
+def draw_tracking(data: dict, path: Path) -> None:
+    plt = _pyplot()
+    names = list(data)
+    methods = list(next(iter(data.values()))) if data else []
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    width = 0.8 / max(len(methods), 1)
+    for k, (ax, what) in enumerate(zip(axes, ("ATE RMSE (cm)", "tracking ms per frame"))):
+        for j, m in enumerate(methods):
+            ys = [data[n][m][k] or 0.0 for n in names]
+            ax.bar([i + j * width for i in range(len(names))], ys, width, label=m)
+        ax.set_xticks([i + width * (len(methods) - 1) / 2 for i in range(len(names))], names, rotation=20,
+                      ha="right", fontsize=8)
+        ax.set_ylabel(what)
+    axes[0].legend(fontsize=8)
+    _save(fig, path)
+
+
+def robustness_detail(f: dict) -> tuple[list[str], list[list[str]]]:
+    header = ["scenario", "frames fed", "dropped", "lost", "re-localised", "ATE cm", "largest error cm", "derailed"]
+    rows = [[name, fmt(s.get("frames_fed")), fmt(s.get("dropped")), fmt(s.get("lost")), fmt(s.get("relocalised")),
+             fmt(s.get("ate_cm")), fmt(s.get("max_error_cm")), fmt(s.get("derailed"))]
+            for name, s in f.get("scenarios", {}).items()]
+    return header, rows
+
+
+def robustness_headline(f: dict) -> str:
+    s = f.get("scenarios", {})
+    derailed = [n for n, v in s.items() if v.get("derailed")]
+    worst = max(s.items(), key=lambda kv: kv[1].get("ate_cm") or 0.0, default=(None, {}))
+    return (f"ATE {fmt(get(s, 'baseline.ate_cm'))} cm on every frame; worst scenario {worst[0]} "
+            f"{fmt(worst[1].get('ate_cm'))} cm; derailed: {', '.join(derailed) or 'none'}")
+
+
+SEMANTIC_ROWS = (("2d", "2-D input"), ("3d_no_fusion", "3-D field, no fusion"), ("3d_fusion", "3-D field, fusion"),
+                 ("3d_uniform_weights", "3-D field, fusion, uniform weights"),
+                 ("3d_gt_labels", "3-D field from ground-truth labels"))
+
+
+def semantic_detail(f: dict) -> tuple[list[str], list[list[str]]]:
+    header = ["labels", "mIoU %", "pixel accuracy %", "mean class accuracy %", "fwIoU %"]
+    rows = [[label, pct(f.get(f"miou_{k}")), pct(f.get(f"acc_{k}")), pct(f.get(f"class_acc_{k}")),
+             pct(f.get(f"fwiou_{k}"))] for k, label in SEMANTIC_ROWS]
+    return header, rows
+
+
+def draw_semantic(data: dict, path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    labels = [label for _, label in SEMANTIC_ROWS]
+    ax.barh(labels[::-1], [100 * (data[k] or 0.0) for k, _ in SEMANTIC_ROWS][::-1], color="tab:blue")
+    ax.set_xlabel("mIoU (%)")
+    ax.tick_params(axis="y", labelsize=8)
+    _save(fig, path)
+
+
+def nodes_headline(f: dict) -> str:
+    return (f"{fmt(f.get('poses_out'))} poses for {fmt(f.get('frames_in'))} frames; ATE nodes "
+            f"{fmt(f.get('ate_nodes_cm'))} vs offline {fmt(f.get('ate_offline_cm'))} cm (ratio "
+            f"{fmt(f.get('ate_ratio'))}); image-to-pose latency median {fmt(f.get('latency_ms_median'), 0)} ms")
+
+
+VIEWS: dict[str, View] = {
+    "encoding": View(
+        "bench_encoding.py",
+        "Encoding forward + backward (gradients to the table and the positions) on random points in a 4 m cube: "
+        "compiled CPU kernels vs the pure-PyTorch reference, median wall ms; map size of a 7 x 6 x 3 m room.",
+        lambda f: (f"permutohedral forward + backward {fmt(f.get('compiled_ms'), 1)} ms compiled vs "
+                   f"{fmt(f.get('reference_ms'), 0)} ms reference ({fmt(f.get('speedup'), 1)}x), "
+                   f"{fmt(f.get('points'))} points, {fmt(f.get('threads'))} threads"),
+        columns=[c("points", "points"), c("threads", "threads"),
+                 c("lattice compiled ms", "compiled_ms", 1), c("lattice reference ms", "reference_ms", 0),
+                 c("lattice speedup", "speedup", 1), c("lattice positions-only ms", "compiled_fwd_bwd_positions_ms", 1),
+                 c("hash grid compiled ms", "hashgrid_compiled_ms", 1),
+                 c("hash grid reference ms", "hashgrid_reference_ms", 0), c("hash grid speedup", "hashgrid_speedup", 1),
+                 c("room map MB", "map_bytes_room", 2, 1e-6), c("room map MB, uniform tables", "map_bytes_room_uniform", 2, 1e-6)]),
+    "tracking": View(
+        "bench_tracking.py",
+        "Full SLAM per tracking mode vs Open3D's RGB-D odometry on the same frames: ATE RMSE (cm, after "
+        "Horn alignment) and tracking ms per frame, mapping ms per keyframe, whole run over the sequence's duration.",
+        tracking_headline, detail=tracking_detail,
+        plot=Plot("ATE and tracking time per sequence", tracking_plot_data, draw_tracking)),
+    "mapping": View(
+        "bench_mapping.py",
+        "Mapping a synthetic room with ground-truth poses: mesh Accuracy / Completion (cm) / Completion ratio (%) "
+        "after frustum and occlusion culling, map size, time, peak RSS.",
+        lambda f: (f"Accuracy {fmt(f.get('accuracy_cm'))} cm, Completion {fmt(f.get('completion_cm'))} cm, "
+                   f"ratio {fmt(f.get('completion_ratio_percent'))} % ({fmt(f.get('frames'))} frames, "
+                   f"{fmt(f.get('size'))}); map {fmt((f.get('map_bytes') or 0) / 1e6)} MB"),
+        columns=[c("frames", "frames"), c("size", "size"), c("keyframes", "keyframes"),
+                 c("Accuracy cm", "accuracy_cm"), c("Completion cm", "completion_cm"),
+                 c("Completion ratio %", "completion_ratio_percent"), c("map MB", "map_bytes", 2, 1e-6),
+                 c("ms per keyframe", "ms_per_keyframe", 0), c("mesh s", "mesh_s", 1),
+                 c("peak RSS MiB", "peak_rss_mib", 0)]),
+    "render": View(
+        "bench_render.py",
+        "Novel views: held-out frames of a mapped synthetic room rendered from the map and compared with ground "
+        "truth (depth error, label accuracy, mIoU, colour PSNR), seconds per view.",
+        lambda f: (f"held-out views: depth error {fmt(f.get('depth_mae_cm'))} cm (median "
+                   f"{fmt(f.get('depth_median_cm'))}), mIoU {fmt(f.get('miou_percent'), 1)} %, PSNR "
+                   f"{fmt(f.get('color_psnr_db'), 1)} dB, {fmt(f.get('s_per_view'), 1)} s per "
+                   f"{fmt(f.get('render_size'))} view"),
+        columns=[c("frames", "frames"), c("size", "size"), c("views", "held_out_views"),
+                 c("depth MAE cm", "depth_mae_cm"), c("depth median cm", "depth_median_cm"),
+                 c("surface hit %", "surface_hit_percent"), c("label accuracy %", "label_accuracy_percent"),
+                 c("mIoU %", "miou_percent"), c("PSNR dB", "color_psnr_db"),
+                 c("s per view", "s_per_view"), c("CPU s per view", "cpu_s_per_view")]),
+    "robustness": View(
+        "bench_robustness.py",
+        "Full SLAM on a synthetic room under bad input: unusable frames, a 1-s gap, a sudden 20 cm jump.",
+        robustness_headline, detail=robustness_detail),
+    "sdf_bias": View(
+        "bench_sdf_bias.py",
+        "The learnt SDF at observed surface points after mapping with ground-truth poses (mm; 0 on exact depth): "
+        "the offset the SDF tracker aligns to.",
+        lambda f: (f"SDF at observed surface points: mean {fmt(_mm(get(f, 'all.mean_m')))} mm, median "
+                   f"{fmt(_mm(get(f, 'all.median_m')))} mm, mean |.| {fmt(_mm(get(f, 'all.mean_abs_m')))} mm"),
+        columns=[c("sequence", "sequence"), c("frames", "frames"), c("keyframes", "keyframes"),
+                 c("mean mm", "all.mean_m", 2, 1e3), c("median mm", "all.median_m", 2, 1e3),
+                 c("mean abs mm", "all.mean_abs_m", 2, 1e3), c("online mean mm", "online.mean_m", 2, 1e3),
+                 c("keyframe drift max mm", "keyframe_drift_max_m", 2, 1e3)]),
+    "segmentation": View(
+        "bench_segmentation.py",
+        "The shipped ONNX segmenter on held-out synthetic rooms: mIoU, pixel accuracy, the weakest class over "
+        "chance, and latency per frame (pre-processing, network, post-processing).",
+        lambda f: (f"held-out mIoU {fmt(f.get('miou'), 3)}, pixel accuracy {fmt(f.get('pixel_accuracy'), 3)}; "
+                   f"{fmt(f.get('latency_ms_320x240'), 1)} ms per 320x240 frame, "
+                   f"{fmt(f.get('latency_ms_640x480'), 1)} ms per 640x480 frame, {fmt(f.get('threads'))} threads"),
+        columns=[c("mIoU", "miou", 3), c("pixel accuracy", "pixel_accuracy", 3),
+                 c("weakest class / chance", "min_iou_over_chance", 1), c("ms 320x240", "latency_ms_320x240", 1),
+                 c("ms 640x480", "latency_ms_640x480", 1),
+                 c("ms 640x480, network at 640x480", "latency.640x480_network_at_640x480.median_ms", 1),
+                 c("threads", "threads"), c("model MB", "model_bytes", 1, 1e-6)]),
+    "semantic_slam": View(
+        "bench_semantic_slam.py",
+        "Semantics of full offline runs (ground-truth poses) from a noisy 2-D input: the 2-D labels against the "
+        "3-D field rendered at the same pixels, without and with multi-view fusion.",
+        lambda f: (f"mIoU {pct(f.get('miou_2d'))} % (2-D input: {f.get('input')}) -> "
+                   f"{pct(f.get('miou_3d_fusion'))} % (3-D field, fusion)"),
+        detail=semantic_detail,
+        plot=Plot("mIoU per label source", lambda f: {k: f.get(f"miou_{k}") for k, _ in SEMANTIC_ROWS}, draw_semantic)),
+    "nodes": View(
+        "bench_nodes.py",
+        "The ROS 2 node system (segmentation, tracking, mapping nodes and the bag player as separate processes) "
+        "on a bag at its recorded rate, next to `nis-slam run` on the same data and config.",
+        nodes_headline,
+        columns=[c("frames in", "frames_in"), c("poses out", "poses_out"), c("pose rate Hz", "pose_rate_hz", 1),
+                 c("latency median ms", "latency_ms_median", 0), c("latency p95 ms", "latency_ms_p95", 0),
+                 c("ATE nodes cm", "ate_nodes_cm", 3), c("ATE offline cm", "ate_offline_cm", 3),
+                 c("ratio", "ate_ratio"), c("tracking step ms", "tracking_step_ms_mean", 1),
+                 c("mapping step ms", "mapping_step_ms_mean", 0), c("segmentation ms", "segmentation_ms_mean", 1),
+                 ("seeds", lambda f: ",".join(str(s.get("seed")) for s in f.get("seeds", [])))]),
+}
+
+
+def _mm(metres: object) -> float | None:
+    return None if metres is None else 1e3 * float(metres)
+
+
+def generic_view(bench: str) -> View:
+    """A benchmark without its own view: its top-level scalar figures, one row per record."""
+    return View(f"bench_{bench}.py", "", lambda f: "see the page", columns=())
+
+
+def scalar_items(f: dict) -> list[tuple[str, str]]:
+    return [(k, fmt(v)) for k, v in f.items() if isinstance(v, (int, float, bool, str)) and len(str(v)) <= 40]
+
+
+# ---- plots ------------------------------------------------------------------------------------
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=100, format="png", metadata={"Software": None})
+    _pyplot().close(fig)
+    os.replace(tmp, path)
+
+
+def digest(data: object) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# ---- the page ---------------------------------------------------------------------------------
+
+@dataclass
+class Page:
+    """The rendered page, the plots it links (file name -> what to draw) and the headline rows."""
+
+    text: str
+    plots: dict[str, tuple[Plot, object]] = field(default_factory=dict)
+    headline: list[tuple[str, Record, str]] = field(default_factory=list)  # (bench, record, text)
+
+
+def machine_ids(records: dict[str, list[Record]]) -> dict[Machine, str]:
+    ids: dict[Machine, str] = {}
+    for r in sorted((r for rs in records.values() for r in rs), key=lambda r: (r.date, r.bench, r.order)):
+        ids.setdefault(r.machine, f"M{len(ids) + 1}")
+    return ids
+
+
+def load_text(r: Record) -> str:
+    return " / ".join(f"{v:.1f}" for v in r.load_average) or "-"
+
+
+def render_page(records: dict[str, list[Record]]) -> Page:
+    ids = machine_ids(records)
+    out = ["# Results", "",
+           "Generated by `scripts/results.py` from `results/*.jsonl`; do not edit by hand. Each benchmark in "
+           "`benchmarks/` appends a record to its results file when it finishes; `.venv/bin/python "
+           "scripts/results.py` then rewrites this page and the README's headline table "
+           "(`tests/test_results_page.py` fails while they are stale).", "",
+           "Per benchmark: the newest record of each configuration (`config`: the arguments that differed from "
+           "the benchmark's defaults). **default**: the benchmark's standard run on the shipped configuration; "
+           "**lab**: anything else (a demo config, small images, a reduced mapping budget, a short run), with "
+           "the reasons. Load: the machine's 1 / 5 / 15-minute load averages when the run ended; the "
+           "development machine is shared, so wall-clock figures at a high load are pessimistic.", "",
+           "## Machines", "", md_table(["id", "machine"], [[i, m.describe()] for m, i in ids.items()]), ""]
+    page = Page("")
+    for bench, recs in sorted(records.items()):
+        view = VIEWS.get(bench) or generic_view(bench)
+        shown = newest_per_config(recs)
+        out += [f"## {bench}", "", f"`benchmarks/{view.script}`" + (f": {view.about}" if view.about else ""), ""]
+        meta = [("config", lambda r: f"`{r.config}`"),
+                ("label", lambda r: r.label + (f" ({'; '.join(r.lab_reasons)})" if r.lab_reasons else "")),
+                ("date", lambda r: r.when), ("commit", lambda r: r.code),
+                ("machine", lambda r: ids[r.machine]), ("load", load_text)]
+        if view.detail is None:
+            columns = list(view.columns)
+            if not columns:  # generic: the union of every shown record's scalar keys
+                keys = list(dict.fromkeys(k for r in shown for k, _ in scalar_items(r.figures)))
+                columns = [(k, (lambda key: lambda f: fmt(f.get(key)))(k)) for k in keys]
+            out.append(md_table([h for h, _ in meta] + [h for h, _ in columns],
+                                [[g(r) for _, g in meta] + [g(r.figures) for _, g in columns] for r in shown]))
+            out.append("")
+        else:
+            for r in shown:
+                out += [f"### `{r.config}`", "",
+                        "; ".join(f"{h}: {g(r)}" for h, g in meta[1:]), ""]
+                header, rows = view.detail(r.figures)
+                out += [md_table(header, rows), ""]
+        if view.plot is not None:
+            r = headline_record(recs)
+            data = view.plot.data(r.figures)
+            name = f"{bench}_{digest(data)}.png"
+            page.plots[name] = (view.plot, data)
+            out += [f"![{view.plot.title}]({PLOT_DIR}/{name})", "",
+                    f"{view.plot.title}: config `{r.config}`, {r.when}, commit {r.code}.", ""]
+        older = len(recs) - len(shown)
+        if older:
+            out += [f"{older} older record(s) in `results/{bench}.jsonl`.", ""]
+        r = headline_record(recs)
+        page.headline.append((bench, r, view.headline(r.figures)))
+    page.text = "\n".join(out).rstrip() + "\n"
+    return page
+
+
+def headline_block(page: Page, records: dict[str, list[Record]], readme: Path, results_page: Path) -> str:
+    """The README's block, links relative to ``readme``'s folder."""
+    ids = machine_ids(records)
+    link = os.path.relpath(results_page, readme.parent).replace(os.sep, "/")
+    rows = [[f"[{bench}]({link}#{bench})", text,
+             f"{r.label}, {r.when[:10]}, {r.code}, {r.machine.cores} cores ({ids[r.machine]}), load {load_text(r)}"]
+            for bench, r, text in page.headline]
+    return "\n".join([BEGIN + " generated by scripts/results.py from results/*.jsonl; do not edit -->", "",
+                      md_table(["benchmark", "newest result", "run (label, date, commit, machine, load)"], rows),
+                      "", END])
+
+
+def with_block(text: str, block: str) -> str | None:
+    """``text`` with its results block replaced by ``block``; None where it has no markers."""
+    if not BLOCK_RE.search(text):
+        return None
+    return BLOCK_RE.sub(lambda _: block, text, count=1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 if anything is stale")
+    p.add_argument("--results-dir", type=Path, default=ROOT / "results")
+    p.add_argument("--page", type=Path, default=ROOT / "docs" / "results.md")
+    p.add_argument("--readme", type=Path, action="append",
+                   help="files with a results block (default: README.md and docs/README.draft.md)")
+    a = p.parse_args(argv)
+    readmes = a.readme or [ROOT / "README.md", ROOT / "docs" / "README.draft.md"]
+    try:
+        records = load_records(a.results_dir)
+    except ResultsError as exc:
+        print(f"results.py: {exc}", file=sys.stderr)
+        return 2
+    page = render_page(records)
+    plot_dir = a.page.parent / PLOT_DIR
+    stale: list[str] = []
+    if not a.page.is_file() or a.page.read_text() != page.text:
+        stale.append(str(a.page))
+    missing = [n for n in page.plots if not (plot_dir / n).is_file()]
+    stale += [str(plot_dir / n) for n in missing]
+    blocks: dict[Path, str] = {}
+    for readme in readmes:
+        if readme.is_file():
+            text = readme.read_text()
+            new = with_block(text, headline_block(page, records, readme, a.page))
+            if new is not None and new != text:
+                blocks[readme] = new
+                stale.append(str(readme))
+    if a.check:
+        if stale:
+            print("stale (run .venv/bin/python scripts/results.py): " + ", ".join(stale), file=sys.stderr)
+            return 1
+        return 0
+    a.page.parent.mkdir(parents=True, exist_ok=True)
+    _write(a.page, page.text)
+    if page.plots or plot_dir.is_dir():
+        plot_dir.mkdir(exist_ok=True)
+        for name, (plot, data) in page.plots.items():
+            if name in missing:
+                plot.draw(data, plot_dir / name)
+        for old in plot_dir.glob("*.png"):
+            if old.name not in page.plots:
+                old.unlink()
+    for readme, text in blocks.items():
+        _write(readme, text)
+    print(f"wrote {a.page} ({sum(len(r) for r in records.values())} records, {len(records)} benchmarks)"
+          + "".join(f", {r}" for r in blocks))
+    return 0
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
