@@ -11,7 +11,7 @@ benchmark's defaults), standard runs ("default") before lab runs ("lab"), each w
 date, machine and load. The headline table holds one row per benchmark: its newest default
 record, or its newest lab record where it has none. It is written between the markers
 ``<!-- results:begin -->`` and ``<!-- results:end -->`` of every file in ``--readme`` that has
-them (files without them are left alone). Plots are PNGs named after a digest of the figures
+them (files without them are left alone), its links relative to the repository root (``--link``). Plots are PNGs named after a digest of the figures
 they draw, so a stale plot shows as a changed page. Nothing here reads the clock: the same
 records give the same page.
 """
@@ -492,10 +492,9 @@ def render_page(records: dict[str, list[Record]]) -> Page:
     return page
 
 
-def headline_block(page: Page, records: dict[str, list[Record]], readme: Path, results_page: Path) -> str:
-    """The README's block, links relative to ``readme``'s folder."""
+def headline_block(page: Page, records: dict[str, list[Record]], link: str) -> str:
+    """The README's block; ``link``: the results page as the README links it."""
     ids = machine_ids(records)
-    link = os.path.relpath(results_page, readme.parent).replace(os.sep, "/")
     rows = [[f"[{bench}]({link}#{bench})", text,
              f"{r.label}, {r.when[:10]}, {r.code}, {r.machine.cores} cores ({ids[r.machine]}), load {load_text(r)}"]
             for bench, r, text in page.headline]
@@ -518,6 +517,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--page", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--readme", type=Path, action="append",
                    help="files with a results block (default: README.md and docs/README.draft.md)")
+    p.add_argument("--link", default="docs/results.md",
+                   help="the results page as the blocks link it (default: from the repository root, as README.md does)")
     a = p.parse_args(argv)
     readmes = a.readme or [ROOT / "README.md", ROOT / "docs" / "README.draft.md"]
     try:
@@ -536,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     for readme in readmes:
         if readme.is_file():
             text = readme.read_text()
-            new = with_block(text, headline_block(page, records, readme, a.page))
+            new = with_block(text, headline_block(page, records, a.link))
             if new is not None and new != text:
                 blocks[readme] = new
                 stale.append(str(readme))
