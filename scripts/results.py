@@ -130,6 +130,10 @@ def fmt(value: object, digits: int = 2) -> str:
         return "yes" if value else "no"
     if isinstance(value, float):
         return "inf" if math.isinf(value) else f"{value:.{digits}f}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(fmt(v, digits) for v in value)
+    if isinstance(value, dict):
+        return "-"  # a nested table: shown by the benchmark's own view, if at all
     return str(value)
 
 
@@ -293,13 +297,15 @@ VIEWS: dict[str, View] = {
     "encoding": View(
         "bench_encoding.py",
         "Encoding forward + backward (gradients to the table and the positions) on random points in a 4 m cube: "
-        "compiled CPU kernels vs the pure-PyTorch reference, median wall ms; map size of a 7 x 6 x 3 m room.",
+        "compiled CPU kernels vs the pure-PyTorch reference, median wall ms (CPU ms: all threads); map size of a "
+        "7 x 6 x 3 m room.",
         lambda f: (f"permutohedral forward + backward {fmt(f.get('compiled_ms'), 1)} ms compiled vs "
                    f"{fmt(f.get('reference_ms'), 0)} ms reference ({fmt(f.get('speedup'), 1)}x), "
                    f"{fmt(f.get('points'))} points, {fmt(f.get('threads'))} threads"),
         columns=[c("points", "points"), c("threads", "threads"),
                  c("lattice compiled ms", "compiled_ms", 1), c("lattice reference ms", "reference_ms", 0),
-                 c("lattice speedup", "speedup", 1), c("lattice positions-only ms", "compiled_fwd_bwd_positions_ms", 1),
+                 c("lattice speedup", "speedup", 1), c("lattice compiled CPU ms", "compiled_cpu_ms", 1),
+                 c("lattice positions-only ms", "compiled_fwd_bwd_positions_ms", 1),
                  c("hash grid compiled ms", "hashgrid_compiled_ms", 1),
                  c("hash grid reference ms", "hashgrid_reference_ms", 0), c("hash grid speedup", "hashgrid_speedup", 1),
                  c("room map MB", "map_bytes_room", 2, 1e-6), c("room map MB, uniform tables", "map_bytes_room_uniform", 2, 1e-6)]),
@@ -344,20 +350,20 @@ VIEWS: dict[str, View] = {
         "the offset the SDF tracker aligns to.",
         lambda f: (f"SDF at observed surface points: mean {fmt(_mm(get(f, 'all.mean_m')))} mm, median "
                    f"{fmt(_mm(get(f, 'all.median_m')))} mm, mean |.| {fmt(_mm(get(f, 'all.mean_abs_m')))} mm"),
-        columns=[c("sequence", "sequence"), c("frames", "frames"), c("keyframes", "keyframes"),
-                 c("mean mm", "all.mean_m", 2, 1e3), c("median mm", "all.median_m", 2, 1e3),
+        columns=[c("sequence", "sequence"), c("frames", "frames"), c("mean mm", "all.mean_m", 2, 1e3), c("median mm", "all.median_m", 2, 1e3),
                  c("mean abs mm", "all.mean_abs_m", 2, 1e3), c("online mean mm", "online.mean_m", 2, 1e3),
                  c("keyframe drift max mm", "keyframe_drift_max_m", 2, 1e3)]),
     "segmentation": View(
         "bench_segmentation.py",
         "The shipped ONNX segmenter on held-out synthetic rooms: mIoU, pixel accuracy, the weakest class over "
-        "chance, and latency per frame (pre-processing, network, post-processing).",
+        "chance, and latency per frame (pre-processing, network, post-processing; median wall ms, and CPU ms "
+        "summed over threads, which a shared machine stretches less).",
         lambda f: (f"held-out mIoU {fmt(f.get('miou'), 3)}, pixel accuracy {fmt(f.get('pixel_accuracy'), 3)}; "
                    f"{fmt(f.get('latency_ms_320x240'), 1)} ms per 320x240 frame, "
                    f"{fmt(f.get('latency_ms_640x480'), 1)} ms per 640x480 frame, {fmt(f.get('threads'))} threads"),
         columns=[c("mIoU", "miou", 3), c("pixel accuracy", "pixel_accuracy", 3),
                  c("weakest class / chance", "min_iou_over_chance", 1), c("ms 320x240", "latency_ms_320x240", 1),
-                 c("ms 640x480", "latency_ms_640x480", 1),
+                 c("CPU ms 320x240", "latency.320x240.cpu_ms", 1), c("ms 640x480", "latency_ms_640x480", 1),
                  c("ms 640x480, network at 640x480", "latency.640x480_network_at_640x480.median_ms", 1),
                  c("threads", "threads"), c("model MB", "model_bytes", 1, 1e-6)]),
     "semantic_slam": View(
@@ -388,7 +394,7 @@ def _mm(metres: object) -> float | None:
 
 def generic_view(bench: str) -> View:
     """A benchmark without its own view: its top-level scalar figures, one row per record."""
-    return View(f"bench_{bench}.py", "", lambda f: "see the page", columns=())
+    return View(f"bench_{bench}.py", "", lambda f: ", ".join(f"{k} {v}" for k, v in scalar_items(f)[:6]))
 
 
 def scalar_items(f: dict) -> list[tuple[str, str]]:
