@@ -130,7 +130,7 @@ def process_age_s() -> float | None:
 
 def append_record(path: Path, record: Mapping[str, object]) -> None:
     """Append ``record`` as one JSON line to ``path``, atomically (lock, temp file, rename)."""
-    line = json.dumps(record, sort_keys=True)
+    line = json.dumps(record)  # keys in the benchmark's order: tables follow it
     if "\n" in line:
         raise ValueError("a record must serialise to one line")
     path.parent.mkdir(parents=True, exist_ok=True)
