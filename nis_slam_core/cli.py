@@ -1,6 +1,7 @@
 """The ``nis-slam`` command line: run NIS-SLAM offline on a dataset folder, evaluate results.
 
-    nis-slam run PATH --out DIR [--dataset KIND] [--config FILE] [--intrinsics fx,fy,cx,cy]
+    nis-slam run PATH --out DIR [--overwrite] [--strict] [--dataset KIND] [--config FILE]
+                 [--intrinsics fx,fy,cx,cy | --default-intrinsics]
                  [--depth-scale S] [--max-frames N] [--gt-poses] [--no-undistort]
                  [--labels-dir DIR [--confidence-dir DIR] --classes FILE | --segmenter MODEL.onnx [--classes FILE]
                   | --noisy-labels]
@@ -11,6 +12,14 @@
     nis-slam ar CHECKPOINT --frame N --object MESH --at x,y,z [--object MESH --at x,y,z ...]
                  [--scale S ...] [--color r,g,b] [--sequence PATH [--dataset KIND]]
                  [--trajectory FILE] --out FILE.png [--tile N] [--device DEV]
+
+Exit status: 0 done; 1 the run could not produce a result (no usable frame, ``--strict`` stop,
+an output that could not be written); 2 bad arguments or input (a clear message, no
+traceback); 130 interrupted (the results so far are written). ``run`` writes into a new or
+empty ``--out`` folder (``--overwrite`` first removes a previous run's outputs there), each
+file atomically (temporary file + rename), so a crash or a full disk leaves either the
+previous complete file or none. A frame whose images cannot be read is a logged, counted drop
+(``unreadable`` in metrics.json) unless ``--strict``.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from .config import ConfigError, SlamConfig, load_config, save_config
 from .datasets import DatasetError, open_sequence, undistorted
 from .datasets.base import RGBDSequence, read_label_image
 from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
+from .fileio import atomic_path, atomic_write_text
 from .geometry import Intrinsics
 from .mesh import default_palette, read_ply, semantic_colored, write_ply
 from .model import save_checkpoint
@@ -40,6 +50,60 @@ from .slam import Semantics2D, Slam
 
 log = logging.getLogger("nis_slam")
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+RUN_OUTPUTS = ("config.yaml", "trajectory.txt", "map.npz", "mesh.ply", "semantic_mesh.ply", "metrics.json",
+               "trajectory.png", "semantic_views.png")
+"""The files ``nis-slam run`` writes into ``--out`` (what ``--overwrite`` removes first)."""
+MAX_RENDER_SIDE = 8192  # pixels per image side of ``render`` / ``ar``
+MAX_RENDER_PIXELS = 4096 * 4096  # pixels per rendered image (a float RGB image of 200 MB)
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _input_file(path: str, flag: str) -> Path:
+    """``path`` as an existing regular file, else a clear error naming ``flag``."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{flag} {p}: is a folder, expected a file")
+    if not p.is_file():
+        raise FileNotFoundError(f"{flag} {p}: no such file")
+    return p
+
+
+def _output_file(path: str, flag: str) -> Path:
+    """``path`` as a file to write: not an existing folder, in an existing folder."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{flag} {p}: is a folder, expected a file name")
+    if not p.parent.is_dir():
+        raise FileNotFoundError(f"{flag} {p}: folder {p.parent} does not exist")
+    return p
+
+
+def prepare_run_folder(path: str, overwrite: bool) -> Path:
+    """The ``run`` output folder, created: a new or empty folder; with ``overwrite``, a
+    previous run's outputs (:data:`RUN_OUTPUTS`) in it are removed first, so no old map is
+    left beside a new config. A file, or a non-empty folder without ``overwrite``, is an error."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, expected a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise ValueError(f"--out {out}: the folder is not empty; give a new folder or --overwrite "
+                             "(removes a previous run's outputs there)")
+        for name in RUN_OUTPUTS:
+            (out / name).unlink(missing_ok=True)
+        log.warning("--overwrite: removed the previous run's outputs in %s", out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def _floats(text: str, n: int, name: str) -> list[float]:
@@ -163,17 +227,23 @@ def _plot_trajectory(out: Path, est: Trajectory, gt: Trajectory | None, errors: 
         axes[1].set_ylabel("position error [cm]")
         axes[1].set_title("ATE over time")
     fig.tight_layout()
-    fig.savefig(out / "trajectory.png", dpi=110)
+    with atomic_path(out / "trajectory.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
 def open_input(args) -> RGBDSequence:
-    """The ``run`` input sequence. Distorted TUM (Freiburg 1 / 2) images are undistorted with
-    the published coefficients unless ``--no-undistort``, as the tracking node does with a
-    distorted CameraInfo: the core's camera is a pinhole (TUM fr2/desk ATE 0.85 -> 0.75 cm,
-    benchmarks/bench_tracking.py)."""
+    """The ``run`` input sequence. ``--intrinsics fx,fy,cx,cy`` are for the images' size; a TUM
+    folder naming no camera needs them, a camera file (camera.yaml / intrinsics.txt, see
+    :func:`~.datasets.base.read_camera_file`) or ``--default-intrinsics``. Distorted TUM
+    (Freiburg 1 / 2) images are undistorted with the published coefficients unless
+    ``--no-undistort``, as the tracking node does with a distorted CameraInfo: the core's
+    camera is a pinhole (TUM fr2/desk ATE 0.85 -> 0.75 cm, benchmarks/bench_tracking.py)."""
     intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
-    seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale)
+    if intr is not None and args.default_intrinsics:
+        raise ValueError("--intrinsics and --default-intrinsics exclude each other")
+    seq = open_sequence(args.path, kind=args.dataset, intrinsics=intr, depth_scale=args.depth_scale,
+                        default_intrinsics=args.default_intrinsics)
     if seq.intrinsics.has_distortion and not args.no_undistort:
         log.info("undistorting the images (distortion %s)", list(seq.intrinsics.distortion))
         seq = undistorted(seq)
@@ -183,6 +253,9 @@ def open_input(args) -> RGBDSequence:
 def cmd_run(args) -> int:
     from tqdm import tqdm
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, expected a folder")
     seq = open_input(args)
     cfg = _config_for(seq.kind, args.config)
     if args.gt_poses:
@@ -210,8 +283,7 @@ def cmd_run(args) -> int:
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_run_folder(args.out, args.overwrite)
     save_config(cfg, out / "config.yaml")
     cam: Intrinsics = seq.intrinsics
     room = getattr(seq, "room_bounds", None)  # synthetic scenes know their extent
@@ -220,15 +292,26 @@ def cmd_run(args) -> int:
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     sem_eval = _semantic_evaluation(args, seq, classes, n)
     stamps: list[float] = []
+    unreadable: list[int] = []
+    stopped: str | None = None
     t0 = time.perf_counter()
     interrupted = False
     # Ctrl-C / SIGINT ends the run with its results written, also where SIGINT came ignored (a
     # background job of a non-interactive shell inherits SIG_IGN, and Python keeps it).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         for i in tqdm(range(n), desc=f"NIS-SLAM {seq.name}", unit="frame"):
-            frame = seq[i]
-            sem, labels_2d = _frame_semantics(args, seq, frame, n_classes, segmenter)
+            try:
+                frame = seq[i]
+                sem, labels_2d = _frame_semantics(args, seq, frame, n_classes, segmenter)
+            except (DatasetError, OSError) as exc:  # a corrupt / missing image: this frame only
+                if args.strict:
+                    stopped = f"frame {i}: {exc}"
+                    log.error("--strict: stopping at unreadable %s; writing the results so far", stopped)
+                    break
+                unreadable.append(i)
+                log.warning("frame %d dropped (unreadable): %s", i, exc)
+                continue
             if sem_eval is not None and sem_eval.wants(i) and frame.pose_gt is not None:
                 sem_eval.add(i, frame.color, frame.depth, frame.labels_gt, labels_2d, frame.pose_gt)
             res = slam.process(i, frame.color, frame.depth, sem, frame.pose_gt)
@@ -237,20 +320,39 @@ def cmd_run(args) -> int:
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing what was computed so far")
-    wall = time.perf_counter() - t0
+    # the results are written whatever further Ctrl-Cs come meanwhile
+    signal.signal(signal.SIGINT, lambda *_: log.warning("still writing the results; Ctrl-C is ignored until done"))
+    try:
+        return _write_results(args, out, seq, cfg, slam, segmenter, sem_eval, classes, n_classes, n, stamps,
+                              unreadable, stopped, interrupted, time.perf_counter() - t0)
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+
+
+def _write_results(args, out: Path, seq, cfg: SlamConfig, slam: Slam, segmenter, sem_eval, classes: list[str],
+                   n_classes: int, n: int, stamps: list[float], unreadable: list[int], stopped: str | None,
+                   interrupted: bool, wall: float) -> int:
+    """Write the run's outputs into ``out``, each atomically, metrics.json last; the exit code."""
+    cam: Intrinsics = seq.intrinsics
     if slam.mapper.model is None:
-        log.error("no frame could be used; nothing written")
+        log.error("no frame could be used (%d unreadable); nothing written but config.yaml", len(unreadable))
         return 1
     _, poses = slam.trajectory()
     est = Trajectory(np.asarray(stamps), poses)
-    write_tum_trajectory(out / "trajectory.txt", est)
+    with atomic_path(out / "trajectory.txt") as tmp:
+        write_tum_trajectory(tmp, est)
     save_checkpoint(out / "map.npz", slam.mapper.model, slam.mapper.version,
                     extra={"classes": classes, "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height]})
     mesh = slam.mesh(class_names=classes or None)
-    write_ply(out / "mesh.ply", mesh)
-    write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
-    metrics: dict = {"frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost, "wall_s": wall,
+    with atomic_path(out / "mesh.ply") as tmp:
+        write_ply(tmp, mesh)
+    with atomic_path(out / "semantic_mesh.ply") as tmp:
+        write_ply(tmp, semantic_colored(mesh))
+    metrics: dict = {"frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost,
+                     "unreadable": len(unreadable), "unreadable_frames": unreadable[:100], "wall_s": wall,
                      "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}
+    if stopped is not None:
+        metrics["stopped"] = stopped
     gt = None
     gt_poses = [p for p in seq.poses_gt[: n]]
     if not args.gt_poses and all(p is not None for p in gt_poses) and len(stamps) >= 3:
@@ -276,28 +378,31 @@ def cmd_run(args) -> int:
         _write_image(out / "semantic_views.png", sem_eval.picture(colors))
         log.info("semantics on %d frames at %s: 2-D input mIoU %.4f, 3-D field mIoU %.4f", len(sem["frames"]),
                  sem["resolution"], sem["input_2d"]["miou"], sem["field_3d"]["miou"])
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, dict)} | {"out": str(out)}))
-    return 130 if interrupted else 0
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (dict, list))} | {"out": str(out)}))
+    return 130 if interrupted else 1 if stopped is not None else 0
 
 
 def cmd_eval(args) -> int:
     result: dict = {}
+    out = _output_file(args.out, "--out") if args.out else None
     if args.trajectory:
         if not args.gt_trajectory:
             raise ValueError("--trajectory needs --gt-trajectory")
-        result["ate"] = evaluate_ate(read_tum_trajectory(args.trajectory), read_tum_trajectory(args.gt_trajectory)).as_report()
+        result["ate"] = evaluate_ate(read_tum_trajectory(_input_file(args.trajectory, "--trajectory")),
+                                     read_tum_trajectory(_input_file(args.gt_trajectory, "--gt-trajectory"))).as_report()
     if args.mesh:
         if not args.gt_mesh:
             raise ValueError("--mesh needs --gt-mesh")
         from .eval.mesh_metrics import mesh_metrics
 
-        result["mesh"] = mesh_metrics(read_ply(args.mesh), read_ply(args.gt_mesh)).as_report()
+        result["mesh"] = mesh_metrics(read_ply(_input_file(args.mesh, "--mesh")),
+                                      read_ply(_input_file(args.gt_mesh, "--gt-mesh"))).as_report()
     if not result:
         raise ValueError("nothing to evaluate: give --trajectory/--gt-trajectory and/or --mesh/--gt-mesh")
     text = json.dumps(result, indent=2)
-    if args.out:
-        Path(args.out).write_text(text)
+    if out is not None:
+        atomic_write_text(out, text)
     print(text)
     return 0
 
@@ -310,19 +415,31 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _check_render_size(cam: Intrinsics, source: str) -> Intrinsics:
+    """``cam`` if its image is within :data:`MAX_RENDER_SIDE` / :data:`MAX_RENDER_PIXELS`."""
+    if max(cam.width, cam.height) > MAX_RENDER_SIDE or cam.width * cam.height > MAX_RENDER_PIXELS:
+        raise ValueError(f"{source}: a {cam.width}x{cam.height} image is too large to render (at most "
+                         f"{MAX_RENDER_SIDE} pixels a side and {MAX_RENDER_PIXELS} in all, e.g. 4096x4096)")
+    return cam
+
+
 def _render_camera(meta: dict, intrinsics: str | None, size: str | None) -> Intrinsics:
     """The camera of ``render``/``ar``: --intrinsics/--size over the checkpoint's stored ones
     (--size alone rescales the stored intrinsics)."""
     stored = (meta.get("extra") or {}).get("intrinsics")
     wh = _size(size) if size else None
+    if wh is not None:
+        _check_render_size(Intrinsics(1.0, 1.0, 0.0, 0.0, *wh), f"--size {size}")
+    if stored is not None and (not isinstance(stored, list) or len(stored) != 6):
+        raise ValueError(f"the checkpoint's intrinsics are not [fx, fy, cx, cy, width, height]: {stored!r}")
     if intrinsics:
         fx, fy, cx, cy = _floats(intrinsics, 4, "--intrinsics")
         if wh is None and not stored:
             raise ValueError("--intrinsics needs --size WxH: the checkpoint stores no image size")
-        return Intrinsics(fx, fy, cx, cy, *(wh or (int(stored[4]), int(stored[5]))))
+        return _check_render_size(Intrinsics(fx, fy, cx, cy, *(wh or (int(stored[4]), int(stored[5])))), "--intrinsics")
     if not stored:
         raise ValueError("the checkpoint stores no intrinsics: give --intrinsics fx,fy,cx,cy --size WxH")
-    cam = Intrinsics(*stored[:4], int(stored[4]), int(stored[5]))
+    cam = _check_render_size(Intrinsics(*stored[:4], int(stored[4]), int(stored[5])), "the checkpoint's camera")
     return cam.resized(*wh) if wh else cam
 
 
@@ -331,8 +448,9 @@ def _write_image(path: Path, image: np.ndarray) -> None:
 
     if image.ndim == 3:
         image = image[..., ::-1]  # OpenCV writes BGR
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image)):
-        raise OSError(f"could not write {path}")
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(image)):
+            raise OSError(f"could not write {path}")
 
 
 def cmd_render(args) -> int:
@@ -341,15 +459,19 @@ def cmd_render(args) -> int:
     from .model import load_checkpoint
     from .view_render import IGNORE_LABEL, ViewRenderOptions, contact_sheet, render_view, sheet_rows, view_images
 
-    model, meta = load_checkpoint(args.checkpoint, device=args.device)
+    if args.tile < 1 or args.prepass < 1:
+        raise ValueError(f"--tile and --prepass must be >= 1, got {args.tile} and {args.prepass}")
+    model, meta = load_checkpoint(_input_file(args.checkpoint, "checkpoint"), device=args.device)
     torch.set_num_threads(model.cfg.threads)
     cam = _render_camera(meta, args.intrinsics, args.size)
-    poses = read_tum_trajectory(args.poses).poses
+    poses = read_tum_trajectory(_input_file(args.poses, "--poses")).poses
     if len(poses) == 0:
         raise ValueError(f"{args.poses}: no poses")
     ignore = IGNORE_LABEL if model.n_classes < IGNORE_LABEL else 65535
     opts = ViewRenderOptions(tile_pixels=args.tile, prepass=args.prepass, ignore_label=ignore)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, expected a folder")
     out.mkdir(parents=True, exist_ok=True)
     on_sheet = set(sheet_rows(len(poses)))
     sheet, hits = [], []  # only the contact sheet's views stay in memory
@@ -436,12 +558,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run SLAM on a dataset folder")
     r.add_argument("path")
-    r.add_argument("--out", required=True)
+    r.add_argument("--out", required=True, help="output folder: new or empty (see --overwrite)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="--out may hold a previous run: its outputs there are removed first")
+    r.add_argument("--strict", action="store_true",
+                   help="stop at the first unreadable frame (results so far written, exit 1) instead of "
+                   "dropping it")
     r.add_argument("--dataset", choices=["tum", "replica", "scannet", "7scenes", "synthetic"])
     r.add_argument("--config")
-    r.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels")
+    r.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels, for the images' size")
+    r.add_argument("--default-intrinsics", action="store_true",
+                   help="TUM folder naming no camera (no fr1/fr2/fr3, no camera.yaml / intrinsics.txt): use the "
+                   "ROS default Kinect camera 525,525,319.5,239.5 instead of refusing")
     r.add_argument("--depth-scale", type=float, help="raw depth units per metre")
-    r.add_argument("--max-frames", type=int)
+    r.add_argument("--max-frames", type=_positive_int)
     r.add_argument("--gt-poses", action="store_true", help="map with the ground-truth poses (no tracking)")
     r.add_argument("--no-undistort", action="store_true",
                    help="TUM: keep the distorted Freiburg images (default: undistort them with the calibration)")
@@ -501,6 +631,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError, FileNotFoundError, ValueError, SegmentationError) as exc:
         log.error("%s", exc)
         return 2
+    except OSError as exc:  # e.g. a full disk or a folder without write permission
+        log.error("%s", exc)
+        return 1
 
 
 if __name__ == "__main__":

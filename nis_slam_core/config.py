@@ -2,13 +2,18 @@
 
 The CLI, the ROS nodes and the tests all build a :class:`SlamConfig`. Defaults are the paper's
 (Implementation Details); ``configs/*.yaml`` hold the per-dataset overrides. Unknown keys and
-wrongly typed values are errors, never silently ignored.
+wrongly typed values are errors, never silently ignored, and so are values out of range: each
+section's ``validate`` (run when it is made and after every load or override) checks its own
+fields, so a negative iteration count or a zero keyframe interval is refused with the field's
+name instead of failing deep inside a run (or allocating without bound: sizes are capped).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,8 +26,51 @@ class ConfigError(ValueError):
     """A configuration file or override does not match the schema."""
 
 
+MAX_CLASSES = 1024
+"""Most semantic classes a map may have (the decoder's output layer grows with the count)."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """Allowed range of a numeric field: ``lo <= value`` (``lo < value`` when ``open_lo``),
+    ``value <= hi``; None = unbounded. Floats must also be finite."""
+
+    lo: float | None = None
+    hi: float | None = None
+    open_lo: bool = False
+
+    def check(self, value: float, where: str) -> None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: must be a finite number, got {value}")
+        if self.lo is not None and (value <= self.lo if self.open_lo else value < self.lo):
+            raise ConfigError(f"{where}: must be {'>' if self.open_lo else '>='} {self.lo}, got {value}")
+        if self.hi is not None and value > self.hi:
+            raise ConfigError(f"{where}: must be <= {self.hi}, got {value}")
+
+
+POSITIVE = Bound(0, open_lo=True)
+NON_NEGATIVE = Bound(0)
+COUNT = Bound(1)  # at least one
+
+
+def _check_fields(obj: Any, where: str, bounds: dict[str, Bound]) -> None:
+    """Check the named fields of ``obj`` against their bounds (``where``: its config path)."""
+    for name, bound in bounds.items():
+        bound.check(getattr(obj, name), f"{where}.{name}" if where else name)
+
+
+class Validated:
+    """A config section whose fields are range-checked when it is made and by ``validate``."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self, where: str = "") -> None:
+        """Raise ConfigError naming the first field out of range (``where``: the section path)."""
+
+
 @dataclass
-class EncodingConfig:
+class EncodingConfig(Validated):
     """Spatial feature encoding of 3-D points (paper Sec. Tetrahedron-based Representation)."""
 
     kind: Literal["permutohedral", "hashgrid"] = "permutohedral"  # "hashgrid" = cube ablation
@@ -37,9 +85,17 @@ class EncodingConfig:
     backend: Literal["auto", "reference", "compiled"] = "auto"
     n_frequencies: int = 8  # positional encoding frequencies -> 6 * n = 48 channels
 
+    def validate(self, where: str = "encoding") -> None:
+        _check_fields(self, where, {
+            "n_levels": Bound(1, 32), "n_features": Bound(1, 16), "log2_hashmap_size": Bound(4, 26),
+            "finest_scale": POSITIVE, "coarsest_scale": POSITIVE, "n_frequencies": Bound(0, 32)})
+        if self.coarsest_scale < self.finest_scale:
+            raise ConfigError(f"{where}.coarsest_scale ({self.coarsest_scale}) must be >= finest_scale "
+                              f"({self.finest_scale})")
+
 
 @dataclass
-class ModelConfig:
+class ModelConfig(Validated):
     """Decoder sizes (paper: 2 FC layers, 32 wide; SDF + 15-d latent)."""
 
     hidden_dim: int = 32
@@ -47,9 +103,13 @@ class ModelConfig:
     truncation: float = 0.05  # metres; the SDF output is in units of this distance
     seed: int = 0
 
+    def validate(self, where: str = "model") -> None:
+        _check_fields(self, where, {"hidden_dim": Bound(1, 1024), "latent_dim": Bound(0, 1024),
+                                    "truncation": POSITIVE, "seed": NON_NEGATIVE})
+
 
 @dataclass
-class RenderConfig:
+class RenderConfig(Validated):
     """SDF volume rendering (paper Sec. SDF-based Volume Rendering)."""
 
     n_uniform: int = 32  # M_c samples between near and far
@@ -69,9 +129,16 @@ class RenderConfig:
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
 
+    def validate(self, where: str = "render") -> None:
+        _check_fields(self, where, {"n_uniform": Bound(1, 1024), "n_surface": Bound(0, 1024),
+                                    "surface_range": POSITIVE, "surface_inner_range": NON_NEGATIVE,
+                                    "near": NON_NEGATIVE, "far": POSITIVE, "delta": POSITIVE})
+        if self.far <= self.near:
+            raise ConfigError(f"{where}.far ({self.far}) must be > near ({self.near})")
+
 
 @dataclass
-class LossConfig:
+class LossConfig(Validated):
     """Loss weights lambda_1..6 (paper Sec. Objective Functions).
 
     The paper lists free space 1e3 and SDF 10; with L_sdf in metres^2 as the paper writes it,
@@ -103,9 +170,14 @@ class LossConfig:
     sdf_distance: Literal["projective", "normal"] = "projective"
     sdf_min_scale: float = 0.2  # "normal": lower clamp of k (grazing rays, noisy normals)
 
+    def validate(self, where: str = "loss") -> None:
+        _check_fields(self, where, {name: NON_NEGATIVE for name in (
+            "color", "depth", "free_space", "sdf", "semantic", "smoothness", "fusion_alpha", "smoothness_points")})
+        _check_fields(self, where, {"smoothness_epsilon": POSITIVE, "sdf_min_scale": Bound(0, 1, open_lo=True)})
+
 
 @dataclass
-class OptimConfig:
+class OptimConfig(Validated):
     """Adam settings (paper: lr 0.01, betas (0.9, 0.999), eps 1e-15)."""
 
     lr: float = 0.01
@@ -113,9 +185,13 @@ class OptimConfig:
     beta2: float = 0.999
     eps: float = 1e-15
 
+    def validate(self, where: str = "optim") -> None:
+        _check_fields(self, where, {"lr": POSITIVE, "beta1": Bound(0, 0.999999), "beta2": Bound(0, 0.999999),
+                                    "eps": POSITIVE})
+
 
 @dataclass
-class MappingConfig:
+class MappingConfig(Validated):
     """Keyframe bundle adjustment (paper Sec. Mapping)."""
 
     iterations: int = 100  # per mapping step (Replica 100, ScanNet 50)
@@ -133,9 +209,15 @@ class MappingConfig:
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
 
+    def validate(self, where: str = "mapping") -> None:
+        _check_fields(self, where, {
+            "iterations": NON_NEGATIVE, "first_frame_iterations": NON_NEGATIVE, "rays": Bound(1, 1 << 22),
+            "keyframe_every": COUNT, "rays_per_keyframe": Bound(1, 1 << 22), "pose_lr": NON_NEGATIVE,
+            "mesh_voxel_size": Bound(0.001, open_lo=False), "map_half_extent": POSITIVE})
+
 
 @dataclass
-class TrackingConfig:
+class TrackingConfig(Validated):
     """Per-frame pose estimation against the frozen map.
 
     ``method``: "render" is the paper's (Sec. Tracking): Adam on the rendering loss of
@@ -196,9 +278,20 @@ class TrackingConfig:
     # 67.4 -> 40.5, ICL-NUIM 69.9 -> 52.4. The rendering modes' larger batches may gain from 0.
     threads: int = 1
 
+    def validate(self, where: str = "tracking") -> None:
+        _check_fields(self, where, {
+            "iterations": NON_NEGATIVE, "rays": Bound(1, 1 << 22), "lr": POSITIVE, "delta_max": POSITIVE,
+            "delta_min": POSITIVE, "sdf_points": Bound(1, 1 << 22), "sdf_iterations": NON_NEGATIVE,
+            "sdf_huber": POSITIVE, "final_points": Bound(1, 1 << 22), "final_iterations": NON_NEGATIVE,
+            "refine_iterations": NON_NEGATIVE, "icp_weight": NON_NEGATIVE, "icp_max_distance": POSITIVE,
+            "relocalise_radius": NON_NEGATIVE, "relocalise_step": POSITIVE, "relocalise_candidates": COUNT,
+            "relocalise_factor": POSITIVE, "threads": Bound(0, 1024)})
+        if self.delta_min > self.delta_max:
+            raise ConfigError(f"{where}.delta_min ({self.delta_min}) must be <= delta_max ({self.delta_max})")
+
 
 @dataclass
-class SemanticConfig:
+class SemanticConfig(Validated):
     """Semantic field and multi-view fusion (paper Sec. Multi-view Noisy Semantic Fusion)."""
 
     n_classes: int = 10
@@ -207,9 +300,13 @@ class SemanticConfig:
     fusion_weights: Literal["confidence", "uniform"] = "confidence"  # softmax(Conf) per view (paper), or equal (ablation)
     downsample: int = 4  # semantic maps are kept at 1/downsample of the image resolution
 
+    def validate(self, where: str = "semantic") -> None:
+        _check_fields(self, where, {"n_classes": Bound(1, MAX_CLASSES), "fusion_frames": NON_NEGATIVE,
+                                    "downsample": Bound(1, 64)})
+
 
 @dataclass
-class SlamConfig:
+class SlamConfig(Validated):
     """Everything NIS-SLAM needs, in one place."""
 
     device: str = "cpu"
@@ -223,6 +320,15 @@ class SlamConfig:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+
+    def validate(self, where: str = "") -> None:
+        _check_fields(self, where, {"threads": Bound(1, 1024), "seed": NON_NEGATIVE})
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(f"device: expected cpu, cuda or cuda:N, got {self.device!r}")
+        for f in dataclasses.fields(self):
+            section = getattr(self, f.name)
+            if isinstance(section, Validated):
+                section.validate(f.name)
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
@@ -264,6 +370,7 @@ def config_from_dict(data: dict[str, Any], base: SlamConfig | None = None) -> Sl
     """Build a config from nested plain data (as read from YAML) over ``base`` or defaults."""
     cfg = copy.deepcopy(base) if base is not None else SlamConfig()
     _apply(cfg, data or {}, "")
+    cfg.validate()
     return cfg
 
 
@@ -289,7 +396,9 @@ def config_to_dict(cfg: SlamConfig) -> dict[str, Any]:
 
 def save_config(cfg: SlamConfig, path: str | Path) -> None:
     """Write the config as YAML (loadable by :func:`load_config`)."""
-    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    from .fileio import atomic_write_text
+
+    atomic_write_text(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
 
 def apply_overrides(cfg: SlamConfig, items: list[str]) -> SlamConfig:

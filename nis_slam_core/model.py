@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .config import EncodingConfig, SlamConfig, config_from_dict, config_to_dict
+from .config import MAX_CLASSES, ConfigError, EncodingConfig, SlamConfig, config_from_dict, config_to_dict
+from .fileio import atomic_write_bytes
 from .encoding._kernels import kernel_applies, load_extension
 
 
@@ -230,11 +231,15 @@ def save_checkpoint(path: str | Path, model: ImplicitMap, snap_version: int, ext
     }
     buf = io.BytesIO()
     np.savez(buf, data=snap.data, bounds=snap.bounds, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
-    Path(path).write_bytes(buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ImplicitMap, dict]:
-    """Read a checkpoint written by :func:`save_checkpoint` (never unpickles). Returns (map, meta)."""
+    """Read a checkpoint written by :func:`save_checkpoint` (never unpickles). Returns (map, meta).
+
+    What the file declares is checked before anything is allocated from it: the config's
+    ranges (which cap the encoding tables and decoder sizes), ``n_classes`` within
+    1..``MAX_CLASSES``, shapes that add up to the stored parameters, finite (2, 3) bounds."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"map checkpoint not found: {path}")
@@ -244,9 +249,24 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ImplicitMap,
             meta = json.loads(z["meta"].tobytes().decode())
     except (ValueError, KeyError, OSError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a nis-slam map checkpoint ({exc})") from exc
-    if meta.get("format") != "nis-slam-map/1":
-        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r}")
-    cfg = config_from_dict(meta["config"])
-    model = ImplicitMap(cfg, bounds, meta["n_classes"])
-    model.load_snapshot(MapSnapshot(meta["version"], meta["names"], [tuple(s) for s in meta["shapes"]], data, bounds))
+    if not isinstance(meta, dict) or meta.get("format") != "nis-slam-map/1":
+        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format') if isinstance(meta, dict) else meta!r}")
+    try:
+        cfg = config_from_dict(meta["config"])
+        n_classes, shapes = meta["n_classes"], [tuple(int(n) for n in s) for s in meta["shapes"]]
+        names, version = [str(n) for n in meta["names"]], int(meta["version"])
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: bad checkpoint metadata ({exc})") from None
+    if isinstance(n_classes, bool) or not isinstance(n_classes, int) or not 1 <= n_classes <= MAX_CLASSES:
+        raise ValueError(f"{path}: n_classes must be an integer in 1..{MAX_CLASSES}, got {n_classes!r}")
+    if len(shapes) != len(names) or any(n < 0 for s in shapes for n in s) or \
+            sum(int(np.prod(s)) for s in shapes) != data.size:
+        raise ValueError(f"{path}: the declared parameter shapes do not match the {data.size} stored values")
+    if bounds.shape != (2, 3) or not np.all(np.isfinite(bounds)):
+        raise ValueError(f"{path}: bounds must be finite (2, 3), got shape {bounds.shape}")
+    model = ImplicitMap(cfg, bounds, n_classes)
+    try:
+        model.load_snapshot(MapSnapshot(version, names, shapes, data, bounds))
+    except (ValueError, RuntimeError, KeyError) as exc:
+        raise ValueError(f"{path}: the parameters do not fit the declared map ({exc})") from None
     return model.to(device), meta

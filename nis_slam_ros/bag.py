@@ -13,6 +13,10 @@
   (``Publisher.publish(bytes)``), on the recorded schedule scaled by ``rate``. (Subscribers
   receive them zero-padded to a multiple of 4 bytes: Fast DDS aligns every payload.)
 * :func:`record_bag` subscribes with ``raw=True`` and writes the received bytes.
+* :func:`verify_bag` checks a bag's integrity before it is played: every CRC an MCAP file
+  carries (chunks, data section, summary; the bags written here carry all of them,
+  :func:`seal_mcap`), ``PRAGMA integrity_check`` of a sqlite3 file. A bag with a corrupted
+  stretch is refused instead of delivering corrupted images as if they were real.
 
 Both ROS-side functions apply the shipped Fast DDS profile before ``rclpy.init`` and stop
 cleanly when their ``stop`` event is set (the CLI sets it on SIGINT/SIGTERM).
@@ -27,6 +31,7 @@ import os
 import shutil
 import threading
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,7 +138,6 @@ def convert_sequence(src: str | os.PathLike, bag: str | os.PathLike, *,
     from tqdm import tqdm
 
     from nis_slam_core.datasets import open_sequence
-    from nis_slam_core.geometry import Intrinsics
 
     from . import conversions as cv
 
@@ -143,19 +147,14 @@ def convert_sequence(src: str | os.PathLike, bag: str | os.PathLike, *,
         raise BagError(f"depth encoding must be one of {sorted(cv.DEPTH_ENCODINGS)}")
     if max_frames is not None and max_frames < 1:
         raise BagError(f"max_frames must be >= 1, got {max_frames}")
-    seq = open_sequence(src, kind=kind, depth_scale=depth_scale)
+    if intrinsics is not None and len(intrinsics) != 4:
+        raise BagError(f"intrinsics must be fx,fy,cx,cy, got {list(intrinsics)}")
+    seq = open_sequence(src, kind=kind, intrinsics=intrinsics, depth_scale=depth_scale)
     if undistort and seq.kind != "tum":
         raise BagError(f"undistortion is supported for TUM folders only, not {seq.kind}")
-    if intrinsics is not None or undistort:
-        camera = None
-        if intrinsics is not None:
-            if len(intrinsics) != 4:
-                raise BagError(f"intrinsics must be fx,fy,cx,cy, got {list(intrinsics)}")
-            size = seq.intrinsics
-            camera = Intrinsics(*map(float, intrinsics), size.width, size.height)
-        options = {"undistort": True} if undistort else {}
-        seq = open_sequence(seq.root, kind=seq.kind, intrinsics=camera,
-                            depth_scale=depth_scale, **options)
+    if undistort:
+        seq = open_sequence(seq.root, kind=seq.kind, intrinsics=seq.intrinsics, depth_scale=depth_scale,
+                            undistort=True)
     n = len(seq) if max_frames is None else min(len(seq), max_frames)
     has_gt = any(p is not None for p in seq.poses_gt[:n])
     bag = Path(bag)
@@ -194,6 +193,7 @@ def convert_sequence(src: str | os.PathLike, bag: str | os.PathLike, *,
                 writer.write(conns[topic], stamp, serialize_message(msg))
                 counts[topic] += 1
         writer.close()
+        seal_bag(bag)
     except BaseException:
         writer.abort()
         shutil.rmtree(bag, ignore_errors=True)
@@ -309,6 +309,7 @@ def play_bag(bag: str | os.PathLike, *, rate: float = 1.0, start_offset: float =
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise BagError(f"duration must be a positive number of seconds, got {duration}")
     stop = stop or threading.Event()
+    verify_bag(bag)
     with Reader(bag) as reader:
         conns = _select(reader.connections, topics)
         start = reader.start_time + round(start_offset * _NS)
@@ -594,6 +595,7 @@ def record_bag(bag: str | os.PathLike, topics: Sequence[str], *, duration: float
     finally:
         try:
             writer.close()
+            seal_bag(bag)
         finally:
             executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
@@ -614,6 +616,158 @@ def _drain(executor, counts: dict[str, int], limit: float) -> None:
         executor.spin_once(timeout_sec=0.02)
         if sum(counts.values()) != seen:
             seen, quiet_since = sum(counts.values()), time.monotonic()
+
+
+# --------------------------------------------------------------------------- integrity
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x02, 0x06, 0x0F
+_CRC_OFFSET_IN_CHUNK = 24  # message_start_time, message_end_time, uncompressed_size (u64 each)
+
+
+def _mcap_records(fh):
+    """(opcode, record start offset, content bytes) of each record of an open MCAP file after
+    the leading magic, up to and including the footer. BagError on a truncated record."""
+    fh.seek(0)
+    if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        raise BagError(f"{fh.name}: not an MCAP file (bad magic)")
+    while True:
+        start = fh.tell()
+        header = fh.read(9)
+        if len(header) != 9:
+            raise BagError(f"{fh.name}: truncated at byte {start} (no footer record)")
+        op, length = header[0], int.from_bytes(header[1:], "little")
+        content = fh.read(length)
+        if len(content) != length:
+            raise BagError(f"{fh.name}: record at byte {start} is truncated ({len(content)} of {length} bytes)")
+        yield op, start, content
+        if op == _OP_FOOTER:
+            return
+
+
+def _chunk_crc(content: bytes, where: str) -> tuple[int, int]:
+    """(stored, computed) CRC32 of a chunk record's uncompressed records."""
+    from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
+
+    size = int.from_bytes(content[16:24], "little")
+    stored = int.from_bytes(content[24:28], "little")
+    n = int.from_bytes(content[28:32], "little")
+    compression = content[32:32 + n].decode(errors="replace")
+    body = content[32 + n + 8:]
+    if compression not in DECOMPRESSORS:
+        raise BagError(f"{where}: unsupported chunk compression {compression!r}")
+    try:
+        raw = DECOMPRESSORS[compression](body, size)
+    except Exception as exc:  # noqa: BLE001 - any decompressor failure is a corrupt chunk
+        raise BagError(f"{where}: chunk does not decompress ({exc})") from None
+    return stored, zlib.crc32(raw)
+
+
+def seal_mcap(path: str | os.PathLike) -> None:
+    """Fill in the CRCs an MCAP file leaves zero (rosbags writes none): each chunk's, the data
+    section's and the summary's, in place (fixed-size fields: the layout does not change)."""
+    with open(path, "r+b") as fh:
+        records = list((op, start, len(content)) for op, start, content in _mcap_records(fh))
+        data_crc = zlib.crc32(MCAP_MAGIC)
+        summary_crc, summary_start = 0, None
+        for op, start, length in records:
+            fh.seek(start)
+            record = bytearray(fh.read(9 + length))
+            if op == _OP_CHUNK:
+                _, crc = _chunk_crc(bytes(record[9:]), f"{path} byte {start}")
+                record[9 + 24:9 + 28] = crc.to_bytes(4, "little")
+                fh.seek(start + 9 + _CRC_OFFSET_IN_CHUNK)
+                fh.write(record[9 + 24:9 + 28])
+            elif op == _OP_DATA_END:
+                fh.seek(start + 9)
+                fh.write(data_crc.to_bytes(4, "little"))
+                summary_start = start + 9 + length
+                continue
+            elif op == _OP_FOOTER:
+                declared = int.from_bytes(record[9:17], "little")
+                if declared:
+                    summary_crc = zlib.crc32(bytes(record[:9 + 16]), summary_crc)
+                    fh.seek(start + 9 + 16)
+                    fh.write(summary_crc.to_bytes(4, "little"))
+                return
+            if summary_start is None:
+                data_crc = zlib.crc32(bytes(record), data_crc)
+            else:
+                summary_crc = zlib.crc32(bytes(record), summary_crc)
+
+
+def verify_mcap(path: str | os.PathLike) -> dict:
+    """Check every non-zero CRC of an MCAP file (chunks, data section, summary) and that it
+    is complete. Returns {"chunks", "crcs_checked"}; BagError naming the first mismatch."""
+    checked = chunks = 0
+    with open(path, "rb") as fh:
+        data_crc = zlib.crc32(MCAP_MAGIC)
+        summary_crc, in_summary = 0, False
+        for op, start, content in _mcap_records(fh):
+            header = bytes([op]) + len(content).to_bytes(8, "little")
+            where = f"{path}: record at byte {start}"
+            if op == _OP_CHUNK:
+                chunks += 1
+                stored, crc = _chunk_crc(content, where)
+                if stored:
+                    checked += 1
+                    if stored != crc:
+                        raise BagError(f"{where}: chunk CRC mismatch (stored {stored:08x}, data {crc:08x}): "
+                                       "the bag is corrupted")
+            elif op == _OP_DATA_END:
+                stored = int.from_bytes(content[:4], "little")
+                if stored:
+                    checked += 1
+                    if stored != data_crc:
+                        raise BagError(f"{where}: data section CRC mismatch: the bag is corrupted")
+                in_summary = True
+                continue
+            elif op == _OP_FOOTER:
+                stored = int.from_bytes(content[16:20], "little")
+                if stored and int.from_bytes(content[:8], "little"):
+                    checked += 1
+                    if zlib.crc32(header + content[:16], summary_crc) != stored:
+                        raise BagError(f"{where}: summary CRC mismatch: the bag is corrupted")
+                break
+            if in_summary:
+                summary_crc = zlib.crc32(header + content, summary_crc)
+            else:
+                data_crc = zlib.crc32(header + content, data_crc)
+    if chunks and not checked:
+        log.warning("%s carries no CRCs: its integrity cannot be checked", path)
+    return {"chunks": chunks, "crcs_checked": checked}
+
+
+def verify_sqlite(path: str | os.PathLike) -> None:
+    """``PRAGMA integrity_check`` of a rosbag2 sqlite3 file (read-only); BagError if not ok."""
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True)
+        try:
+            rows = [r[0] for r in con.execute("PRAGMA integrity_check(5)")]
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        raise BagError(f"{path}: not a readable sqlite3 database ({exc}): the bag is corrupted") from None
+    if rows != ["ok"]:
+        raise BagError(f"{path}: sqlite3 integrity check failed ({'; '.join(rows)}): the bag is corrupted")
+
+
+def verify_bag(bag: str | os.PathLike) -> None:
+    """Integrity of every storage file of a bag folder (:func:`verify_mcap`,
+    :func:`verify_sqlite`); BagError on the first problem."""
+    for path in sorted(Path(bag).iterdir()):
+        if path.suffix == ".mcap":
+            verify_mcap(path)
+        elif path.suffix == ".db3":
+            verify_sqlite(path)
+
+
+def seal_bag(bag: str | os.PathLike) -> None:
+    """:func:`seal_mcap` every MCAP file of a bag folder just written."""
+    for path in sorted(Path(bag).glob("*.mcap")):
+        seal_mcap(path)
 
 
 # --------------------------------------------------------------------------- info

@@ -100,6 +100,69 @@ def read_label_image(path: PathLike) -> np.ndarray:
     return raw.astype(np.int32)
 
 
+def image_size(path: PathLike) -> tuple[int, int]:
+    """``(width, height)`` in pixels of an image file (decoded once, any depth or channels).
+    Raises ``FileNotFoundError`` if absent and ``DatasetError`` if it does not decode."""
+    path = Path(path)
+    _check_file(path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"cannot decode image: {path}")
+    return int(img.shape[1]), int(img.shape[0])
+
+
+CAMERA_FILES = ("camera.yaml", "intrinsics.txt")
+"""Camera files a folder may hold beside its images, in the order they are looked for."""
+
+
+def read_camera_file(path: PathLike, size: tuple[int, int]) -> Intrinsics:
+    """The pinhole camera of a camera file; ``size`` (width, height) is the images' size, used
+    where the file gives none.
+
+    ``camera.yaml``: ``fx, fy, cx, cy`` in pixels, optional ``width``, ``height`` and
+    ``distortion`` (OpenCV ``k1 k2 p1 p2 [k3]``); or the ROS ``camera_calibration`` layout
+    (``camera_matrix: {data: [9 numbers]}``, ``image_width``, ``image_height``,
+    ``distortion_coefficients: {data: [...]}``). ``intrinsics.txt``: ``fx fy cx cy`` or the 3x3
+    camera matrix, whitespace-separated. Raises ``DatasetError`` naming the file when it does
+    not parse or its size differs from the images'."""
+    import yaml
+
+    path = Path(path)
+    _check_file(path)
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            data = yaml.safe_load(path.read_text())
+            if not isinstance(data, dict):
+                raise ValueError("expected a mapping")
+            if "camera_matrix" in data:
+                K = np.asarray(data["camera_matrix"]["data"], dtype=np.float64).reshape(3, 3)
+                w, h = data.get("image_width", size[0]), data.get("image_height", size[1])
+                dist = (data.get("distortion_coefficients") or {}).get("data", ())
+                cam = Intrinsics.from_matrix(K, w, h, [float(d) for d in dist])
+            else:
+                cam = Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
+                                 data.get("width", size[0]), data.get("height", size[1]),
+                                 tuple(float(d) for d in data.get("distortion", ())))
+        else:
+            values = np.array(path.read_text().split(), dtype=np.float64)
+            if values.size == 9:
+                cam = Intrinsics.from_matrix(values.reshape(3, 3), *size)
+            elif values.size == 4:
+                cam = Intrinsics(*values, *size)
+            else:
+                raise ValueError(f"expected 4 numbers (fx fy cx cy) or 9 (the 3x3 matrix), got {values.size}")
+    except (ValueError, TypeError, KeyError, yaml.YAMLError) as exc:
+        raise DatasetError(f"{path}: not a camera file ({type(exc).__name__}: {exc})") from None
+    if cam.size != tuple(size):
+        raise DatasetError(f"{path}: the camera is for {cam.width}x{cam.height}, the images are {size[0]}x{size[1]}")
+    return cam
+
+
+def find_camera_file(root: Path) -> Path | None:
+    """The first of ``CAMERA_FILES`` present in ``root``, or None."""
+    return next((root / name for name in CAMERA_FILES if (root / name).is_file()), None)
+
+
 def read_matrix_file(path: PathLike, shape: tuple[int, int]) -> np.ndarray:
     """Read a whitespace-separated text matrix of ``shape`` (float64). Non-finite entries are
     kept (callers decide what they mean)."""

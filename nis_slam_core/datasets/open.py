@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
-from nis_slam_core.datasets.base import DatasetError, PathLike, RGBDSequence, require_dir
+from nis_slam_core.datasets.base import DatasetError, PathLike, RGBDSequence, image_size, require_dir
 from nis_slam_core.datasets.replica import ReplicaSequence
 from nis_slam_core.datasets.scannet import ScanNetSequence
 from nis_slam_core.datasets.sevenscenes import SevenScenesSequence
@@ -64,20 +65,32 @@ def detect_kind(path: PathLike) -> tuple[str, Path]:
 def open_sequence(
     path: PathLike,
     kind: str | None = None,
-    intrinsics: Intrinsics | None = None,
+    intrinsics: Intrinsics | Sequence[float] | None = None,
     depth_scale: float | None = None,
+    default_intrinsics: bool = False,
     **options,
 ) -> RGBDSequence:
     """Open a dataset folder as a lazily loaded :class:`RGBDSequence`.
 
     ``kind`` is one of ``READERS`` or None to infer it (:func:`detect_kind`);
-    ``intrinsics`` / ``depth_scale`` override the dataset's published values; further
+    ``intrinsics`` / ``depth_scale`` override the dataset's published values: an
+    :class:`Intrinsics`, or ``(fx, fy, cx, cy)`` pixels for the frames' image size (read from
+    the first depth image, the size frames come in); ``default_intrinsics`` lets a TUM folder
+    that names no camera use the ROS default one (other kinds always know theirs); further
     keyword ``options`` go to the reader (e.g. ``max_depth``, TUM's ``undistort``, ``max_dt``).
     """
     if kind is None:
         kind, path = detect_kind(path)
     elif kind not in READERS:
         raise ValueError(f"unknown dataset kind {kind!r}; expected one of {sorted(READERS)}")
+    if kind == "tum":
+        options["default_intrinsics"] = default_intrinsics
+    if intrinsics is not None and not isinstance(intrinsics, Intrinsics):
+        values = [float(v) for v in intrinsics]
+        if len(values) != 4:
+            raise ValueError(f"intrinsics: expected fx, fy, cx, cy, got {values}")
+        probe = READERS[kind](path, intrinsics=Intrinsics(*values, 1, 1), depth_scale=depth_scale, **options)
+        intrinsics = Intrinsics(*values, *image_size(probe.frame_files(0)[1]))
     return READERS[kind](path, intrinsics=intrinsics, depth_scale=depth_scale, **options)
 
 

@@ -6,7 +6,11 @@ depth uint16, 5000 units per metre, 0 = invalid. Colour and depth are associated
 TUM ``associate.py`` tool (greedy, closest first, ``|dt| < max_dt``); each pair gets the
 ground-truth pose nearest to its colour timestamp within ``max_dt`` (else None). The
 intrinsics are TUM's published calibration of the Freiburg camera named in the folder
-(``freiburg1`` / ``fr1`` ...); the images are *not* undistorted unless ``undistort=True``.
+(``freiburg1`` / ``fr1`` ...), unless the folder holds a camera file (``camera.yaml`` or
+``intrinsics.txt``, :func:`~nis_slam_core.datasets.base.read_camera_file`), which wins. A folder
+with neither is an error unless ``default_intrinsics=True`` (ROS default Kinect calibration):
+a wrong camera would give a silently wrong map. The images are *not* undistorted unless
+``undistort=True``.
 List entries whose image files are absent are dropped (logged and counted in
 ``dropped_frames``).
 """
@@ -22,8 +26,11 @@ from nis_slam_core.datasets.base import (
     DatasetError,
     PathLike,
     RGBDSequence,
+    find_camera_file,
+    image_size,
     log,
     log_dropped,
+    read_camera_file,
     require_dir,
 )
 from nis_slam_core.geometry import Intrinsics, tum_to_pose
@@ -41,7 +48,8 @@ FREIBURG_INTRINSICS: dict[int, Intrinsics] = {
 """TUM's published per-camera calibration (colour camera; fr3 images are pre-undistorted)."""
 
 TUM_DEFAULT_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
-"""ROS default Kinect calibration, used when the folder names no Freiburg camera."""
+"""ROS default Kinect calibration, used when the folder names no camera and the caller asks
+for the default (``default_intrinsics``)."""
 
 
 def read_tum_file_list(path: PathLike) -> tuple[np.ndarray, list[str]]:
@@ -155,7 +163,8 @@ class TumSequence(RGBDSequence):
     ``intrinsics`` / ``depth_scale`` override the Freiburg calibration / 5000; ``max_dt`` is
     the association window in seconds; ``undistort`` remaps colour (bilinear) and depth
     (nearest) with the calibration's distortion coefficients; ``max_depth`` (metres) marks
-    farther depth invalid.
+    farther depth invalid; ``default_intrinsics`` allows the ROS default camera where the
+    folder names none (see the module docstring).
     """
 
     kind = "tum"
@@ -168,6 +177,7 @@ class TumSequence(RGBDSequence):
         max_dt: float = TUM_MAX_DT,
         undistort: bool = False,
         max_depth: float | None = None,
+        default_intrinsics: bool = False,
     ) -> None:
         root = require_dir(root)
         rgb_t, rgb_f = read_tum_file_list(root / "rgb.txt")
@@ -194,12 +204,21 @@ class TumSequence(RGBDSequence):
         rgb_idx = np.array([i for i, _ in present])
         gt_idx = nearest_within(rgb_t[rgb_idx], gt_t, max_dt)
         self.freiburg = freiburg_camera(root)
-        if intrinsics is None:
-            if self.freiburg is None:
-                log.warning(
-                    "%s: no Freiburg camera in the folder name; ROS default intrinsics", root
+        camera_file = find_camera_file(root)
+        if intrinsics is None and camera_file is not None:
+            intrinsics = read_camera_file(camera_file, image_size(root / dep_f[present[0][1]]))
+            log.info("%s: camera from %s", root, camera_file.name)
+        elif intrinsics is None and self.freiburg is not None:
+            intrinsics = FREIBURG_INTRINSICS[self.freiburg]
+        elif intrinsics is None:
+            if not default_intrinsics:
+                raise DatasetError(
+                    f"{root}: no camera calibration: the folder names no Freiburg camera (fr1/fr2/fr3) "
+                    "and holds no camera.yaml / intrinsics.txt; give the intrinsics (nis-slam run "
+                    "--intrinsics fx,fy,cx,cy) or ask for the ROS default Kinect camera (--default-intrinsics)"
                 )
-            intrinsics = FREIBURG_INTRINSICS.get(self.freiburg, TUM_DEFAULT_INTRINSICS)
+            log.warning("%s: no camera named; ROS default intrinsics %s", root, TUM_DEFAULT_INTRINSICS)
+            intrinsics = TUM_DEFAULT_INTRINSICS
         super().__init__(
             root,
             name=root.name,

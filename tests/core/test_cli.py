@@ -68,7 +68,7 @@ def test_eval_and_errors(scene, tmp_path, capsys):
 
 def test_ctrl_c_still_writes_the_results(scene, tmp_path):
     """SIGINT mid-run (Ctrl-C): exit 130 and the trajectory so far, checkpoint and meshes are
-    written, with ``interrupted`` in metrics.json."""
+    written, with ``interrupted`` in metrics.json, also when a second Ctrl-C comes while saving."""
     import os
     import re
     import signal
@@ -99,7 +99,12 @@ def test_ctrl_c_still_writes_the_results(scene, tmp_path):
             assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
+        while "interrupted: writing" not in log.read_text():  # a second Ctrl-C while it saves
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=120) == 130, log.read_text()
+        assert "Traceback" not in log.read_text()
     finally:
         proc.kill()
     metrics = json.loads((out / "metrics.json").read_text())
@@ -118,3 +123,112 @@ def test_run_undistorts_freiburg_images_unless_told_not_to(fr1_desk):
     assert a.depth.shape == b.depth.shape
     assert float(np.mean(a.color != b.color)) > 0.5  # remapped pixels
     assert np.array_equal(raw.poses_gt[0], seq.poses_gt[0])
+
+
+# --------------------------------------------------------------------------- the CLI contract
+
+
+@pytest.fixture
+def plain_tum(fr1_desk, tmp_path):
+    """The fr1/desk frames in a TUM folder whose name names no Freiburg camera."""
+    import shutil
+
+    return shutil.copytree(fr1_desk, tmp_path / "my_camera_desk")
+
+
+def _run_args(*argv):
+    return build_parser().parse_args(["run", *map(str, argv)])
+
+
+def test_intrinsics_flag_camera_file_and_no_silent_guess(plain_tum, tmp_path, caplog):
+    """--intrinsics works (it crashed), a camera file beside the images is used, and a TUM
+    folder naming no camera is an error unless --default-intrinsics."""
+    from nis_slam_core.geometry import Intrinsics
+
+    seq = open_input(_run_args(plain_tum, "--out", tmp_path / "o", "--intrinsics", "517.3,516.5,318.6,255.3"))
+    assert seq.intrinsics == Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
+    assert main(["run", str(plain_tum), "--out", str(tmp_path / "o")]) == 2
+    assert "no camera calibration" in caplog.text and "--default-intrinsics" in caplog.text
+    assert not (tmp_path / "o").exists()
+    seq = open_input(_run_args(plain_tum, "--out", tmp_path / "o", "--default-intrinsics"))
+    assert (seq.intrinsics.fx, seq.intrinsics.cx) == (525.0, 319.5)
+    (plain_tum / "intrinsics.txt").write_text("520 521 320 240\n")
+    assert open_input(_run_args(plain_tum, "--out", "x")).intrinsics == Intrinsics(520, 521, 320, 240, 640, 480)
+    (plain_tum / "camera.yaml").write_text(yaml.safe_dump({  # the ROS camera_calibration layout wins
+        "image_width": 640, "image_height": 480, "camera_matrix": {"data": [510, 0, 300, 0, 511, 250, 0, 0, 1]},
+        "distortion_coefficients": {"data": [0.1, -0.2, 0, 0, 0]}}))
+    raw = open_input(_run_args(plain_tum, "--out", "x", "--no-undistort"))
+    assert raw.intrinsics == Intrinsics(510, 511, 300, 250, 640, 480, (0.1, -0.2, 0, 0, 0))
+    assert not open_input(_run_args(plain_tum, "--out", "x")).intrinsics.has_distortion  # undistorted
+    (plain_tum / "camera.yaml").write_text("fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: 320\nheight: 240\n")
+    assert main(["run", str(plain_tum), "--out", str(tmp_path / "o")]) == 2
+    assert "the camera is for 320x240, the images are 640x480" in caplog.text
+
+
+def test_bad_arguments_are_clear_errors_not_tracebacks(scene, tmp_path, capsys):
+    """Exit 2 with a message for: --max-frames <= 0, --out naming a file, a non-empty --out,
+    eval given folders, render --size beyond the cap."""
+    from nis_slam_core.config import config_from_dict
+    from nis_slam_core.model import ImplicitMap, save_checkpoint
+
+    room, cfg = scene
+    for bad in ("-1", "0"):
+        with pytest.raises(SystemExit) as exc:
+            main(["run", str(room), "--out", str(tmp_path / "o"), "--max-frames", bad])
+        assert exc.value.code == 2 and "positive integer" in capsys.readouterr().err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    assert main(["run", str(room), "--out", str(a_file)]) == 2
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "notes.txt").write_text("mine")
+    assert main(["run", str(room), "--out", str(used), "--config", str(cfg)]) == 2
+    assert sorted(p.name for p in used.iterdir()) == ["notes.txt"]
+    assert main(["eval", "--trajectory", str(tmp_path), "--gt-trajectory", str(room / "poses.txt")]) == 2
+    assert main(["eval", "--mesh", str(tmp_path), "--gt-mesh", str(tmp_path)]) == 2
+    assert main(["eval", "--trajectory", str(room / "poses.txt"), "--gt-trajectory", str(room / "poses.txt"),
+                 "--out", str(tmp_path)]) == 2
+    ckpt = tmp_path / "map.npz"
+    model_cfg = config_from_dict({"encoding": {"log2_hashmap_size": 10, "n_levels": 4}})
+    save_checkpoint(ckpt, ImplicitMap(model_cfg, np.array([[-2.0, -2, -2], [2, 2, 2]]), 3), 1,
+                    extra={"intrinsics": [50.0, 50.0, 40.0, 30.0, 80, 60]})
+    for size in ("100000x100000", "8193x10", "5000x5000"):
+        assert main(["render", str(ckpt), "--poses", str(room / "poses.txt"), "--out", str(tmp_path / "r"),
+                     "--size", size]) == 2
+    assert not (tmp_path / "r").exists()
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def _truncate_png(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+
+
+def test_a_corrupt_frame_is_a_counted_drop_and_outputs_replace_a_previous_run(scene, tmp_path):
+    """A truncated PNG at frame 5 of 10 drops that frame (counted in metrics.json) and the run
+    goes on; --overwrite removes a previous run's outputs (no old file beside the new ones);
+    --strict stops at the bad frame with everything so far written (exit 1)."""
+    import shutil
+
+    room, cfg = scene
+    bad = shutil.copytree(room, tmp_path / "room")
+    _truncate_png(sorted((bad / "rgb").glob("*.png"))[5])
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "semantic_views.png").write_bytes(b"from an older run")
+    args = ["run", str(bad), "--out", str(out), "--config", str(cfg), "--max-frames", "10",
+            "--semantic-eval-frames", "0"]
+    assert main(args) == 2  # not empty, no --overwrite
+    assert main(args + ["--overwrite"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["unreadable"] == 1 and metrics["unreadable_frames"] == [5] and metrics["frames"] == 9
+    traj = read_tum_trajectory(out / "trajectory.txt")
+    assert len(traj) == 9 and not np.any(np.isclose(traj.timestamps, 5 / 30.0, atol=1e-3))
+    assert not (out / "semantic_views.png").exists()
+    assert not [p.name for p in out.iterdir() if "partial" in p.name]
+    strict = tmp_path / "strict"
+    assert main(["run", str(bad), "--out", str(strict), "--config", str(cfg), "--max-frames", "10",
+                 "--semantic-eval-frames", "0", "--strict"]) == 1
+    metrics = json.loads((strict / "metrics.json").read_text())
+    assert metrics["frames"] == 5 and metrics["stopped"].startswith("frame 5:")
+    assert len(read_tum_trajectory(strict / "trajectory.txt")) == 5 and (strict / "map.npz").is_file()

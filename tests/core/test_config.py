@@ -64,3 +64,35 @@ def test_apply_overrides():
     for bad in ("mapping.iterations", "iterations=3", "mapping.nope=1", "mapping.=1", "=2"):
         with pytest.raises(ConfigError):
             apply_overrides(SlamConfig(), [bad])
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"tracking": {"iterations": -5}}, r"tracking\.iterations: must be >= 0, got -5"),
+        ({"mapping": {"keyframe_every": 0}}, r"mapping\.keyframe_every: must be >= 1"),
+        ({"mapping": {"rays": 0}}, r"mapping\.rays"),
+        ({"semantic": {"n_classes": 100000000}}, r"semantic\.n_classes: must be <= 1024"),
+        ({"encoding": {"log2_hashmap_size": 40}}, r"encoding\.log2_hashmap_size: must be <= 26"),
+        ({"render": {"far": 0.05}}, r"render\.far .* must be > near"),
+        ({"render": {"delta": 0}}, r"render\.delta: must be > 0"),
+        ({"loss": {"sdf": float("nan")}}, r"loss\.sdf: must be a finite number"),
+        ({"tracking": {"delta_min": 0.1}}, r"tracking\.delta_min .* must be <= delta_max"),
+        ({"threads": 0}, r"threads: must be >= 1"),
+        ({"device": "gpu"}, r"device: expected cpu"),
+    ],
+)
+def test_out_of_range_values_are_errors(data, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict(data)
+
+
+def test_range_checks_run_on_files_and_direct_construction(tmp_path):
+    from nis_slam_core.config import TrackingConfig
+
+    path = tmp_path / "bad.yaml"
+    path.write_text("tracking:\n  iterations: -5\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: tracking\.iterations"):
+        load_config(path)
+    with pytest.raises(ConfigError, match=r"tracking\.sdf_points"):
+        TrackingConfig(sdf_points=0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from nis_slam_core.config import SlamConfig, config_from_dict
+from nis_slam_core.config import SlamConfig, config_from_dict, config_to_dict
 from nis_slam_core.model import ImplicitMap, load_checkpoint, save_checkpoint
 
 BOUNDS = np.array([[-3.5, -3.0, -1.5], [3.5, 3.0, 1.5]])  # a 7 x 6 x 3 m room
@@ -137,3 +137,36 @@ def test_sdf_without_gradient_is_the_sdf(backend):
     x = torch.rand(300, 3, generator=torch.Generator().manual_seed(3)) * 6 - 3
     sdf, grad = model.sdf_and_gradient(x, gradient=False)
     assert grad is None and torch.allclose(sdf, model.sdf(x), atol=1e-6)
+
+
+def _rewrite_meta(src, dst, **changes):
+    """A copy of checkpoint ``src`` at ``dst`` with metadata entries replaced."""
+    import io
+    import json
+
+    with np.load(src) as z:
+        data, bounds, meta = z["data"], z["bounds"], json.loads(z["meta"].tobytes().decode())
+    meta.update(changes)
+    buf = io.BytesIO()
+    np.savez(buf, data=data, bounds=bounds, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    dst.write_bytes(buf.getvalue())
+    return dst
+
+
+def test_sizes_declared_by_a_checkpoint_are_capped_before_allocation(tmp_path):
+    """A map.npz declaring 1e8 classes or a 2^40 hash table is refused with a clear error
+    instead of allocating gigabytes."""
+    a = ImplicitMap(_small_cfg(), BOUNDS, 5)
+    good = tmp_path / "map.npz"
+    save_checkpoint(good, a, snap_version=1)
+    assert not list(tmp_path.glob(".*partial*"))  # written atomically, no temporary left
+    with pytest.raises(ValueError, match=r"n_classes must be an integer in 1\.\.1024, got 100000000"):
+        load_checkpoint(_rewrite_meta(good, tmp_path / "classes.npz", n_classes=100000000))
+    with pytest.raises(ValueError, match=r"n_classes .* got 100000000\.0"):
+        load_checkpoint(_rewrite_meta(good, tmp_path / "float.npz", n_classes=1e8))
+    cfg = config_to_dict(_small_cfg())
+    cfg["encoding"]["log2_hashmap_size"] = 40
+    with pytest.raises(ValueError, match=r"bad checkpoint metadata .*log2_hashmap_size"):
+        load_checkpoint(_rewrite_meta(good, tmp_path / "table.npz", config=cfg))
+    with pytest.raises(ValueError, match="declared parameter shapes"):
+        load_checkpoint(_rewrite_meta(good, tmp_path / "shapes.npz", shapes=[[10**6, 10**6]] * 3))

@@ -165,3 +165,30 @@ def test_missing_and_unreadable_files_are_clear_errors(tmp_path: Path, dsutil):
         fh.write("200.0 1 2 3 0 0 0 0\n")
     with pytest.raises(DatasetError, match=r"groundtruth.txt:\d+: bad trajectory line"):
         TumSequence(root)
+
+
+def test_a_folder_naming_no_camera_needs_one(tmp_path: Path, dsutil):
+    """No Freiburg name and no camera file: an error (a guessed camera gives a wrong map)
+    unless the caller asks for the default; camera.yaml / intrinsics.txt beside the images
+    and (fx, fy, cx, cy) numbers for the images' size work."""
+    from nis_slam_core.datasets import open_sequence
+    from nis_slam_core.datasets.tum import TUM_DEFAULT_INTRINSICS
+
+    root = make_fake_tum(dsutil, tmp_path / "plain")
+    with pytest.raises(DatasetError, match="no camera calibration"):
+        TumSequence(root)
+    assert TumSequence(root, default_intrinsics=True).intrinsics == TUM_DEFAULT_INTRINSICS
+    seq = open_sequence(root, intrinsics=(50, 51, 31.5, 23.5))
+    assert seq.intrinsics == Intrinsics(50, 51, 31.5, 23.5, 64, 48) and seq[0].color.shape == (48, 64, 3)
+    (root / "intrinsics.txt").write_text("50 0 31.5\n0 52 23.5\n0 0 1\n")
+    assert TumSequence(root).intrinsics == Intrinsics(50, 52, 31.5, 23.5, 64, 48)
+    (root / "camera.yaml").write_text("fx: 49\nfy: 49\ncx: 32\ncy: 24\ndistortion: [0.1, 0, 0, 0, 0]\n")
+    seq = TumSequence(root)
+    assert seq.intrinsics == Intrinsics(49, 49, 32, 24, 64, 48, (0.1, 0, 0, 0, 0))
+    (root / "camera.yaml").write_text("fx: 49\n")
+    with pytest.raises(DatasetError, match=r"camera.yaml: not a camera file \(KeyError"):
+        TumSequence(root)
+    (root / "camera.yaml").unlink()
+    (root / "intrinsics.txt").write_text("1 2 3\n")
+    with pytest.raises(DatasetError, match=r"intrinsics.txt: not a camera file .*expected 4 numbers"):
+        TumSequence(root)
