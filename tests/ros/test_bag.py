@@ -484,6 +484,35 @@ def test_play_errors(tmp_path, tum_bag):
     assert result.stdout == "" and time.monotonic() - t0 < 20
 
 
+def _overwrite_middle(path: Path, n: int = 50_000, seed: int = 0) -> None:
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    path.write_bytes(bytes(data))
+
+
+@requires_tum
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_corrupted_bag_is_refused_before_playing(tmp_path, storage):
+    """50 kB overwritten in the middle of the storage file: play refuses the bag (MCAP: the
+    CRCs the converter writes; sqlite3: its integrity check) instead of delivering corrupted
+    images; an intact bag passes the same checks."""
+    path = tmp_path / f"bag_{storage}"
+    bag.convert_sequence(TUM, path, storage=storage, progress=False)
+    (storage_file,) = [p for p in path.iterdir() if p.suffix in (".mcap", ".db3")]
+    bag.verify_bag(path)
+    if storage == "mcap":
+        checked = bag.verify_mcap(storage_file)
+        assert checked["crcs_checked"] == checked["chunks"] + 2 > 2  # every chunk, data section, summary
+    _overwrite_middle(storage_file)
+    with pytest.raises(bag.BagError, match="the bag is corrupted"):
+        bag.play_bag(path)
+    result = subprocess.run(_cli("play", str(path)), cwd=REPO, env=_env(_domain_id(6)), capture_output=True,
+                            text=True, timeout=CHILD_TIMEOUT_S)
+    assert result.returncode != 0 and "the bag is corrupted" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+
+
 # --------------------------------------------------------------------------- record
 
 
