@@ -8,7 +8,9 @@ with the params file and the project's Fast DDS settings, and, when ``bag`` is g
 its camera topics with the project's player (``nis-slam-bag play``, run as
 ``python -m nis_slam_ros.bag_cli`` with this interpreter) once the nodes subscribed. Saving results is a
 service call: ``ros2 service call /nis_slam/save_map nis_slam_msgs/srv/SaveMap "{path: DIR}"``
-and ``/nis_slam/save_trajectory`` likewise. Only this file imports ``launch`` / ``launch_ros``.
+(DIR inside the nodes' ``output_root``, default ``~/.ros/nis_slam``; ``overwrite: true`` to
+replace earlier results) and ``/nis_slam/save_trajectory`` likewise. Only this file imports
+``launch`` / ``launch_ros``.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ tracking_node:
     map_wait_timeout: 10.0     # s a frame waits for that map before tracking goes on without it
     path_period: 1.0           # s between /nis_slam/path messages
     path_max_length: 10000
+    output_root: ""            # save_trajectory writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
 
 mapping_node:
   ros__parameters:
@@ -57,3 +58,4 @@ mapping_node:
     marker_color_by: semantic  # semantic | rgb
     label_map: ""              # class names/colours of meshes; "" = the default model's label map if present
     render_max_pixels: 2073600 # largest width x height a render_view request may ask for (1920x1080)
+    output_root: ""            # save_map writes only inside this folder; "" = $ROS_HOME/nis_slam (nis-slam-launch: OUT)

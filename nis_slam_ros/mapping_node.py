@@ -468,14 +468,24 @@ class MappingNode(Node):
 
     # ------------------------------------------------------------------ services
     def _save_map(self, request, response):
-        out = Path(request.path)
+        """map.npz, keyframes.txt, mesh.ply, semantic_mesh.ply into ``request.path`` inside the
+        output root (:func:`~nis_slam_ros.node_config.resolve_output_dir`), each atomically;
+        existing files only with ``request.overwrite``; nothing at all before the first map."""
+        from nis_slam_core.fileio import atomic_path
+
+        from .node_config import OutputRefused, output_root, refuse_overwrite, resolve_output_dir
+
+        names = ("map.npz", "keyframes.txt", "mesh.ply", "semantic_mesh.ply")
         try:
-            out.mkdir(parents=True, exist_ok=True)
+            with self.lock:
+                if self.mapper is None or self.mapper.model is None:
+                    raise OutputRefused("no map yet: no keyframe was mapped; nothing written")
+            out = resolve_output_dir(output_root(self.cfg), request.path)
+            refuse_overwrite(out, names, request.overwrite)
             with self.lock:
                 m = self.mapper
                 if m is None or m.model is None:
-                    response.success, response.message = False, "no map yet: no keyframe was mapped"
-                    return response
+                    raise OutputRefused("the map was reset meanwhile; nothing written")
                 cam = m.camera
                 save_checkpoint(out / "map.npz", m.model, m.version, extra={
                     "classes": self.class_names or [], "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
@@ -483,15 +493,20 @@ class MappingNode(Node):
                     "frame_indices": [int(i) for i in m.frame_indices]})
                 mesh = self._mesh()
                 stamps = np.array([self.stamps.get(i, 0) for i in m.frame_indices], np.float64) / 1e9
-                write_tum_trajectory(out / "keyframes.txt", Trajectory(stamps, m.keyframe_poses()))
+                with atomic_path(out / "keyframes.txt") as tmp:
+                    write_tum_trajectory(tmp, Trajectory(stamps, m.keyframe_poses()))
                 version, n = m.version, len(m.frame_indices)
-            write_ply(out / "mesh.ply", mesh)
-            write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
+            with atomic_path(out / "mesh.ply") as tmp:
+                write_ply(tmp, mesh)
+            with atomic_path(out / "semantic_mesh.ply") as tmp:
+                write_ply(tmp, semantic_colored(mesh))
             response.success = True
             response.message = (f"map v{version} ({n} keyframes) and a mesh of {mesh.num_vertices} vertices, "
                                 f"{mesh.num_faces} faces written to {out}")
+        except OutputRefused as exc:
+            response.success, response.message = False, f"save_map refused: {exc}"
         except (OSError, ValueError, RuntimeError) as exc:
-            response.success, response.message = False, f"could not save to {out}: {exc}"
+            response.success, response.message = False, f"could not save the map: {exc}"
         self.get_logger().info(response.message)
         return response
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,6 +141,7 @@ class TrackingNodeConfig(NodeCommon):
     map_wait_timeout: float = 10.0  # seconds a frame waits for that map before tracking goes on without it
     path_period: float = 1.0  # seconds between /nis_slam/path messages
     path_max_length: int = 10000  # poses in /nis_slam/path (the newest)
+    output_root: str = ""  # save_trajectory writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
 
 
 @dataclass
@@ -157,6 +159,7 @@ class MappingNodeConfig(NodeCommon):
     marker_color_by: Literal["semantic", "rgb"] = "semantic"
     label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
     render_max_pixels: int = 1920 * 1080  # largest width x height a render_view request may ask for
+    output_root: str = ""  # save_map writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
 
 
 NODE_CONFIGS: dict[str, type[NodeCommon]] = {
@@ -238,6 +241,50 @@ def _validate(cfg: NodeCommon) -> None:
         initial_pose(cfg)
     if isinstance(cfg, MappingNodeConfig):
         map_bounds(cfg)
+
+
+class OutputRefused(ValueError):
+    """A save request that is not allowed: outside the output root, or over existing files."""
+
+
+def output_root(cfg: NodeCommon) -> Path:
+    """The folder a node's save services write into (``output_root``, absolute; "" =
+    ``$ROS_HOME/nis_slam``, else ``~/.ros/nis_slam``): never the node's working directory."""
+    text = getattr(cfg, "output_root", "")
+    if text:
+        return Path(text).expanduser().resolve()
+    ros_home = os.environ.get("ROS_HOME")
+    return (Path(ros_home).expanduser() if ros_home else Path.home() / ".ros").resolve() / "nis_slam"
+
+
+def resolve_output_dir(root: Path, requested: str) -> Path:
+    """The folder a save request names, inside ``root``: a relative ``requested`` is taken
+    from ``root`` ("" = ``root`` itself), an absolute one must lie inside it; symbolic links
+    are resolved first, so neither ``..`` nor a link leads out. The root is created if
+    missing, the requested folder too but only where its parent exists (no chains of new
+    folders from a typo). Raises :class:`OutputRefused` with the reason."""
+    root.mkdir(parents=True, exist_ok=True)
+    root = root.resolve()
+    if "\0" in requested:
+        raise OutputRefused("the path contains a NUL character")
+    target = Path(requested).expanduser()
+    target = (target if target.is_absolute() else root / target).resolve()
+    if target != root and root not in target.parents:
+        raise OutputRefused(f"{requested!r} is outside the output root {root} (parameter output_root)")
+    if target.exists() and not target.is_dir():
+        raise OutputRefused(f"{target} is a file, not a folder")
+    if not target.exists():
+        if not target.parent.is_dir():
+            raise OutputRefused(f"{target.parent} does not exist (only the last folder of a path is created)")
+        target.mkdir()
+    return target
+
+
+def refuse_overwrite(folder: Path, names: tuple[str, ...], overwrite: bool) -> None:
+    """Raise :class:`OutputRefused` if any of ``names`` exists in ``folder`` and not ``overwrite``."""
+    present = [n for n in names if (folder / n).exists()]
+    if present and not overwrite:
+        raise OutputRefused(f"{', '.join(present)} exist(s) in {folder}; not overwriting (set overwrite: true)")
 
 
 def parse_floats(text: str, n: int, name: str) -> tuple[float, ...] | None:

@@ -24,7 +24,10 @@ infos; overflow drops the oldest. Every drop is counted by reason and topic (``s
 A stamp more than ``jump_back_reset`` seconds older than its topic's previous one (a bag
 loop, a restarted driver) restarts that topic: its queue is dropped (``time_jump``) and the
 stream goes on from the new stamp; smaller steps back are ``out_of_order``, equal stamps
-``duplicate_stamp``.
+``duplicate_stamp``. Every stamp at or before its predecessor is also counted per topic in
+``stats()["backwards"]`` (a restart drops nothing when the queue is empty, so the drop counts
+alone miss it): a stream that steps back is a second publisher on the topic or a replayed
+bag, whose frames would otherwise mix into one trajectory.
 """
 
 from __future__ import annotations
@@ -87,6 +90,7 @@ class ApproximateTimeSync:
         self._infos: deque[tuple[int, Any]] = deque(maxlen=int(camera_info_queue_size))
         self._last: dict[str, int | None] = dict.fromkeys(inputs)
         self._received = dict.fromkeys(inputs, 0)
+        self._backwards = dict.fromkeys(inputs, 0)
         self._dropped = {t: dict.fromkeys(DROP_REASONS, 0) for t in inputs}
         self._matched = 0
         self._resets = 0
@@ -102,6 +106,7 @@ class ApproximateTimeSync:
         self._received[topic] += 1
         last = self._last[topic]
         if last is not None and stamp_ns <= last:
+            self._backwards[topic] += 1
             if stamp_ns == last:
                 self._drop(topic, "duplicate_stamp")
                 return []
@@ -199,8 +204,9 @@ class ApproximateTimeSync:
 
     def stats(self) -> dict:
         """Counters for a periodic log line: messages received and queued per topic, sets
-        matched, drops by reason (total and per topic, non-zero only), topic restarts, the
-        largest stamp spread of a matched set (ms)."""
+        matched, drops by reason (total and per topic, non-zero only), topic restarts, stamps at
+        or before their predecessor per topic (``backwards``), the largest stamp spread of a
+        matched set (ms)."""
         totals = {r: sum(d[r] for d in self._dropped.values()) for r in DROP_REASONS}
         return {
             "received": dict(self._received),
@@ -210,6 +216,7 @@ class ApproximateTimeSync:
                                  for t, d in self._dropped.items() if any(d.values())},
             "queued": {t: len(q) for t, q in self._queues.items()},
             "resets": self._resets,
+            "backwards": dict(self._backwards),
             "max_spread_ms": self._max_spread_ns / 1e6,
         }
 

@@ -524,14 +524,26 @@ class TrackingNode(Node):
 
     # ------------------------------------------------------------------ services, status
     def _save_trajectory(self, request, response):
+        """trajectory.txt (TUM) into ``request.path`` inside the output root
+        (:func:`~nis_slam_ros.node_config.resolve_output_dir`), atomically; an existing one only
+        with ``request.overwrite``; nothing before the first pose."""
+        from nis_slam_core.fileio import atomic_path
+
+        from .node_config import OutputRefused, output_root, refuse_overwrite, resolve_output_dir
+
         try:
             with self.state:
                 ids, poses = self.path.poses()
                 stamps = np.array([self.stamps[i] for i in ids], dtype=np.float64) / 1e9
-            out = Path(request.path)
-            out.mkdir(parents=True, exist_ok=True)
-            write_tum_trajectory(out / "trajectory.txt", Trajectory(stamps, poses))
+            if len(ids) == 0:
+                raise OutputRefused("no poses yet; nothing written")
+            out = resolve_output_dir(output_root(self.cfg), request.path)
+            refuse_overwrite(out, ("trajectory.txt",), request.overwrite)
+            with atomic_path(out / "trajectory.txt") as tmp:
+                write_tum_trajectory(tmp, Trajectory(stamps, poses))
             response.success, response.message = True, f"wrote {len(ids)} poses to {out / 'trajectory.txt'}"
+        except OutputRefused as exc:
+            response.success, response.message = False, f"save_trajectory refused: {exc}"
         except (OSError, ValueError) as exc:
             response.success, response.message = False, f"could not save the trajectory: {exc}"
         self.get_logger().info(response.message)
@@ -551,7 +563,7 @@ class TrackingNode(Node):
             "keyframe_poses_version": self.keyframe_poses_version,
             "last_keyframe_index": self.last_keyframe_index, "unmapped_keyframes": unmapped,
             "latency": self.latency.report(), "tracking_step": self.step_time.report(),
-            "sync": {k: sync[k] for k in ("received", "matched", "queued")},
+            "sync": {k: sync[k] for k in ("received", "matched", "queued", "resets", "backwards")},
             # the mapping node listens and, with segmentation, the segmentation node is matched
             "connected": self.kf_pub.get_subscription_count() > 0
             and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),

@@ -66,7 +66,7 @@ def test_bad_input_is_counted_and_the_nodes_keep_answering(tmp_path, scene):
     params = helpers.write_params(
         tmp_path / "params.yaml", prefix, segmentation=None, queue=3,
         slam={"tracking": {"iterations": 3}, "mapping": {"first_frame_iterations": 20, "iterations": 3}},
-        tracking={"sync_queue_size": 4})
+        tracking={"sync_queue_size": 4, "output_root": str(tmp_path)}, mapping={"output_root": str(tmp_path)})
     seg_params = helpers.write_params(tmp_path / "seg_params.yaml", prefix, segmentation=segmenter, queue=1)
     _set_segmentation_input(seg_params, 480, 640)  # slow enough for the burst to overflow its queue
     report_path = tmp_path / "report.json"

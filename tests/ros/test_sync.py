@@ -224,3 +224,16 @@ def test_sync_module_does_not_import_rclpy():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 0, result.stderr
+
+
+def test_stamps_going_backwards_are_counted_even_when_nothing_is_dropped():
+    """A second stream on the same topics (stamps jumping back by seconds, queues empty):
+    the restarts drop nothing, but every step back is counted per topic."""
+    sync = ApproximateTimeSync(["color", "depth"], slop=0.01, queue_size=4)
+    for k, t in enumerate([10.0, 10.1, 2.0, 10.2, 2.1]):  # two interleaved scenes
+        stamp = int(t * 1e9)
+        sync.add("color", stamp, k)
+        sync.add("depth", stamp, k)
+    stats = sync.stats()
+    assert stats["backwards"] == {"color": 2, "depth": 2}
+    assert stats["resets"] == 4 and stats["dropped"]["time_jump"] == 0
