@@ -324,7 +324,7 @@ def run_offline(args, scene_dir: Path, params_file: Path, out: Path) -> dict:
     config = out / "slam_config.yaml"
     save_config(slam, config)  # every field: configs/synthetic.yaml underneath changes nothing
     cmd = [str(Path(sys.executable).with_name("nis-slam")), "run", str(scene_dir), "--out", str(out / "run"),
-           "--config", str(config)]
+           "--overwrite", "--config", str(config)]
     if tracking.use_segmentation:
         model, label_map = model_files(config_from_params_file(params_file, "segmentation_node")[0])
         cmd += ["--segmenter", str(model), "--semantic-eval-frames", "0"]

@@ -74,7 +74,7 @@ def run_variant(name: str, scene: Path, out: Path, two_d: list[str], eval_frames
         cfg.setdefault(section, {}).update(values)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.yaml").write_text(yaml.safe_dump(cfg))
-    args = ["run", str(scene), "--out", str(out / "run"), "--config", str(out / "bench.yaml"), "--gt-poses",
+    args = ["run", str(scene), "--out", str(out / "run"), "--overwrite", "--config", str(out / "bench.yaml"), "--gt-poses",
             "--semantic-eval-frames", str(eval_frames)]
     args += two_d if source == "segmenter" else ["--labels-dir", str(scene / "labels")]
     t0 = time.perf_counter()
