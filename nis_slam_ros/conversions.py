@@ -150,6 +150,10 @@ def image_to_rgb(msg: Image) -> np.ndarray:
             f"{sorted(COLOR_ENCODINGS)}")
     channels, order = COLOR_ENCODINGS[msg.encoding]
     pixels = _pixels(msg, np.dtype(np.uint8), channels)
+    if channels == 3 and order == (0, 1, 2):
+        return pixels.copy()  # rgb8: a plain copy (a channel gather costs ~10x as much)
+    if channels == 3 and order == (2, 1, 0):
+        return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
     return np.ascontiguousarray(pixels[..., list(order)])
 
 
@@ -198,7 +202,8 @@ def image_to_depth(msg: Image) -> np.ndarray:
     depth = raw.astype(np.float32)  # always a native-order copy
     if scale != 1.0:
         depth *= np.float32(scale)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    if not np.issubdtype(dtype, np.unsignedinteger):  # unsigned millimetres are finite and >= 0
+        depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     return depth
 
 
