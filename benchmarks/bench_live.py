@@ -48,6 +48,9 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate, read_tum_trajectory
 from nis_slam_core.geometry import pose_to_tum  # noqa: E402
 from nis_slam_ros.node_config import config_from_params_file  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from results_file import record_result  # noqa: E402
+
 
 def _load(name: str, path: Path):
     spec = importlib.util.spec_from_file_location(name, path)
@@ -289,9 +292,13 @@ def main() -> int:
         print(f"{name:10s} {n['pose_fraction']:6.2f} {n['latency_p50_ms'] or -1:7.1f} {n['latency_p95_ms'] or -1:7.1f} "
               f"{n['ate_published_cm'] or -1:9.3f} {e.get('ate_saved_cm') or -1:9.3f} {n['final_map_s'] or -1:8.1f}  "
               f"{r['ok']}")
-    print(json.dumps({"benchmark": "bench_live", "rate": args.rate, "params": str(args.params.relative_to(ROOT))
-                      if args.params.is_relative_to(ROOT) else str(args.params),
-                      "machine": bench_nodes.machine(load0), "code": bench_nodes.code_version(), "sequences": results}))
+    figures = {"benchmark": "bench_live", "rate": args.rate, "params": str(args.params.relative_to(ROOT))
+               if args.params.is_relative_to(ROOT) else str(args.params),
+               "machine": bench_nodes.machine(load0), "code": bench_nodes.code_version(), "sequences": results}
+    print(json.dumps(figures))
+    shipped = args.params.resolve() == (ROOT / "launch_scripts" / "params.yaml").resolve()
+    record_result("live", figures, ap, args, lab=([] if shipped else ["params other than launch_scripts/params.yaml"])
+                  + ([] if args.rate == 1.0 else [f"played at {args.rate:g}x"]))
     return 0 if all(r["ok"] for r in results.values()) else 1
 
 
