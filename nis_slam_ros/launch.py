@@ -79,6 +79,7 @@ REPO = Path(__file__).resolve().parents[1]
 SIGINT_GRACE_S = 20.0  # a mapping step in progress finishes first
 SIGTERM_GRACE_S = 5.0
 LOST_FRACTION_UNHEALTHY = 0.05  # tracking is unhealthy when more of its frames were lost
+POSED_FRACTION_HEALTHY = 0.5  # ... or when fewer of the camera frames got a pose
 EXIT_RECOVERED = 3
 
 
@@ -459,18 +460,22 @@ class Launcher:
         events = [s.get("events", {}) for s in statuses]
         poses = sum(e.get("poses", 0) for e in events)
         lost = sum(e.get("lost", 0) for e in events)
+        synced = sum(e.get("frames_synced", 0) for e in events)
         backwards = sum(sum((s.get("sync") or {}).get("backwards", {}).values()) for s in statuses)
         problems = []
         if poses == 0:
             problems.append("no poses")
         if lost > LOST_FRACTION_UNHEALTHY * max(poses, 1):
             problems.append(f"{lost} of {poses} frames lost (tracking diverged?)")
+        if poses < POSED_FRACTION_HEALTHY * synced:
+            problems.append(f"only {poses} of {synced} camera frames got a pose (tracking slower than the input: "
+                            "see the skipped_stale / queue_overflow drops)")
         if backwards:
             problems.append(f"{backwards} camera messages stamped at or before their predecessor (a second "
                             "publisher, or a bag played twice?)")
         if self.max_publishers > 1:
             problems.append(f"{self.max_publishers} publishers on {self.tracking_cfg.topics.color.name}")
-        return {"poses": poses, "lost": lost, "stamps_backwards": backwards, "camera_publishers": self.max_publishers,
+        return {"poses": poses, "frames": synced, "lost": lost, "stamps_backwards": backwards, "camera_publishers": self.max_publishers,
                 "healthy": not problems, "problems": problems}
 
     def close_ros(self) -> None:
