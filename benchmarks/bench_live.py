@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_live.py [--sequences synthetic,fr2desk,7scenes] [--frames 300]
                                               [--seed 11] [--rate 1.0] [--params launch_scripts/params.yaml]
                                               [--out out/bench_live] [--no-reference] [--no-cli]
+                                              [--set SECTION.KEY=VALUE ...]
 
 Per sequence, the bag (640x480 as recorded, depth 16UC1 mm as drivers send it) is played at
 ``--rate`` (1 = the recorded 30 Hz) into ``nis-slam-launch`` with ``--params`` unchanged but
@@ -124,9 +125,20 @@ def prepare(name: str, args, work: Path) -> tuple[Path, bool]:
     return folder, False
 
 
-def anchored_params(params: Path, seq, synthetic: bool, out: Path) -> Path:
-    """``params`` with the first pose anchored to ground truth (and the room as map box)."""
+def anchored_params(params: Path, seq, synthetic: bool, out: Path, overrides: list[str]) -> Path:
+    """``params`` with the first pose anchored to ground truth (and the room as map box), and
+    ``overrides`` ("section.key=value", YAML values) applied to every node's ``slam``."""
     data = yaml.safe_load(params.read_text())
+    slam = data.setdefault("/**", {}).setdefault("ros__parameters", {}).setdefault("slam", {})
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        *sections, name = key.split(".")
+        if not sep or not name:
+            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        node = slam
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[name] = yaml.safe_load(value)
     sections = {"tracking_node": {"initial_pose": " ".join(f"{v:.9f}" for v in pose_to_tum(seq.poses_gt[0]))}}
     if synthetic:
         room = np.asarray(seq.room_bounds)
@@ -255,6 +267,8 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     ap.add_argument("--no-reference", action="store_true", help="skip the exact-schedule nis-slam run")
     ap.add_argument("--no-cli", action="store_true", help="skip nis-slam run --live on the synthetic scene")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a slam.* parameter of every node (a lab result), e.g. live.map_check=0")
     args = ap.parse_args()
     from nis_slam_ros.bag import convert_sequence
 
@@ -269,7 +283,7 @@ def main() -> int:
         bag = out / "bag"
         if not (bag / "metadata.yaml").is_file():
             convert_sequence(folder, bag, depth_encoding="16UC1", progress=False)
-        params = anchored_params(args.params, seq, synthetic, out)
+        params = anchored_params(args.params, seq, synthetic, out, args.set)
         live = run_nodes(args, bag, params, out / "run", seq)
         slam = config_from_params_file(params, "tracking_node")[1]
         exact = live_cli = None
