@@ -21,6 +21,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP (see bench_tracking.py)
 
 import argparse  # noqa: E402
+import ctypes  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -40,6 +41,16 @@ PATHS = ("reference", "fused")
 # The mapping rays' stratified samples before render.mapping_n_uniform / mapping_uniform_span:
 # 32 over [near, far] (43 per ray), run on the reference path as the baseline.
 BASELINE = "reference_paper_samples"
+
+
+def keep_heap() -> None:
+    """Keep freed memory in glibc's heap (no mmap per large block, no trimming): an iteration
+    allocates and frees tens of MB of temporaries, and with the defaults many of them come back
+    as fresh pages that fault in again on first touch."""
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    if not (libc.mallopt(m_mmap_threshold, 1 << 30) and libc.mallopt(m_trim_threshold, 1 << 31)):
+        raise SystemExit("mallopt failed")
 
 
 def open_scene(args):
@@ -73,7 +84,7 @@ def first_map(args, cfg: SlamConfig) -> dict[str, object]:
                                       Semantics2D.from_labels(f0.labels_gt, len(seq.class_names)).probs))
     rows, spent, done = [], 0.0, 0
     limit = Tracker.max_surface_residual * cfg.model.truncation
-    for n in (5, 10, 15, 20, 30, 40, 60, 80, 100):
+    for n in (1, 2, 3, 5, 10, 15, 20, 30, 40, 60, 80, 100):
         t0 = time.perf_counter()
         mapper.optimize(n - done, optimize_poses=False)
         spent += time.perf_counter() - t0
@@ -87,7 +98,7 @@ def first_map(args, cfg: SlamConfig) -> dict[str, object]:
         rows.append({"iterations": n, "seconds": round(spent, 2), "residual_mm": round(1000 * res.residual, 2),
                      "pose_error_cm": round(err_cm, 3), "ok": bool(res.ok), "usable": usable})
         print(rows[-1])
-        if usable and len([r for r in rows if r["usable"]]) >= 2:
+        if len([r for r in rows if r["usable"]]) >= 3:
             break
     first = next((r for r in rows if r["usable"]), None)
     return {"lost_threshold_mm": round(1000 * limit, 1), "steps": rows,
@@ -154,6 +165,8 @@ def main() -> None:
     p.add_argument("--fit-iterations", type=int, default=20, help="iterations after each later keyframe")
     p.add_argument("--iterations", type=int, default=20, help="timed iterations per path")
     p.add_argument("--block", type=int, default=5, help="iterations per interleaved block")
+    p.add_argument("--keep-heap", action="store_true",
+                   help="glibc: no mmap for large blocks, no heap trimming (keep_heap)")
     p.add_argument("--no-baseline", dest="baseline", action="store_false",
                    help="skip the reference path at the former 43 samples per ray")
     p.add_argument("--ops", action="store_true", help="count the operators per iteration (torch.profiler)")
@@ -162,6 +175,8 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_mapping_step"))
     args = p.parse_args()
+    if args.keep_heap:
+        keep_heap()
     cfg = apply_overrides(SlamConfig(), args.set)
     cfg.threads = args.threads
     cfg.mapping.first_frame_iterations = args.init_iterations
@@ -221,7 +236,7 @@ def main() -> None:
         **({"speedup_vs_baseline": round(total[BASELINE] / total["fused"], 2),
             "cpu_speedup_vs_baseline": round(cpu[BASELINE] / cpu["fused"], 2)} if args.baseline else {}),
         "weighted": weighted_samples(mapper), "weighted_paper_samples": weighted_paper,
-        "iterations": args.iterations, "setup_s": round(setup_s, 1),
+        "iterations": args.iterations, "keep_heap": args.keep_heap, "setup_s": round(setup_s, 1),
         "load_avg": [round(x, 2) for x in os.getloadavg()],
     }
     if args.ops:

@@ -91,3 +91,19 @@ def test_semantic_rendering_does_not_move_the_geometry():
     for part in (model.geo, model.grid):
         assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in part.parameters())
     assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in model.semantic.parameters())
+
+
+def test_sample_depths_uniform_to_depth_stops_behind_the_band():
+    g = torch.Generator().manual_seed(0)
+    depth = torch.tensor([1.0, 2.5, 0.0, 0.05])
+    z = sample_depths(depth, 16, 8, near=0.1, far=4.0, surface_range=0.05, generator=g, uniform_to_depth=True)
+    assert z.shape == (4, 24) and torch.all(z[:, 1:] >= z[:, :-1])
+    assert torch.all(z[:2] <= depth[:2, None] + 0.05)  # nothing behind the band
+    assert float(z[1].min()) < 0.3  # the stratified samples still start at near
+    assert float(z[2].max()) > 3.5  # no depth: [near, far] as before
+    assert torch.all(z[3] <= 0.1 + 1e-6)  # a depth in front of near: the span collapses onto near
+    # stratified over [near, depth + range]: one sample per bin
+    zu = sample_depths(depth[:2], 16, 0, 0.1, 4.0, 0.05, generator=g, uniform_to_depth=True)
+    span = (depth[:2] + 0.05 - 0.1)[:, None]
+    bins = ((zu - 0.1) / (span / 16)).floor()
+    assert torch.equal(bins, torch.arange(16.0).expand(2, -1))
