@@ -142,3 +142,16 @@ def test_mapper_kernel_switch():
     with pytest.raises(RuntimeError, match="fused"):
         m = _mapper("fused", backend="reference")
         m.add_keyframe(_frame(0))
+
+
+def test_fused_loss_without_weighing_samples_matches_the_reference():
+    torch.set_num_threads(2)
+    model = _map()
+    with torch.no_grad():
+        model.geo[2].bias[0] = 5.0  # free space everywhere: no sample weighs, no colour decoded
+    ref_terms, ref = _grads(model, False, True, False)
+    got_terms, got = _grads(model, True, True, False)
+    for name, a in ref_terms.as_floats().items():
+        assert got_terms.as_floats()[name] == pytest.approx(a, rel=2e-4, abs=1e-7), name
+    for name, g in ref.items():
+        assert float((got[name] - g).abs().max()) <= 2e-3 * float(g.abs().max()) + 1e-9, name
