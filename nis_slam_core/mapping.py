@@ -308,7 +308,7 @@ class Mapper:
             with stage("batch"):
                 b = self._batch(m.rays)
             with stage("sample"):
-                c2w = se3_exp(delta[b["kf"]]) @ poses0[b["kf"]]
+                c2w = (se3_exp(delta) @ poses0)[b["kf"]]  # one exponential per keyframe, not per ray
                 rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
                 z = sample_depths(b["depth"], r.mapping_n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
                                   inner_range=r.surface_inner_range,
