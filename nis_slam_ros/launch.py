@@ -17,10 +17,13 @@ Should the launcher itself be killed (even SIGKILL), its children get SIGTERM fr
 
 Faults. The launcher supervises the nodes: one that dies after start-up is started again (at
 most ``--max-restarts`` times each): the mapping node resumes from its last checkpoint, the
-tracking node re-joins the mapping node's map. On SIGINT / SIGTERM, or when a node cannot be
+tracking node re-joins the mapping node's map and, once it is up, the bag is played again from
+the frame after the last pose published (the frames the dead node had queued and those sent
+while none ran would be lost otherwise); ``trajectory.txt`` then holds the dead process's
+published poses followed by the new one's. On SIGINT / SIGTERM, or when a node cannot be
 restarted, the living nodes' results are saved into ``DIR`` before everything stops (a second
 signal skips the saves still pending). ``summary.json`` says what happened: ``faults`` (which
-node exited how, when), ``restarts``, ``interrupted``, the save messages, and
+node exited how, when), ``restarts``, ``replays``, ``interrupted``, the save messages, and
 ``tracking_health`` (poses, lost frames, camera messages whose stamps went backwards, the
 number of publishers seen on the colour topic: a second one means two streams are mixed).
 
@@ -183,6 +186,11 @@ class Launcher:
         self.mapping_restarted = False
         self.max_publishers = 0
         self.published_poses: dict[int, np.ndarray] = {}  # stamp ns -> camera-to-world, as published
+        self.player: Child | None = None
+        self.player_cmd: list[str] = []
+        self.replay_pending = False  # a tracking node restarted: play the bag again from its last pose
+        self.replays: list[dict] = []
+        self.bag_start_ns = 0
         self.poses_lock = threading.Lock()
         self.t0 = time.monotonic()
         self.env = dds.dds_environ(domain_id=args.domain_id)
@@ -199,6 +207,12 @@ class Launcher:
         configs = {name: load_node_config(cls, read_params_file(params, name))
                    for name, cls in NODE_CONFIGS.items()}
         self.tracking_cfg: TrackingNodeConfig = configs["tracking_node"][0]
+        from .bag import bag_info
+
+        try:
+            self.bag_start_ns = bag_info(self.args.bag)["start_ns"]
+        except Exception as exc:  # noqa: BLE001 - rosbags raises its own error types
+            raise ConfigError(f"{self.args.bag}: not a readable bag ({type(exc).__name__}: {exc})") from None
         self.use_segmentation = self.tracking_cfg.use_segmentation
         mapping_values = read_params_file(params, "mapping_node")
         overrides: dict[str, dict] = {}
@@ -316,8 +330,39 @@ class Launcher:
                         self.restarts[child.name], self.args.max_restarts,
                         "; it resumes from its checkpoint" if child.name == "mapping_node" else "")
             self.mapping_restarted |= child.name == "mapping_node"
+            if child.name == "tracking_node" and self.player is not None:
+                self._stop_player()  # the new node gets the replay alone, never two streams
+                self.replay_pending = True
             self.spawn(child.name, child.cmd, append=True)
         return True
+
+    def _stop_player(self) -> None:
+        proc = self.player.proc
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=SIGTERM_GRACE_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=SIGTERM_GRACE_S)
+
+    def _replay(self) -> None:
+        """Once a restarted tracking node is up, play the bag again from the frame after the
+        last pose published (the frames it had queued and those sent while it was down are
+        lost otherwise); the player was stopped when the node died."""
+        if not (self.replay_pending and (self.monitor.latest("tracking_node") or {}).get("connected")):
+            return
+        self.replay_pending = False
+        self._stop_player()
+        self.children.remove(self.player)
+        with self.poses_lock:
+            last = max(self.published_poses, default=None)
+        offset = 0.0 if last is None else max(0.0, (last + 1 - self.bag_start_ns) / 1e9)
+        self.replays.append({"from_s": round(offset, 6), "t_s": round(time.monotonic() - self.t0, 1)})
+        log.warning("replaying the bag from %.3f s (after the last pose published) for the restarted tracking node",
+                    offset)
+        self.player = self.spawn("player", self.player_cmd + ["--start-offset", f"{offset:.9f}"], expected_exit=True,
+                                 append=True)
 
     def wait_until(self, what: str, done, timeout: float) -> bool:
         """Poll ``done()`` until true, restarting dead nodes meanwhile (:meth:`supervise`);
@@ -328,6 +373,7 @@ class Launcher:
                 raise KeyboardInterrupt
             if not self.supervise(what):
                 return False
+            self._replay()
             self._count_publishers()
             if done():
                 return True
@@ -350,7 +396,7 @@ class Launcher:
         tracking node's last keyframe, and the tracking node applied the newest poses."""
         trk, mp = self.monitor.latest("tracking_node", since), self.monitor.latest("mapping_node", since)
         seg = self.monitor.latest("segmentation_node", since) if self.use_segmentation else {"idle": True}
-        if not (trk and mp and seg):
+        if not (trk and mp and seg) or self.replay_pending or (self.player and self.player.proc.poll() is None):
             return False
         # keyframes sent while a restarted mapping node was down never reach it: idle is all
         mapped = self.mapping_restarted or mp.get("last_index", -1) >= trk.get("last_keyframe_index", -1)
@@ -493,13 +539,14 @@ class Launcher:
             log.info("all nodes up after %.1f s on ROS domain %s; playing %s at rate %g", time.monotonic() - self.t0,
                      self.args.domain_id, self.args.bag, self.args.rate)
             t = self.tracking_cfg.topics
-            player = self.spawn("player", [sys.executable, "-m", "nis_slam_ros.bag_cli", "play", str(self.args.bag),
-                                           "--rate", str(self.args.rate), "--topics", t.color.name, t.depth.name,
-                                           t.camera_info.name, "--wait-for-subscribers", "1", "--wait-timeout", "60",
-                                           "--delay", str(self.args.player_delay)],
-                                expected_exit=True)
-            played = self.wait_until("playback", lambda: player.proc.poll() is not None,
+            self.player_cmd = [sys.executable, "-m", "nis_slam_ros.bag_cli", "play", str(self.args.bag),
+                               "--rate", str(self.args.rate), "--topics", t.color.name, t.depth.name,
+                               t.camera_info.name, "--wait-for-subscribers", "1", "--wait-timeout", "60",
+                               "--delay", str(self.args.player_delay)]
+            self.player = self.spawn("player", self.player_cmd, expected_exit=True)
+            played = self.wait_until("playback", lambda: self.player.proc.poll() is not None and not self.replay_pending,
                                      self.args.timeout or float("inf"))
+            player = self.player
             if not played or player.proc.returncode != 0:
                 if played:
                     log.error("playback failed (exit %s); see %s", player.proc.returncode, player.log_path)
@@ -539,7 +586,7 @@ class Launcher:
         exits = self.shutdown_children()
         self.close_ros()
         summary["exit_codes"] = exits
-        summary["faults"], summary["restarts"] = self.faults, self.restarts
+        summary["faults"], summary["restarts"], summary["replays"] = self.faults, self.restarts, self.replays
         failed = [n for n, code in exits.items() if code != 0]
         summary["ok"] = ok and not failed
         if failed:

@@ -122,9 +122,10 @@ def _launcher_children(pid: int) -> dict[str, int]:
 
 def test_launcher_restarts_killed_nodes_and_saves_the_whole_run(tmp_path, long_bag):
     """SIGKILL the mapping node, then the tracking node, mid-run: the launcher restarts both
-    (mapping resumes from its checkpoint, tracking re-joins the map), every frame after the
-    tracking node's restart gets a pose, the results are saved and summary.json / the exit
-    code (3: recovered) say what happened. --bag is relative to the launcher's folder."""
+    (mapping resumes from its checkpoint, tracking re-joins the map, the bag is played again
+    from the frame after the last pose), every frame after the tracking node's restart gets a
+    pose, trajectory.txt holds every frame once, summary.json / the exit code (3: recovered)
+    say what happened. --bag is relative to the launcher's folder."""
     seq, bag_dir, stamps = long_bag
     prefix = f"/nis_test_{os.getpid()}_kill"
     domain = helpers.domain_id(22)
@@ -167,6 +168,7 @@ def test_launcher_restarts_killed_nodes_and_saves_the_whole_run(tmp_path, long_b
     assert summary["ok"] is True and summary["restarts"] == {"mapping_node": 1, "tracking_node": 1}, summary
     assert [(f["node"], f["exit"]) for f in summary["faults"]] == [("mapping_node", -9), ("tracking_node", -9)]
     assert summary["tracking_health"]["healthy"] is True, summary["tracking_health"]
+    assert len(summary["replays"]) == 1  # the bag again from the frame after the last pose published
     # the restarted tracking node gave a pose to every frame it received after it re-joined
     restarted_at = min(e["t"] for e in got if e["type"] == "status" and e.get("node") == "tracking_node"
                        and e["t"] > killed_at)
@@ -182,7 +184,7 @@ def test_launcher_restarts_killed_nodes_and_saves_the_whole_run(tmp_path, long_b
     posed = set(helpers.poses_by_stamp(got))
     assert {round(s / 1e3) for s in posed} <= set(np.round(traj.timestamps * 1e6).astype(int))
     assert summary["trajectory_sources"]["published_earlier"] > 0 and summary["trajectory_sources"]["tracking_node"] > 0
-    assert len(traj) >= len(later_colors) + summary["trajectory_sources"]["published_earlier"]
+    assert np.allclose(traj.timestamps, np.array(stamps) / 1e9, atol=1e-6)  # every frame once, in order
     model, meta = load_checkpoint(out / "map.npz")
     assert len(meta["extra"]["frame_indices"]) >= 3 and (out / "mesh.ply").is_file()
 
