@@ -5,11 +5,12 @@ mid-run under ``nis-slam-launch``, next to an undisturbed run on the same bag.
                                                      [--rate 0.25] [--out out/bench_fault_drill]
 
 Scene, bag and anchored params as ``make demo`` makes them (``scripts/demo.py``, no
-segmentation node). Run 1 is undisturbed. In run 2 the mapping node is killed a third of the
-way through the playback and the tracking node two thirds of the way (times from the
-launcher's "started player" line, the player's subscriber wait and delay, the bag duration and
-``--rate``); the launcher restarts both (the mapping node resuming from its checkpoint, the
-tracking node re-joining the map). Reported per run: exit code, restarts, poses in
+segmentation node). Run 1 is undisturbed. In run 2 the mapping node is killed once a third of
+the frames are mapped and the tracking node once two thirds are (progress from the mapping
+node's checkpoint log lines, "K keyframes", times ``mapping.keyframe_every``: on a loaded
+machine the system runs far behind the bag, so the playback clock says nothing); the launcher
+restarts both (the mapping node resuming from its checkpoint, the tracking node re-joining
+the map, the bag replayed from its last pose). Reported per run: exit code, restarts, poses in
 ``trajectory.txt`` / frames (coverage), ATE, mesh accuracy / completion (``demo.evaluate``);
 for the drill whether the restarted tracking node's poses run without a gap to the last frame
 (every frame after the restart got a pose), and whether its mesh accuracy and completion are
@@ -22,6 +23,7 @@ import argparse
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,7 +39,7 @@ _spec = importlib.util.spec_from_file_location("demo", ROOT / "scripts" / "demo.
 demo = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(demo)
 
-PLAYER_START_S = 5.0  # subscriber wait (~2-3 s) + the launcher's --player-delay (2 s)
+CHECKPOINT = re.compile(r"checkpoint: map v\d+, (\d+) keyframes")
 
 
 def node_pid(launcher: subprocess.Popen, name: str) -> int | None:
@@ -50,12 +52,20 @@ def node_pid(launcher: subprocess.Popen, name: str) -> int | None:
     return None
 
 
-def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills: list[tuple[float, str]]) -> dict:
-    """nis-slam-launch on the bag; ``kills``: (fraction of the playback, node) SIGKILLed then."""
+def keyframes_mapped(log: Path) -> int:
+    """The most keyframes a checkpoint line of the mapping node's log names (0: none yet)."""
+    if not log.is_file():
+        return 0
+    return max((int(k) for k in CHECKPOINT.findall(log.read_text())), default=0)
+
+
+def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills: list[tuple[int, str]]) -> dict:
+    """nis-slam-launch on the bag; ``kills``: (keyframes mapped, node) SIGKILLed then."""
     cmd, env = demo.launch_command(bag_dir, run, params, args.rate, domain)
     log = run.parent / f"{run.name}.launch.err"
     run.parent.mkdir(parents=True, exist_ok=True)
     playback = args.frames / 30.0 / args.rate
+    mapping_log = run / "logs" / "mapping_node.log"
     t0 = time.monotonic()
     with open(log, "w") as err:
         proc = subprocess.Popen(cmd + ["--drain-timeout", "600"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -67,14 +77,18 @@ def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills:
                 raise RuntimeError(f"the launcher exited {proc.returncode} before playing; see {log}")
             time.sleep(0.2)
         started = time.monotonic()
-        for fraction, name in kills:
-            time.sleep(max(0.0, started + PLAYER_START_S + fraction * playback - time.monotonic()))
+        for keyframes, name in kills:
+            while keyframes_mapped(mapping_log) < keyframes:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the launcher exited {proc.returncode} before {name} was killed; see {log}")
+                time.sleep(0.2)
             pid = node_pid(proc, name)
             if pid is None:
-                raise RuntimeError(f"{name} is not running at {fraction:.2f} of the playback; see {log}")
+                raise RuntimeError(f"{name} is not running at {keyframes} keyframes; see {log}")
             os.kill(pid, signal.SIGKILL)
-            killed.append({"node": name, "at_s": round(time.monotonic() - started, 1)})
-            print(f"[drill] killed {name} {killed[-1]['at_s']} s after the player started", flush=True)
+            killed.append({"node": name, "keyframes": keyframes, "at_s": round(time.monotonic() - started, 1)})
+            print(f"[drill] killed {name} at {keyframes} keyframes, {killed[-1]['at_s']} s after the player "
+                  "started", flush=True)
         stdout, _ = proc.communicate(timeout=playback + 1200)
     finally:
         if proc.poll() is None:
@@ -117,8 +131,12 @@ def main() -> int:
     params = demo.params(out, args, scene_dir)
     domain = 1 + os.getpid() % 200
     plain = run_system(args, bag_dir, params, out / "undisturbed", domain, [])
-    drill = run_system(args, bag_dir, params, out / "drill", domain, [(1 / 3, "mapping_node"),
-                                                                      (2 / 3, "tracking_node")])
+    from nis_slam_ros.node_config import config_from_params_file
+
+    every = config_from_params_file(params, "mapping_node")[1].mapping.keyframe_every
+    third = max(1, args.frames // every // 3)
+    drill = run_system(args, bag_dir, params, out / "drill", domain, [(third, "mapping_node"),
+                                                                      (2 * third, "tracking_node")])
     from nis_slam_core.datasets import open_sequence
 
     stamps = np.asarray(open_sequence(scene_dir).timestamps)
