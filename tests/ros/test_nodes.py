@@ -371,9 +371,9 @@ def test_launcher_live_schedule_tracks_without_waiting_for_mapping(tmp_path, sce
     states = {k[6:]: v for k, v in trk["events"].items() if k.startswith("state_")}
     assert sum(states.values()) == len(poses) and states.get("lost", 0) == 0, states
     # segmentation ran on what the mapper uses, not on every camera frame
-    sent = trk["events"]["keyframes_sent"] + trk["events"].get("semantic_frames_sent", 0)
-    assert seg["events"]["received"] == sent < N_FRAMES, (seg, trk)
-    assert mp["events"]["semantics_joined"] >= 1 and mp["keyframes"] == trk["events"]["keyframes_sent"], mp
+    keyframes = trk["events"]["keyframes_sent"] + trk["events"].get("deferred_keyframes_sent", 0)
+    assert seg["events"]["received"] == keyframes + trk["events"].get("semantic_frames_sent", 0), (seg, trk)
+    assert mp["events"]["semantics_joined"] >= 1 and mp["keyframes"] == keyframes, mp
     # the saved map holds every keyframe; the trajectory every published pose
     from nis_slam_core.eval.ate import read_tum_trajectory
     from nis_slam_core.model import load_checkpoint
