@@ -1,14 +1,21 @@
 """Tracking accuracy and speed: NIS-SLAM (each tracking mode) vs Open3D RGB-D odometry.
 
-On a project synthetic room (generated into the work folder, or reused) and on every real
-sequence in ``../shared/data``, in one run and on the same frames: NIS-SLAM full SLAM
-(tracking + mapping, :class:`nis_slam_core.slam.Slam` as ``nis-slam run`` drives it, the
+On a project synthetic room and the generator's stress scenes where geometry says little
+(``stress_wall``, ``stress_wall_floor``, ``stress_corridor``, ``stress_corridor_plain``: see
+:mod:`nis_slam_core.synthetic.stress`; generated into the work folder, or reused) and on
+every real sequence in ``../shared/data``, in one run and on the same frames: NIS-SLAM full
+SLAM (tracking + mapping, :class:`nis_slam_core.slam.Slam` as ``nis-slam run`` drives it, the
 dataset's ``configs/<kind>.yaml``) once per tracking mode, and Open3D's frame-to-frame tensor
-RGB-D odometry (multi-scale point-to-plane); TUM's distorted Freiburg images are undistorted
-for both, as ``nis-slam run`` and the tracking node do. Printed per sequence and method: ATE
-RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth), tracking ms/frame,
-mapping ms/keyframe, whole-run wall time against the sequence's duration, Open3D ms/frame; a
-table, then one JSON line.
+RGB-D odometry, both its multi-scale point-to-plane ("open3d") and its hybrid method
+("open3d-hybrid": point-to-plane and intensity, what the photometric term is measured against);
+TUM's distorted Freiburg images are undistorted for both, as ``nis-slam run`` and the
+tracking node do. Modes: the paper's "render", "sdf+render", "sdf" (the configs' tracking,
+with the photometric term where it is on) and "sdf-geometry" ("sdf" with
+``tracking.photometric_weight=0``: depth alone, to show what texture adds). Printed per
+sequence and method: ATE RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth),
+tracking ms/frame, mapping ms/keyframe, whole-run wall time against the sequence's duration,
+the share of frames reported degenerate (whole system / depth terms alone), Open3D ms/frame;
+a table, then one JSON line.
 
 Mapping at the paper's settings costs minutes per keyframe on a loaded 2-core CPU, so the
 default run maps with a smaller budget (``--mapping-budget``, the same for every mode) and
@@ -17,6 +24,7 @@ says so in the JSON; ``--mapping-budget paper`` keeps the configs' settings.
     .venv/bin/python benchmarks/bench_tracking.py                          # ~15 min, 2 cores
     .venv/bin/python benchmarks/bench_tracking.py --frames 100 --modes sdf --real-frames 20
     .venv/bin/python benchmarks/bench_tracking.py --frames 2000 --mapping-budget paper
+    .venv/bin/python benchmarks/bench_tracking.py --sequences stress_wall,stress_corridor_plain --seed 1
 
 OpenMP threads wait passively (``OMP_WAIT_POLICY=PASSIVE`` unless set): PyTorch and the
 compiled encoding kernels each run their own OpenMP pool, and actively spinning pools made
@@ -47,9 +55,12 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_core.geometry import Intrinsics  # noqa: E402
 from nis_slam_core.slam import Slam  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from nis_slam_core.synthetic.stress import STRESS_SCENES  # noqa: E402
+from nis_slam_core.tracking import TrackResult  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MODES = ("sdf", "sdf+render", "render")
+MODES = ("sdf", "sdf-geometry", "sdf+render", "render")
+GEOMETRY_ONLY = ["tracking.photometric_weight=0"]  # "sdf-geometry": "sdf" without the photometric term
 # Mapping budgets: the shipped configs' settings, or a small one that fits a loaded 2-core box.
 BUDGETS = {
     "paper": {},
@@ -98,6 +109,8 @@ class RunResult:
     keyframe_ms: list[float] = field(default_factory=list)  # mapping per keyframe, the first excluded
     first_keyframe_ms: float = 0.0
     lost: int = 0
+    degenerate: float | None = None  # share of tracked frames whose whole system has a weak direction
+    geometry_degenerate: float | None = None  # the same for the depth terms alone
 
 
 def timed(store: list[float], fn):
@@ -130,7 +143,14 @@ def run_nis(seq: RGBDSequence, n: int, cfg: SlamConfig) -> RunResult:
     slam = Slam(cfg, seq.intrinsics, cfg.semantic.n_classes, bounds=bounds, initial_pose=seq.poses_gt[0])
     track_ms: list[float] = []
     map_ms: list[float] = []
-    slam.tracker.track = timed(track_ms, slam.tracker.track)  # timing instrumentation only
+    results: list[TrackResult] = []
+    track = slam.tracker.track
+
+    def recorded(*args, **kwargs) -> TrackResult:
+        results.append(track(*args, **kwargs))
+        return results[-1]
+
+    slam.tracker.track = timed(track_ms, recorded)  # timing instrumentation only
     slam.mapper.add_keyframe = timed(map_ms, slam.mapper.add_keyframe)
     slam.mapper.optimize = timed(map_ms, slam.mapper.optimize)
     per_kf: list[float] = []
@@ -143,12 +163,16 @@ def run_nis(seq: RGBDSequence, n: int, cfg: SlamConfig) -> RunResult:
             per_kf.append(sum(map_ms[before:]))
     wall = time.perf_counter() - t0
     idx, poses = slam.trajectory()
-    return RunResult(ate(seq, idx, poses), len(idx), wall, track_ms, per_kf[1:], per_kf[0] if per_kf else 0.0, slam.lost)
+    reported = [r for r in results if r.information is not None]
+    share = (lambda key: round(float(np.mean([getattr(r, key) for r in reported])), 3)) if reported else (lambda key: None)
+    return RunResult(ate(seq, idx, poses), len(idx), wall, track_ms, per_kf[1:], per_kf[0] if per_kf else 0.0, slam.lost,
+                     share("degenerate"), share("geometry_degenerate"))
 
 
-def run_open3d(seq: RGBDSequence, n: int, depth_max: float) -> RunResult:
-    """Open3D tensor frame-to-frame RGB-D odometry (multi-scale point-to-plane, identity
-    initialisation, Open3D's default 3-level criteria) over the first n frames."""
+def run_open3d(seq: RGBDSequence, n: int, depth_max: float, hybrid: bool = False) -> RunResult:
+    """Open3D tensor frame-to-frame RGB-D odometry (multi-scale point-to-plane, or with
+    ``hybrid`` point-to-plane and intensity; identity initialisation, Open3D's default 3-level
+    criteria) over the first n frames."""
     import open3d as o3d
 
     odo = o3d.t.pipelines.odometry
@@ -168,7 +192,7 @@ def run_open3d(seq: RGBDSequence, n: int, depth_max: float) -> RunResult:
         t = time.perf_counter()
         cur = rgbd(f)
         res = odo.rgbd_odometry_multi_scale(prev, cur, k, depth_scale=1.0, depth_max=depth_max,
-                                            method=odo.Method.PointToPlane)
+                                            method=odo.Method.Hybrid if hybrid else odo.Method.PointToPlane)
         rel = res.transformation.numpy()  # source (previous) camera -> target (current) camera
         times.append(1e3 * (time.perf_counter() - t))
         poses.append(poses[-1] @ np.linalg.inv(rel))
@@ -184,8 +208,8 @@ def config_for(kind: str, mode: str, budget: str, overrides: list[str]) -> SlamC
     if path.is_file():
         cfg = load_config(path, cfg)
     cfg = config_from_dict(BUDGETS[budget], cfg)
-    cfg.tracking.method = mode
-    return apply_overrides(cfg, overrides)
+    cfg.tracking.method = "sdf" if mode == "sdf-geometry" else mode
+    return apply_overrides(cfg, overrides + (GEOMETRY_ONLY if mode == "sdf-geometry" else []))
 
 
 def mean(xs: list[float]) -> float | None:
@@ -195,6 +219,7 @@ def mean(xs: list[float]) -> float | None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=150, help="synthetic scene frames (0: no synthetic scene)")
+    p.add_argument("--stress-frames", type=int, default=120, help="frames of each stress scene")
     p.add_argument("--size", default="640x480", help="synthetic scene image size WxH")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--real-frames", type=int, default=50,
@@ -206,7 +231,8 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value for every NIS-SLAM run, e.g. tracking.sdf_points=1024 or seed=1")
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
-    p.add_argument("--sequences", default=",".join(["synthetic", *REAL]), help="comma-separated subset to run")
+    p.add_argument("--sequences", default=",".join(["synthetic", *(f"stress_{k}" for k in STRESS_SCENES), *REAL]),
+                   help="comma-separated subset to run")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_tracking"))
     args = p.parse_args()
     modes = [m for m in args.modes.split(",") if m]
@@ -224,6 +250,14 @@ def main() -> None:
         if not (scene / "scene.yaml").is_file():
             generate_scene(scene, seed=args.seed, n_frames=args.frames, width=width, height=height, overwrite=True)
         sequences.append(("synthetic", open_sequence(scene, kind="synthetic"), args.frames))
+    for kind in STRESS_SCENES:
+        if f"stress_{kind}" not in wanted:
+            continue
+        scene = Path(args.work) / f"stress_{kind}_s{args.seed}_{args.stress_frames}_{width}x{height}"
+        if not (scene / "scene.yaml").is_file():
+            generate_scene(scene, seed=args.seed, n_frames=args.stress_frames, width=width, height=height,
+                           overwrite=True, stress=kind)
+        sequences.append((f"stress_{kind}", open_sequence(scene, kind="synthetic"), args.stress_frames))
     data = Path(args.data)
     for name, rel in REAL.items():
         if name not in wanted:
@@ -245,17 +279,21 @@ def main() -> None:
                      "duration_s": round(duration, 2), "config": kind}
         o3d_res = run_open3d(seq, n, cfg0.render.far)
         row["open3d"] = {"ate_cm": o3d_res.ate_cm, "ms_per_frame": mean(o3d_res.track_ms)}
+        o3d_hybrid = run_open3d(seq, n, cfg0.render.far, hybrid=True)
+        row["open3d-hybrid"] = {"ate_cm": o3d_hybrid.ate_cm, "ms_per_frame": mean(o3d_hybrid.track_ms)}
         for mode in modes:
             m = n if mode != "render" or args.render_frames <= 0 else min(n, args.render_frames)
             res = run_nis(seq, m, config_for(kind, mode, args.mapping_budget, args.set))
             entry = {"ate_cm": res.ate_cm, "frames": m, "track_ms_per_frame": mean(res.track_ms),
                      "mapping_ms_per_keyframe": mean(res.keyframe_ms), "first_keyframe_ms": round(res.first_keyframe_ms),
-                     "wall_s": round(res.wall_s, 1), "lost": res.lost}
+                     "wall_s": round(res.wall_s, 1), "lost": res.lost, "degenerate": res.degenerate,
+                     "geometry_degenerate": res.geometry_degenerate}
             seq_s = float(seq.timestamps[m - 1] - seq.timestamps[0]) + 1.0 / 30.0
             entry["wall_over_duration"] = round(res.wall_s / seq_s, 2)
             if m < n:  # Open3D on the same frames as this shorter run
                 short = run_open3d(seq, m, cfg0.render.far)
                 entry["open3d_same_frames_ate_cm"] = short.ate_cm
+                entry["open3d_hybrid_same_frames_ate_cm"] = run_open3d(seq, m, cfg0.render.far, hybrid=True).ate_cm
             row[mode] = entry
             print(f"[{name}] {mode}: {json.dumps(entry)}", flush=True)
         rows[name] = row
@@ -264,16 +302,20 @@ def main() -> None:
         return "-" if x is None else f"{x:.2f}" if isinstance(x, float) else str(x)
 
     print()
-    head = f"{'sequence':<20}{'method':<12}{'frames':>7}{'ATE cm':>9}{'track ms':>10}{'map ms/kf':>11}{'wall/dur':>10}{'lost':>6}"
+    head = (f"{'sequence':<24}{'method':<14}{'frames':>7}{'ATE cm':>9}{'track ms':>10}{'map ms/kf':>11}{'wall/dur':>10}"
+            f"{'lost':>6}{'degen':>7}{'geo deg':>9}")
     print(head)
     print("-" * len(head))
     for name, row in rows.items():
-        o = row["open3d"]
-        print(f"{name:<20}{'open3d':<12}{row['frames']:>7}{fmt(o['ate_cm']):>9}{fmt(o['ms_per_frame']):>10}{'-':>11}{'-':>10}{'-':>6}")
+        for i, method in enumerate(("open3d", "open3d-hybrid")):
+            o = row[method]
+            print(f"{name if i == 0 else '':<24}{method:<14}{row['frames']:>7}{fmt(o['ate_cm']):>9}"
+                  f"{fmt(o['ms_per_frame']):>10}{'-':>11}{'-':>10}{'-':>6}{'-':>7}{'-':>9}")
         for mode in modes:
             e = row[mode]
-            print(f"{'':<20}{mode:<12}{e['frames']:>7}{fmt(e['ate_cm']):>9}{fmt(e['track_ms_per_frame']):>10}"
-                  f"{fmt(e['mapping_ms_per_keyframe']):>11}{fmt(e['wall_over_duration']):>10}{e['lost']:>6}")
+            print(f"{'':<24}{mode:<14}{e['frames']:>7}{fmt(e['ate_cm']):>9}{fmt(e['track_ms_per_frame']):>10}"
+                  f"{fmt(e['mapping_ms_per_keyframe']):>11}{fmt(e['wall_over_duration']):>10}{e['lost']:>6}"
+                  f"{fmt(e['degenerate']):>7}{fmt(e['geometry_degenerate']):>9}")
     result = {
         "sequences": rows, "modes": modes, "mapping_budget": args.mapping_budget,
         "mapping_overrides": BUDGETS[args.mapping_budget], "set": args.set, "threads": SlamConfig().threads,

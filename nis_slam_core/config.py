@@ -188,6 +188,23 @@ class TrackingConfig:
     relocalise_candidates: int = 4
     relocalise_factor: float = 3.0
     relocalise_features: bool = True  # first try ORB + PnP against the last well-tracked frame
+    # SDF modes: weight of the photometric residuals (intensity 0..1, Huber photometric_huber)
+    # of up to photometric_points textured pixels (gradient >= photometric_min_gradient per
+    # pixel after a Gaussian blur of photometric_blur pixels) against the last well-tracked
+    # frame's image, relative to the SDF residuals (metres, weighted 1/depth^2); 0 = off.
+    photometric_weight: float = 0.05
+    photometric_points: int = 2048
+    photometric_huber: float = 0.03
+    photometric_blur: float = 1.0
+    photometric_min_gradient: float = 0.004
+    # SDF modes: a direction of the final normal equations is weak (TrackResult.degenerate)
+    # when its marginal information per depth point (camera-centred translation or rotation,
+    # the SDF term's units: a point at 1 m depth facing it adds 1; see degeneracy.py) is
+    # below this. Translation, per point, on 30-frame runs (synthetic config, small mapping
+    # budget, photometric_weight 0.05; median over frames, depth terms alone -> with texture):
+    # wall 0.001 -> 0.017, wall above floor 0.002 -> 0.09, corridor 0.008 -> 0.039, the
+    # untextured corridor 0.008 -> 0.008.
+    degenerate_information: float = 0.012
     # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops
     # on 2048 points are too small for a second thread: waking it (passive OpenMP waits, see
     # nis_slam_core/__init__.py) costs more than it saves. bench_tracking.py --modes sdf (code

@@ -20,6 +20,11 @@ different process from the mapper. Every frame starts from the constant-velocity
   With ``icp_weight`` > 0 the same Levenberg-Marquardt also minimises the points'
   point-to-plane distances to the last well-tracked frame's depth (projective association,
   :class:`~nis_slam_core.plane_target.PlaneTarget`), weighted alike times ``icp_weight``.
+  With ``photometric_weight`` > 0 it also minimises the intensity differences of the frame's
+  textured pixels against the last well-tracked frame's image
+  (:class:`~nis_slam_core.photometric.PhotometricTarget`): texture pins the directions that
+  one or two planes leave free. The final normal equations give the pose's information matrix
+  and its weak directions (:mod:`~nis_slam_core.degeneracy`), in :class:`TrackResult`.
 - "sdf+render": "sdf", then a few steps of "render" from its pose.
 
 A frame whose residual (median depth error of rendered rays for "render", median
@@ -37,7 +42,7 @@ reported as lost, with the motion model reset.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -46,9 +51,11 @@ from .config import SlamConfig
 from .lie import se3_exp, se3_exp_np
 from .losses import total_loss
 from .datasets.base import sanitize_depth
+from .degeneracy import analyse
 from .geometry import Intrinsics
 from .mapping import FrameError
 from .model import ImplicitMap, MapSnapshot
+from .photometric import PhotoMatch, PhotometricTarget, PhotoPoints, image_gradient, intensity, select_pixels
 from .plane_target import PlaneMatch, PlaneTarget
 from .relocalisation import FeatureRelocaliser
 from .render import pixel_rays, render_rays, sample_depths
@@ -64,7 +71,20 @@ class TrackResult:
     """pose: [4,4] camera-to-world; ok: tracking succeeded; residual (metres) at the final pose:
     median |depth error| of the rendered rays ("render") or median point-to-surface distance of
     the aligned points, counted as one truncation where off the surface band (SDF modes);
-    valid_pixels: pixels with valid depth."""
+    valid_pixels: pixels with valid depth.
+
+    SDF modes also report how well the pose is pinned down, from the last normal equations of
+    the fit (None / False / empty in "render" mode, on the first frame and on frames without
+    enough depth): information [6,6], the Gauss-Newton matrix J^T W J of all terms divided by
+    the a-posteriori variance factor sum(w r^2) / (N - 6), over the tracker's left update
+    ``pose <- exp(xi) @ pose`` with xi = (rho_x, rho_y, rho_z metres, phi_x, phi_y, phi_z
+    radians), world axes (units 1/m^2, 1/(m rad), 1/rad^2; :func:`~nis_slam_core.degeneracy.
+    camera_centred` moves it to the camera centre's displacement and rotation);
+    degenerate: the whole system leaves directions weak, weak_directions [K,6] those
+    (camera-centred unit vectors, (v, 0) a weak slide v, (0, v) a weak rotation axis v, world
+    axes: see :class:`~nis_slam_core.degeneracy.Constraint`); geometry_degenerate: the depth terms alone
+    (SDF, point-to-plane) leave some weak, i.e. the pose leans on texture where this is True
+    and ``degenerate`` is False."""
 
     pose: np.ndarray
     ok: bool
@@ -72,6 +92,10 @@ class TrackResult:
     valid_pixels: int
     recovered: bool = False  # tracked only from the last good pose (no velocity prior)
     relocalised: bool = False  # tracked only after the search around the last good pose
+    information: np.ndarray | None = None
+    degenerate: bool = False
+    weak_directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    geometry_degenerate: bool = False
 
 
 @dataclass
@@ -83,7 +107,9 @@ class SurfaceFit:
     per metre, None when not needed), band [N] bool (inside the box and the surface band:
     those that carry a gradient), weight [N] (1/depth^2);
     with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
-    (world, the matched ones) and plane_weight [P] (1/depth^2 times icp_weight)."""
+    (world, the matched ones) and plane_weight [P] (1/depth^2 times icp_weight); with the
+    photometric term, photo (its matches of the textured pixels) and photo_points [M,3]
+    (world, the matched ones)."""
 
     cost: float
     dist: np.ndarray
@@ -95,6 +121,29 @@ class SurfaceFit:
     plane: PlaneMatch | None = None
     plane_points: np.ndarray | None = None
     plane_weight: np.ndarray | None = None
+    photo: PhotoMatch | None = None
+    photo_points: np.ndarray | None = None
+
+
+@dataclass
+class NormalEquations:
+    """One Gauss-Newton system of the left update (tracker twist order, see
+    :class:`TrackResult`): hess [6,6] and grad [6] of all terms, geometry [6,6] the depth
+    terms' share of hess, weighted_sq sum(w r^2) and count N of the residuals that entered
+    (IRLS weights included), points: the fit's depth points (the degeneracy test's unit)."""
+
+    hess: np.ndarray
+    grad: np.ndarray
+    geometry: np.ndarray
+    weighted_sq: float
+    count: int
+    points: int
+
+    @property
+    def information(self) -> np.ndarray:
+        """hess over the a-posteriori variance factor sum(w r^2) / (N - 6)."""
+        factor = self.weighted_sq / max(self.count - 6, 1)
+        return self.hess / max(factor, 1e-300)
 
 
 def huber(r: np.ndarray, k: float) -> np.ndarray:
@@ -113,6 +162,7 @@ class Tracker:
     converged = 3e-4  # LM stops when no twist component moves more (metres / radians)
     relocalise_floor = 0.1  # truncations: residuals below this never trigger a re-localisation
     relocalise_gain = 0.7  # a re-localised pose replaces the fit when its residual is this much smaller
+    photo_unmatched = 0.1  # intensity: what a textured pixel the reference does not see costs
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int):
         t = cfg.tracking
@@ -124,6 +174,12 @@ class Tracker:
                              f"{t.final_points}")
         if not (t.icp_weight >= 0 and t.icp_max_distance > 0):
             raise ValueError(f"tracking: need icp_weight >= 0, icp_max_distance > 0; got {t.icp_weight}, {t.icp_max_distance}")
+        if not (t.photometric_weight >= 0 and t.photometric_points >= 16 and t.photometric_huber > 0
+                and t.photometric_blur >= 0 and t.photometric_min_gradient >= 0 and t.degenerate_information >= 0):
+            raise ValueError("tracking: need photometric_weight >= 0, photometric_points >= 16, photometric_huber > 0, "
+                             "photometric_blur >= 0, photometric_min_gradient >= 0, degenerate_information >= 0; got "
+                             f"{t.photometric_weight}, {t.photometric_points}, {t.photometric_huber}, "
+                             f"{t.photometric_blur}, {t.photometric_min_gradient}, {t.degenerate_information}")
         if t.threads < 0:
             raise ValueError(f"tracking: need threads >= 0, got {t.threads}")
         if t.relocalise_radius < 0 or t.relocalise_step <= 0 or t.relocalise_candidates < 1 or t.relocalise_factor <= 1:
@@ -142,6 +198,7 @@ class Tracker:
         self.typical_residual: float | None = None  # running mean over good frames (metres)
         self.features = FeatureRelocaliser(camera) if t.relocalise_features else None
         self.plane: PlaneTarget | None = None  # the last well-tracked frame ("sdf" modes, icp_weight > 0)
+        self.photo: PhotometricTarget | None = None  # its image ("sdf" modes, photometric_weight > 0)
 
     def update_map(self, snap: MapSnapshot) -> bool:
         """Load a snapshot if it is newer than the current map (a new map box or layout gets a
@@ -239,11 +296,13 @@ class Tracker:
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
     def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, gradient: bool = True,
-                     plane: bool = True) -> SurfaceFit:
+                     plane: bool = True, photo: PhotoPoints | None = None) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
         ``gradient``: also the SDF gradient, for :meth:`_surface_system`; ``plane``: add the
-        point-to-plane term when there is one (unmatched points cost ``icp_max_distance``, as
-        points off the SDF band cost one truncation, so dropping matches never pays)."""
+        terms against the last well-tracked frame when there are some: point-to-plane
+        (unmatched points cost ``icp_max_distance``, as points off the SDF band cost one
+        truncation, so dropping matches never pays) and photometric on the textured pixels
+        ``photo`` (unmatched ones cost ``photo_unmatched``)."""
         t = self.cfg.tracking
         k = t.sdf_huber
         cam_pts = pts.cpu().numpy().astype(np.float64)
@@ -264,6 +323,13 @@ class Tracker:
             r[m.ok] = np.abs(m.r)
             fit.cost += t.icp_weight * float((weight * huber(r, k)).sum())
             fit.plane, fit.plane_points, fit.plane_weight = m, qw[m.ok], t.icp_weight * weight[m.ok]
+        if plane and photo is not None and len(photo) and self.photo is not None and t.photometric_weight > 0:
+            qp = photo.cam @ pose[:3, :3].T + pose[:3, 3]
+            pm = self.photo.match(qp, photo.value)
+            r = np.full(len(qp), self.photo_unmatched)
+            r[pm.ok] = np.abs(pm.r)
+            fit.cost += t.photometric_weight * float(huber(r, t.photometric_huber).sum())
+            fit.photo, fit.photo_points = pm, qp[pm.ok]
         return fit
 
     def _surface_distance(self, q: np.ndarray, sdf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,19 +342,23 @@ class Tracker:
         band = ((q >= lo) & (q <= hi)).all(axis=1) & (a < self.surface_band)  # NaN, inf: False
         return band, np.where(band, a * trunc, trunc)
 
-    def _surface_system(self, fit: SurfaceFit) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton normal equations (H [6,6], g [6]) of the left update at ``fit``'s pose."""
-        trunc, k = self.cfg.model.truncation, self.cfg.tracking.sdf_huber
+    def _surface_system(self, fit: SurfaceFit) -> NormalEquations:
+        """Gauss-Newton normal equations of the left update at ``fit``'s pose."""
+        t = self.cfg.tracking
+        trunc = self.cfg.model.truncation
         hess, g = np.zeros((6, 6)), np.zeros(6)
+        stats = [0.0, 0]  # sum(w r^2), residual count
 
-        def add(normal: np.ndarray, q: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
-            """Residuals r [M] with d r / d q = normal [M,3] at world points q [M,3]."""
+        def add(normal: np.ndarray, q: np.ndarray, r: np.ndarray, w: np.ndarray, k: float = t.sdf_huber) -> None:
+            """Residuals r [M] with d r / d q = normal [M,3] at world points q [M,3], Huber k."""
             jac = np.concatenate([normal, np.cross(q, normal)], axis=1)  # d r / d [rho, phi]
             a = np.abs(r)
             w = w * np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))  # Huber IRLS
             wjac = w[:, None] * jac
             hess[:] += jac.T @ wjac
             g[:] += wjac.T @ r
+            stats[0] += float((w * r * r).sum())
+            stats[1] += int((w > 0).sum())
 
         if fit.band.any():  # points off the band (or with a non-finite gradient) get weight 0
             grad = fit.grad * trunc  # d sdf(metres) / dx
@@ -297,21 +367,28 @@ class Tracker:
             add(np.where(use[:, None], grad, 0.0), fit.points, r, np.where(use, fit.weight, 0.0))
         if fit.plane is not None and len(fit.plane.r):
             add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
-        return hess, g
+        geometry = hess.copy()
+        if fit.photo is not None and len(fit.photo.r):
+            add(fit.photo.n, fit.photo_points, fit.photo.r, np.full(len(fit.photo.r), t.photometric_weight),
+                t.photometric_huber)
+        return NormalEquations(hess, g, geometry, stats[0], stats[1], len(fit.dist))
 
-    def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int,
-                      plane: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int, plane: bool = True,
+                      photo: PhotoPoints | None = None) -> tuple[np.ndarray, np.ndarray, NormalEquations | None]:
         """Levenberg-Marquardt on the points' signed distances (and, with ``plane`` and a
-        reference frame, point-to-plane distances) from pose ``init`` [4,4]. Returns (pose
-        [4,4], the points' SDF distances [N] metres at it, see :class:`SurfaceFit`)."""
+        reference frame, point-to-plane distances and the textured pixels' ``photo``
+        intensity differences) from pose ``init`` [4,4]. Returns (pose [4,4], the points' SDF
+        distances [N] metres at it, see :class:`SurfaceFit`, the last normal equations solved
+        or None)."""
         pose = np.array(init, dtype=np.float64)  # the 6x6 algebra in numpy: torch's per-op cost dominates it
-        fit = self._surface_fit(pose, pts, plane=plane)
+        fit = self._surface_fit(pose, pts, plane=plane, photo=photo)
         lam = 1e-3
-        system = None
+        system = solved = None
         for i in range(iterations):
             if system is None:
                 system = self._surface_system(fit)
-            hess, g = system
+            solved = system
+            hess, g = system.hess, system.grad
             diag = np.diagonal(hess)
             if not diag.max() > 0:
                 break
@@ -320,14 +397,14 @@ class Tracker:
             cand = se3_exp_np(step) @ pose
             converging = np.abs(step).max() < self.converged  # accepted, it ends the fit
             # neither the last step's nor a converging step's fit needs a system (its gradient)
-            new = self._surface_fit(cand, pts, gradient=i + 1 < iterations and not converging, plane=plane)
+            new = self._surface_fit(cand, pts, gradient=i + 1 < iterations and not converging, plane=plane, photo=photo)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
                 if converging:
                     break
             else:
                 lam *= 8
-        return pose, fit.dist
+        return pose, fit.dist, solved
 
     def relocalise(self, color: np.ndarray, pts: torch.Tensor, iterations: int,
                    good: float) -> tuple[np.ndarray, float] | None:
@@ -345,7 +422,7 @@ class Tracker:
 
         def refine(init: np.ndarray) -> None:  # SDF only: the last frame's planes are far away now
             nonlocal best
-            pose, d = self.align_surface(init, pts, iterations, plane=False)
+            pose, d, _ = self.align_surface(init, pts, iterations, plane=False)
             res = float(np.median(d))
             if best is None or res < best[1]:
                 best = (pose, res)
@@ -428,29 +505,35 @@ class Tracker:
             valid_idx = torch.nonzero(depth_t > 0).squeeze(1)
             limit = self.max_residual
 
-            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
+            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float, NormalEquations | None]:
                 pose, _ = self._optimise(init, color_t, depth_t, prob, scale * t.iterations)
-                return pose, self.residual(pose, depth_t, valid_idx)
+                return pose, self.residual(pose, depth_t, valid_idx), None
         else:
             pts = self.surface_points(d, confidence)
             fine = self.surface_points(d, confidence, t.final_points) if t.final_iterations > 0 else None
             limit = self.max_surface_residual * self.cfg.model.truncation
+            photo = None
+            if t.photometric_weight > 0:
+                grey = intensity(color, t.photometric_blur)
+                grey_grad = image_gradient(grey)
+                photo = select_pixels(grey, grey_grad, d, cam, t.photometric_points, t.photometric_min_gradient)
 
-            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
-                pose, dist = self.align_surface(init, pts, scale * t.sdf_iterations)
+            def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float, NormalEquations | None]:
+                pose, dist, system = self.align_surface(init, pts, scale * t.sdf_iterations, photo=photo)
                 if fine is not None:
-                    pose, dist = self.align_surface(pose, fine, t.final_iterations)
+                    pose, dist, last = self.align_surface(pose, fine, t.final_iterations, photo=photo)
+                    system = last or system
                 if t.method == "sdf":
-                    return pose, float(np.median(dist))
+                    return pose, float(np.median(dist)), system
                 pose, _ = self._optimise(pose, color_t, depth_t, prob, scale * t.refine_iterations)
-                return pose, self.surface_residual(pose, pts)
+                return pose, self.surface_residual(pose, pts), system
 
-        pose, res = estimate(self.initial_guess(), 1)
+        pose, res, system = estimate(self.initial_guess(), 1)
         recovered = relocalised = False
         if res > limit and self.prev2 is not None:
-            pose_b, res_b = estimate(self.prev, 2)
+            pose_b, res_b, system_b = estimate(self.prev, 2)
             if res_b < res:
-                pose, res, recovered = pose_b, res_b, True
+                pose, res, system, recovered = pose_b, res_b, system_b, True
         trunc = self.cfg.model.truncation
         suspicious = (self.typical_residual is not None and res > self.relocalise_floor * trunc
                       and res > t.relocalise_factor * self.typical_residual)
@@ -460,12 +543,13 @@ class Tracker:
             found = self.relocalise(color, pts_r, 2 * t.sdf_iterations, good=t.relocalise_factor * typical)
             if found is not None and found[1] <= self.max_surface_residual * trunc:
                 pose_c = found[0]
+                system_c = None
                 if t.method != "sdf":  # the mode's own estimate and residual from there
-                    pose_c, res_c = estimate(pose_c, 1)
+                    pose_c, res_c, system_c = estimate(pose_c, 1)
                 else:
                     res_c = found[1]
                 if res_c < self.relocalise_gain * res:
-                    pose, res, relocalised = pose_c, res_c, True
+                    pose, res, system, relocalised = pose_c, res_c, system_c, True
         ok = res <= limit
         if ok:
             self.set_pose(pose)
@@ -478,4 +562,20 @@ class Tracker:
                 self.prev2 = None  # the velocity across a jump means nothing
         else:  # lost: keep the last good pose, drop the velocity prior
             self.prev2 = None
-        return TrackResult(pose, ok, res, n_valid, recovered, relocalised)
+        result = TrackResult(pose, ok, res, n_valid, recovered, relocalised)
+        if t.method != "render":
+            if system is None:  # re-localised: the map's normal equations at the pose it found
+                system = self._surface_system(self._surface_fit(pose, pts, plane=False))
+            self._report_constraint(result, system)
+            if ok and photo is not None:  # after the report: its reference is this frame's predecessor
+                self.photo = PhotometricTarget(grey, grey_grad, d, pose, cam)
+        return result
+
+    def _report_constraint(self, result: TrackResult, system: NormalEquations) -> None:
+        """Fill ``result``'s information matrix and degeneracy from the final normal equations."""
+        minimum = self.cfg.tracking.degenerate_information
+        result.information = system.information
+        per_point = 1.0 / max(system.points, 1)
+        whole = analyse(system.hess * per_point, result.pose, minimum)
+        result.degenerate, result.weak_directions = whole.degenerate, whole.weak
+        result.geometry_degenerate = analyse(system.geometry * per_point, result.pose, minimum).degenerate

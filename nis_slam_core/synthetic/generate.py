@@ -33,6 +33,7 @@ from nis_slam_core.mesh import SemanticMesh, write_ply
 from nis_slam_core.synthetic.classes import CLASSES
 from nis_slam_core.synthetic.layout import Scene, build_scene
 from nis_slam_core.synthetic.render import Renderer
+from nis_slam_core.synthetic.stress import build_stress_scene, stress_trajectory
 from nis_slam_core.synthetic.textures import TEXTURE_SIZE
 from nis_slam_core.synthetic.trajectory import TrajectoryParams, make_trajectory
 
@@ -196,6 +197,7 @@ def generate_scene(
     trajectory: TrajectoryParams = TrajectoryParams(),
     overwrite: bool = False,
     progress: bool = False,
+    stress: str | None = None,
 ) -> GeneratedScene:
     """Generate a furnished room and render a hand-held RGB-D sequence of it into ``out_dir``.
 
@@ -204,7 +206,9 @@ def generate_scene(
     (fx = fy, principal point at the image centre). ``depth_noise`` corrupts the written
     depth with :func:`kinect_depth_noise` (off: depth is exact up to 1/depth_scale
     quantisation). ``mesh_max_edge`` (m) sets the GT mesh resolution; ``texture_size`` the
-    texture resolution (smaller = faster, for tests).
+    texture resolution (smaller = faster, for tests). ``stress`` names one of
+    :data:`~nis_slam_core.synthetic.stress.STRESS_SCENES` instead of a furnished room (its own
+    shell and scripted path; ``room_size`` is then ignored).
     """
     t_start = time.perf_counter()
     if n_frames < 1 or width < 8 or height < 8:
@@ -219,10 +223,16 @@ def generate_scene(
     intr = Intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
 
     t0 = time.perf_counter()
-    scene = build_scene(np.random.default_rng(layout_ss), room_size, texture_size)
+    if stress is None:
+        scene = build_scene(np.random.default_rng(layout_ss), room_size, texture_size)
+    else:
+        scene = build_stress_scene(stress, np.random.default_rng(layout_ss), texture_size)
     timings["layout_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    poses = make_trajectory(np.random.default_rng(traj_ss), scene, n_frames, fps, trajectory)
+    if stress is None:
+        poses = make_trajectory(np.random.default_rng(traj_ss), scene, n_frames, fps, trajectory)
+    else:
+        poses = stress_trajectory(stress, np.random.default_rng(traj_ss), n_frames, fps, trajectory)
     timings["trajectory_s"] = time.perf_counter() - t0
     renderer = Renderer(scene, intr)
 
@@ -277,7 +287,7 @@ def generate_scene(
         mesh_faces=n_faces,
         timings=timings,
     )
-    _write_meta(out, seed, scene, result, fps, depth_noise, mesh_max_edge, texture_size, trajectory)
+    _write_meta(out, seed, scene, result, fps, depth_noise, mesh_max_edge, texture_size, trajectory, stress)
     (out / "README.md").write_text(_readme(out.name, result, seed, depth_noise))
     timings["total_s"] = time.perf_counter() - t_start
     return result
@@ -293,6 +303,7 @@ def _write_meta(
     mesh_max_edge,
     texture_size,
     trajectory: TrajectoryParams,
+    stress: str | None,
 ) -> None:
     k = res.intrinsics
     meta = {
@@ -300,6 +311,7 @@ def _write_meta(
         "version": SCENE_FORMAT_VERSION,
         "name": out.name,
         "seed": int(seed),
+        "stress": stress,
         "n_frames": res.n_frames,
         "fps": float(fps),
         "camera": {

@@ -249,3 +249,75 @@ def test_a_map_with_another_box_replaces_the_trackers_model(room_map):
     snap.version = mapper.version + 10
     assert tracker.update_map(snap)
     np.testing.assert_array_equal(tracker.model.bounds.numpy(), snap.bounds.astype(np.float32))
+
+
+def test_reports_the_information_of_a_well_constrained_view(room_map):
+    tracker = tracker_for(room_map, "sdf")
+    tracker.set_pose(START)
+    target = room_frame(1, TARGET)
+    res = tracker.track(target.color, target.depth)
+    info = res.information
+    assert res.ok and info.shape == (6, 6) and np.allclose(info, info.T)
+    assert np.linalg.eigvalsh(info).min() > 0  # units 1/m^2 (translation), 1/rad^2 (rotation): large
+    assert not res.degenerate and not res.geometry_degenerate and res.weak_directions.shape == (0, 6)
+
+
+# facing the far wall (z = 2.4) from 0.4 m, with neither box in view: one plane
+WALL = camera_pose([0.0, -0.6, 2.0], [0, 0, 0])
+
+
+def wall_tracker(room_map, **tracking) -> Tracker:
+    """An "sdf" tracker of the room map, a direction weak below 0.015 per depth point. This
+    small map's wall, seen from 0.4 m, is less flat than a well-mapped one: its slides keep
+    0.15 (the room's weakest direction, from 1-2.4 m: 0.023); the turn about its normal,
+    0.008, is what it leaves weak."""
+    cfg, mapper = room_map
+    cfg = config_from_dict({"tracking": {"method": "sdf", "degenerate_information": 0.015, **tracking}}, cfg)
+    tracker = Tracker(cfg, CAM, n_classes=2)
+    assert tracker.update_map(mapper.snapshot())
+    return tracker
+
+
+def textured_frame(index: int, pose: np.ndarray) -> KeyframeInput:
+    """:func:`room_frame` with a finer world-fixed texture (a few pixels per period at 0.4 m)."""
+    f = room_frame(index, pose)
+    v, u = np.mgrid[0:CAM.height, 0:CAM.width].astype(np.float64)
+    cam = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones_like(u)], -1) * f.depth[..., None]
+    p = cam @ pose[:3, :3].T + pose[:3, 3]
+    grey = 0.5 + 0.3 * np.sin(40 * p[..., 0]) * np.cos(33 * p[..., 1]) + 0.15 * np.sin(29 * p[..., 0] - 21 * p[..., 1])
+    return KeyframeInput(index, np.repeat((grey * 255)[..., None], 3, -1).astype(np.uint8), f.depth, pose)
+
+
+def test_a_view_of_one_wall_is_reported_degenerate(room_map):
+    tracker = wall_tracker(room_map)
+    tracker.set_pose(START)
+    frame = room_frame(1, TARGET)
+    res = tracker.track(frame.color, frame.depth)
+    assert res.ok and not res.degenerate and not res.geometry_degenerate  # the room with its boxes
+    tracker = wall_tracker(room_map)
+    tracker.set_pose(WALL)
+    frame = room_frame(1, WALL)
+    res = tracker.track(frame.color, frame.depth)
+    assert res.ok and res.degenerate and res.geometry_degenerate
+    assert res.weak_directions.shape == (1, 6)  # the turn about the wall's normal (world z)
+    assert np.linalg.norm(res.weak_directions[0, :3]) < 0.1 and abs(res.weak_directions[0, 5]) > 0.95
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.05])
+def test_texture_pins_a_slide_along_a_wall(room_map, weight):
+    """Two views of one wall 2 cm apart along it: depth alone cannot tell them apart, the
+    photometric term against the first view can (and the pose leans on texture: the depth
+    terms alone are degenerate, the whole system is not)."""
+    tracker = wall_tracker(room_map, photometric_weight=weight)
+    tracker.set_pose(WALL)
+    first = textured_frame(1, WALL)
+    assert tracker.track(first.color, first.depth).ok
+    slid = WALL @ camera_pose([0.02, 0.0, 0.0], [0, 0, 0])
+    frame = textured_frame(2, slid)
+    res = tracker.track(frame.color, frame.depth)
+    err = pose_error(res.pose, slid)[0]
+    assert res.ok and res.geometry_degenerate
+    if weight == 0:
+        assert err > 0.01 and res.degenerate
+    else:
+        assert err < 0.006 and not res.degenerate, (err, res.weak_directions)

@@ -1,0 +1,77 @@
+"""Which directions of a pose the tracker's normal equations constrain (degeneracy analysis).
+
+The tracker's Gauss-Newton system H [6,6] is over the left update ``T <- exp(xi) T`` with xi
+= (rho [3] metres, phi [3] radians), world axes. Its translation part rho is not the camera's
+displacement: exp(xi) moves the camera centre p by rho + phi x p, so a rotation about the
+camera looks like a large translation far from the world origin. The analysis therefore moves
+H to camera-centred coordinates zeta = (dp [3] metres, dphi [3] radians): the camera centre's
+displacement and the rotation about the camera centre, both in world axes (rho = dp + p x dphi).
+Translations and rotations do not share units, so each is judged on its own: the marginal
+information of the translation (the Schur complement of the rotation block: what the data say
+about dp once the rotation has adjusted to it) and that of the rotation. A direction of
+either is weak when its eigenvalue is below ``minimum``. The tracker passes its normal
+equations per depth point, in the SDF term's units (residual metres, weight 1/depth^2): one
+point at 1 m depth whose surface faces a translation adds 1 to it, one whose normal is 1 m
+off a rotation axis adds 1 to that rotation. A ratio to the largest eigenvalue (as Zhang,
+Kaess and Singh 2016) does not work here: the surface normal's direction is so strongly
+pinned that a texture-constrained slide along a wall stays below any ratio an untextured
+corridor's walk exceeds. A camera facing one plane leaves two slides along it and the turn
+about its normal weak; a wall above a floor or a corridor one slide (along their common line).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[3,3] cross-product matrix of v [3]: skew(v) @ w = v x w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def camera_centred(information: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Information [6,6] over the tracker's twist (rho, phi) moved to camera-centred
+    coordinates (dp metres, dphi radians, world axes) at camera-to-world pose [4,4]: A^T H A
+    with xi = A zeta."""
+    a = np.eye(6)
+    a[:3, 3:] = skew(np.asarray(pose, np.float64)[:3, 3])
+    return a.T @ information @ a
+
+
+@dataclass
+class Constraint:
+    """The weak directions of a system (see the module): weak [K,6] unit vectors in
+    camera-centred coordinates (dp, dphi): (v, 0) for a weak translation v, (0, v) for a weak
+    rotation axis v, world axes; translation [3] and rotation [3] the marginal blocks'
+    eigenvalues (ascending, the system's units); degenerate: K > 0."""
+
+    weak: np.ndarray
+    translation: np.ndarray
+    rotation: np.ndarray
+
+    @property
+    def degenerate(self) -> bool:
+        return len(self.weak) > 0
+
+
+def _marginal(h: np.ndarray, keep: slice, drop: slice) -> np.ndarray:
+    """Schur complement h[keep,keep] - h[keep,drop] h[drop,drop]^+ h[drop,keep]."""
+    return h[keep, keep] - h[keep, drop] @ np.linalg.pinv(h[drop, drop], hermitian=True) @ h[drop, keep]
+
+
+def analyse(hess: np.ndarray, pose: np.ndarray, minimum: float) -> Constraint:
+    """:class:`Constraint` of normal equations hess [6,6] (tracker twist order) at
+    camera-to-world pose [4,4]: directions whose marginal information is below ``minimum``."""
+    h = camera_centred(np.asarray(hess, np.float64), pose)
+    t, r = slice(0, 3), slice(3, 6)
+    weak, spectra = [], []
+    for block, other, offset in ((t, r, 0), (r, t, 3)):
+        w, v = np.linalg.eigh(_marginal(h, block, other))
+        spectra.append(w)
+        for k in np.flatnonzero(~(w >= minimum)):  # NaN: weak
+            d = np.zeros(6)
+            d[offset:offset + 3] = v[:, k]
+            weak.append(d)
+    return Constraint(np.array(weak).reshape(-1, 6), spectra[0], spectra[1])
