@@ -192,7 +192,12 @@ class TrackingConfig:
     # of up to photometric_points textured pixels (gradient >= photometric_min_gradient per
     # pixel after a Gaussian blur of photometric_blur pixels) against the last well-tracked
     # frame's image, relative to the SDF residuals (metres, weighted 1/depth^2); 0 = off.
-    photometric_weight: float = 0.05
+    # Off by default: at 0.05 (bench_tracking.py, small mapping budget, loaded 2-core box) the
+    # tuning seed's stress scenes gained (wall 54.8 -> 0.37 cm ATE over 120 frames, corridor
+    # 0.24, untextured corridor 9.2 -> 8.0 over 30) but the held-out seed lost: wall 19.4 ->
+    # 56.0 cm, wall above floor 20.3 -> 21.3, furnished room 0.22 -> 0.36 (60-90 frames):
+    # the first tracked frame has no reference, and the map's bias along the wall then wins.
+    photometric_weight: float = 0.0
     photometric_points: int = 2048
     photometric_huber: float = 0.03
     photometric_blur: float = 1.0
@@ -200,11 +205,13 @@ class TrackingConfig:
     # SDF modes: a direction of the final normal equations is weak (TrackResult.degenerate)
     # when its marginal information per depth point (camera-centred translation or rotation,
     # the SDF term's units: a point at 1 m depth facing it adds 1; see degeneracy.py) is
-    # below this. Translation, per point, on 30-frame runs (synthetic config, small mapping
-    # budget, photometric_weight 0.05; median over frames, depth terms alone -> with texture):
-    # wall 0.001 -> 0.017, wall above floor 0.002 -> 0.09, corridor 0.008 -> 0.039, the
-    # untextured corridor 0.008 -> 0.008.
-    degenerate_information: float = 0.012
+    # below this. Translation, per point, median over 30-frame runs (synthetic config, small
+    # mapping budget), depth terms alone -> with photometric_weight 0.05: one wall 0.001 ->
+    # 0.017, wall above floor 0.002 -> 0.09, corridor 0.008 -> 0.039, untextured corridor
+    # 0.008 -> 0.008, furnished room 0.005 -> 0.023. Depth alone cannot tell a corridor from
+    # a room (its map edge at the depth limit pins the walk a little), so 0.003 flags the
+    # wall views only; with the photometric term on, 0.012 also flags the untextured corridor.
+    degenerate_information: float = 0.003
     # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops
     # on 2048 points are too small for a second thread: waking it (passive OpenMP waits, see
     # nis_slam_core/__init__.py) costs more than it saves. bench_tracking.py --modes sdf (code
