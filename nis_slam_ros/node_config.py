@@ -84,6 +84,15 @@ class Topics:
     semantic_mesh_marker: TopicConfig = _topic("/nis_slam/semantic_mesh_marker", durability="transient_local",
                                                depth=1)
     status: TopicConfig = _topic("/nis_slam/status", depth=10)  # std_msgs/String JSON of every node
+    # What a ROS 2 robot stack consumes (issue 17): TF as tf2 expects it (static transforms
+    # reliable + transient local, depth 1), odometry, the planner's 2-D map (latched), the
+    # semantic map as a cloud (latched) and /diagnostics.
+    tf: TopicConfig = _topic("/tf", depth=100)
+    tf_static: TopicConfig = _topic("/tf_static", durability="transient_local", depth=1)
+    odometry: TopicConfig = _topic("/nis_slam/odometry", depth=100)
+    occupancy: TopicConfig = _topic("/nis_slam/occupancy", durability="transient_local", depth=1)
+    semantic_cloud: TopicConfig = _topic("/nis_slam/semantic_cloud", durability="transient_local", depth=1)
+    diagnostics: TopicConfig = _topic("/diagnostics", depth=10)
 
 
 @dataclass
@@ -106,6 +115,8 @@ class NodeCommon:
     status_period: float = 1.0  # seconds between status messages
     log_period: float = 10.0  # seconds between progress log lines
     config_file: str = ""  # core SlamConfig YAML applied under the slam.* parameters
+    map_frame: str = "map"  # TF frame of the map (REP 105) in TF, odometry, occupancy and clouds
+    input_timeout: float = 5.0  # seconds without input before the node warns which topics (QoS) it waits for
     topics: Topics = field(default_factory=Topics)
     services: Services = field(default_factory=Services)
 
@@ -140,6 +151,19 @@ class TrackingNodeConfig(NodeCommon):
     map_wait_timeout: float = 10.0  # seconds a frame waits for that map before tracking goes on without it
     path_period: float = 1.0  # seconds between /nis_slam/path messages
     path_max_length: int = 10000  # poses in /nis_slam/path (the newest)
+    # TF (REP 105), see nis_slam_ros/tf_publisher.py. "base": map -> odom -> base_frame on
+    # /tf (map -> odom identity) and base_frame -> camera on /tf_static; "map_odom": only
+    # map -> odom, from an external odometry's odom -> base_frame read from /tf; "camera":
+    # map -> camera frame; "off": no TF.
+    tf_mode: Literal["base", "map_odom", "camera", "off"] = "base"
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    camera_frame: str = ""  # "" = the colour images' header.frame_id
+    base_to_camera: str = ""  # static camera pose in base_frame "tx ty tz qx qy qz qw" (m); "" = identity
+    odom_tf_tolerance: float = 0.2  # seconds: largest gap of the external odom -> base TF around a frame's stamp
+    # variance (m^2, rad^2) of directions the depth does not constrain, and of all when the
+    # tracker reports no information matrix
+    odometry_max_variance: float = 1.0
 
 
 @dataclass
@@ -157,6 +181,12 @@ class MappingNodeConfig(NodeCommon):
     marker_color_by: Literal["semantic", "rgb"] = "semantic"
     label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
     render_max_pixels: int = 1920 * 1080  # largest width x height a render_view request may ask for
+    # /nis_slam/occupancy (nis_slam_core/occupancy.py): the SDF between the robot's heights
+    # (metres along the map's z axis, REP 103: z up) projected to a 2-D grid
+    occupancy_period: float = 5.0  # seconds between grids (only while subscribed and the map changed)
+    occupancy_resolution: float = 0.05  # metres per cell
+    robot_min_height: float = 0.1  # metres: obstacles below this are ignored (floor, cables)
+    robot_max_height: float = 1.0  # metres: the robot's height; above it is no obstacle
 
 
 NODE_CONFIGS: dict[str, type[NodeCommon]] = {
@@ -231,11 +261,16 @@ def _validate(cfg: NodeCommon) -> None:
     for name in ("sync_slop", "mesh_voxel_size"):
         if hasattr(cfg, name) and getattr(cfg, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
-    for name in ("path_period", "mesh_period", "map_wait_timeout"):
+    for name in ("path_period", "mesh_period", "map_wait_timeout", "input_timeout", "occupancy_period",
+                 "occupancy_resolution", "odom_tf_tolerance", "odometry_max_variance"):
         if hasattr(cfg, name) and not getattr(cfg, name) > 0:
             raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
     if isinstance(cfg, TrackingNodeConfig):
         initial_pose(cfg)
+        base_to_camera(cfg)
+    if isinstance(cfg, MappingNodeConfig) and not cfg.robot_max_height > cfg.robot_min_height:
+        raise ConfigError(f"robot_max_height ({cfg.robot_max_height}) must exceed robot_min_height "
+                          f"({cfg.robot_min_height})")
     if isinstance(cfg, MappingNodeConfig):
         map_bounds(cfg)
 
@@ -262,6 +297,19 @@ def initial_pose(cfg: TrackingNodeConfig) -> np.ndarray:
         return np.eye(4)
     if np.linalg.norm(values[3:]) < 1e-9:
         raise ConfigError(f"initial_pose: the quaternion (qx qy qz qw) is zero: {cfg.initial_pose!r}")
+    return tum_to_pose(np.array(values))
+
+
+def base_to_camera(cfg: TrackingNodeConfig) -> np.ndarray:
+    """[4,4] pose of the camera in ``cfg.base_frame`` of ``cfg.base_to_camera`` (identity
+    when empty)."""
+    from nis_slam_core.geometry import tum_to_pose
+
+    values = parse_floats(cfg.base_to_camera, 7, "base_to_camera")
+    if values is None:
+        return np.eye(4)
+    if np.linalg.norm(values[3:]) < 1e-9:
+        raise ConfigError(f"base_to_camera: the quaternion (qx qy qz qw) is zero: {cfg.base_to_camera!r}")
     return tum_to_pose(np.array(values))
 
 

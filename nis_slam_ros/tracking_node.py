@@ -60,8 +60,10 @@ from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
 from . import conversions as cv
+from .diagnostics import NodeDiagnostics  # issue 17
 from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
+from .odometry import PoseOutputs  # issue 17: TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
 
 NODE_NAME = "tracking_node"
@@ -133,6 +135,8 @@ class TrackingNode(Node):
         self.path_pub = self.create_publisher(PathMsg, t.path.name, qos_profile(t.path))
         self.kf_pub = self.create_publisher(cv.KeyframeMsg, t.keyframe.name, qos_profile(t.keyframe))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
+        self.pose_outputs = PoseOutputs(self, cfg, self.counter)  # issue 17: TF + odometry
+        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # issue 17: /diagnostics, watchdog
         inputs_group = MutuallyExclusiveCallbackGroup()
         for topic, msg_type in ((t.color, Image), (t.depth, Image), (t.camera_info, CameraInfo)):
             self.create_subscription(msg_type, topic.name, self._input_callback(topic.name), qos_profile(topic),
@@ -481,6 +485,8 @@ class TrackingNode(Node):
         self.stamps[index] = frame.stamp_ns
         self.last_pose = pose
         self.pose_pub.publish(cv.matrix_to_pose_stamped(pose, frame.stamp_ns))
+        self.pose_outputs.publish(pose, frame.stamp_ns, frame.messages[self.cfg.topics.color.name].header.frame_id,
+                                  None if first else res)  # issue 17: TF + odometry
         self.counter.count("poses")
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True
@@ -556,7 +562,9 @@ class TrackingNode(Node):
             "connected": self.kf_pub.get_subscription_count() > 0
             and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),
         }
+        fields |= self.pose_outputs.status()  # issue 17: tracking state
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
+        self.diagnostics.update(fields)  # issue 17
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:
             self._last_log = now

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Build the rosidl interface package msg_defs/ (nis_slam_msgs) with plain cmake against the
-# ROS 2 Jazzy PyPI wheels in .venv, install it into install/, and make it importable from
-# .venv's python with nothing sourced.
+# Build the rosidl interface packages msg_defs/ (nis_slam_msgs) and interfaces/tf2_msgs
+# (tf2_msgs/TFMessage from its standard definition; skipped where the environment already has
+# tf2_msgs, e.g. a full ROS install) with plain cmake against the ROS 2 Jazzy PyPI wheels in
+# .venv, install them into install/, and make them importable from .venv's python with
+# nothing sourced.
 #
 #   bash scripts/build_msgs.sh          # build if anything changed, else do nothing
 #   bash scripts/build_msgs.sh --force  # rebuild even if up to date
@@ -21,6 +23,8 @@ SRC="$ROOT/msg_defs"
 BUILD="$ROOT/build/nis_slam_msgs"
 PREFIX="$ROOT/install"
 STAMP="$PREFIX/.nis_slam_msgs.stamp"
+TF2_SRC="$ROOT/interfaces/tf2_msgs"
+TF2_BUILD="$ROOT/build/tf2_msgs"
 
 FORCE=0
 case "${1:-}" in
@@ -57,6 +61,7 @@ fi
 fingerprint() {
   {
     (cd "$SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
+    (cd "$TF2_SRC" && find . -type f ! -name '*~' -print0 | LC_ALL=C sort -z | xargs -0 sha256sum)
     sha256sum "${BASH_SOURCE[0]}"
     stat -c '%i %Y' "$VENV/pyvenv.cfg"
     (cd "$VENV_SITE" && ls -d ros_*.dist-info)
@@ -84,13 +89,7 @@ unset PYTHONPATH COLCON_PREFIX_PATH ROS_DISTRO _ROS_WHEELS_BOOTSTRAP_COMPLETE
 # it replaces exactly those two kinds of paths, and only when they do not exist, by this
 # python's include dir and numpy's include dir found by FindPython3. Any other missing path
 # still fails the build.
-# A build folder configured for another source folder (the repository moved) cannot be reused.
-if [[ -f "$BUILD/CMakeCache.txt" ]] \
-    && ! grep -qxF "CMAKE_HOME_DIRECTORY:INTERNAL=$SRC" "$BUILD/CMakeCache.txt"; then
-  rm -rf "$BUILD"
-fi
-mkdir -p "$BUILD"
-FIX_CMAKE="$BUILD/fix_manylinux_python_includes.cmake"
+FIX_CMAKE="$ROOT/build/fix_manylinux_python_includes.cmake"
 cat > "$FIX_CMAKE.tmp" <<'CMAKE'
 function(_nis_slam_fix_manylinux_python_includes)
   set(_py_re "^/opt/python/cp[0-9]+-cp[0-9]+[a-z]*/include/python[0-9]+\\.[0-9]+[a-z]*$")
@@ -132,30 +131,47 @@ cmake_language(DEFER DIRECTORY "${CMAKE_SOURCE_DIR}"
 CMAKE
 mv "$FIX_CMAKE.tmp" "$FIX_CMAKE"
 
-GENERATOR=()
-if [[ ! -f "$BUILD/CMakeCache.txt" ]] && command -v ninja >/dev/null 2>&1; then
-  GENERATOR=(-G Ninja)
+# build_package SRC BUILD NAME: configure, build and install one interface package.
+build_package() {
+  local src="$1" build="$2" name="$3"
+  # A build folder configured for another source folder (the repository moved) cannot be reused.
+  if [[ -f "$build/CMakeCache.txt" ]] \
+      && ! grep -qxF "CMAKE_HOME_DIRECTORY:INTERNAL=$src" "$build/CMakeCache.txt"; then
+    rm -rf "$build"
+  fi
+  mkdir -p "$build"
+  local generator=()
+  if [[ ! -f "$build/CMakeCache.txt" ]] && command -v ninja >/dev/null 2>&1; then
+    generator=(-G Ninja)
+  fi
+  echo "build_msgs.sh: building $name into $PREFIX"
+  cmake -S "$src" -B "$build" "${generator[@]}" \
+    -DCMAKE_BUILD_TYPE=Release \
+    -DCMAKE_INSTALL_PREFIX="$PREFIX" \
+    -DCMAKE_PREFIX_PATH="$PREFIX;$VENV" \
+    -DCMAKE_PROJECT_INCLUDE="$FIX_CMAKE" \
+    -DPython3_EXECUTABLE="$PY" \
+    -DPython3_FIND_VIRTUALENV=ONLY \
+    -DBUILD_TESTING=OFF \
+    > "$build/configure.log" 2>&1 || { cat "$build/configure.log" >&2; exit 1; }
+  cmake --build "$build" --parallel "$(nproc 2>/dev/null || echo 2)" \
+    > "$build/build.log" 2>&1 || { tail -n 100 "$build/build.log" >&2; exit 1; }
+  cmake --install "$build" > "$build/install.log" 2>&1 \
+    || { cat "$build/install.log" >&2; exit 1; }
+  if [[ ! -d "$PREFIX_SITE/$name" ]]; then
+    echo "build_msgs.sh: $PREFIX_SITE/$name was not installed" >&2
+    exit 1
+  fi
+}
+
+build_package "$SRC" "$BUILD" nis_slam_msgs
+# tf2_msgs: the wheels' own when they have it, else built here (same type on the wire).
+if [[ -f "$VENV/share/tf2_msgs/package.xml" || -d "$VENV_SITE/tf2_msgs" ]]; then
+  echo "build_msgs.sh: tf2_msgs comes with the ROS environment in $VENV"
+else
+  build_package "$TF2_SRC" "$TF2_BUILD" tf2_msgs
 fi
 
-echo "build_msgs.sh: building nis_slam_msgs into $PREFIX"
-cmake -S "$SRC" -B "$BUILD" "${GENERATOR[@]}" \
-  -DCMAKE_BUILD_TYPE=Release \
-  -DCMAKE_INSTALL_PREFIX="$PREFIX" \
-  -DCMAKE_PREFIX_PATH="$VENV" \
-  -DCMAKE_PROJECT_INCLUDE="$FIX_CMAKE" \
-  -DPython3_EXECUTABLE="$PY" \
-  -DPython3_FIND_VIRTUALENV=ONLY \
-  -DBUILD_TESTING=OFF \
-  > "$BUILD/configure.log" 2>&1 || { cat "$BUILD/configure.log" >&2; exit 1; }
-cmake --build "$BUILD" --parallel "$(nproc 2>/dev/null || echo 2)" \
-  > "$BUILD/build.log" 2>&1 || { tail -n 100 "$BUILD/build.log" >&2; exit 1; }
-cmake --install "$BUILD" > "$BUILD/install.log" 2>&1 \
-  || { cat "$BUILD/install.log" >&2; exit 1; }
-
-if [[ ! -d "$PREFIX_SITE/nis_slam_msgs" ]]; then
-  echo "build_msgs.sh: $PREFIX_SITE/nis_slam_msgs was not installed" >&2
-  exit 1
-fi
 
 # Interpreter-start hook in .venv: a .pth line `import nis_slam_msgs_prefix` runs this module
 # before ros_wheels_bootstrapper.pth (name order). It does nothing if install/ is gone.
@@ -200,11 +216,12 @@ env -i PATH=/usr/bin:/bin HOME="${HOME:-/root}" "$PY" -c '
 import rclpy
 from nis_slam_msgs.msg import Keyframe, KeyframePoses, MapUpdate, Segmentation, SemanticMesh
 from nis_slam_msgs.srv import RenderView, Reset, SaveMap
+from tf2_msgs.msg import TFMessage
 from rclpy.type_support import check_for_type_support
 for t in (Keyframe, KeyframePoses, MapUpdate, Segmentation, SemanticMesh,
-          RenderView, Reset, SaveMap):
+          RenderView, Reset, SaveMap, TFMessage):
     check_for_type_support(t)
 ' || { echo "build_msgs.sh: nis_slam_msgs does not import from $PY" >&2; exit 1; }
 
 echo "$FP" > "$STAMP"
-echo "build_msgs.sh: nis_slam_msgs installed in $PREFIX"
+echo "build_msgs.sh: nis_slam_msgs and tf2_msgs installed in $PREFIX"

@@ -1,0 +1,17 @@
+# tf2_msgs/TFMessage built from its standard definition, for environments without a ROS
+# install (the PyPI wheels have no tf2_msgs): the type on the wire is tf2_msgs/msg/TFMessage,
+# the same as a full ROS install's, so /tf and /tf_static interoperate with tf2 and RViz.
+cmake_minimum_required(VERSION 3.8)
+project(tf2_msgs)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(geometry_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/TFMessage.msg"
+  DEPENDENCIES geometry_msgs
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()

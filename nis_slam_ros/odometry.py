@@ -1,0 +1,113 @@
+"""nav_msgs/Odometry and TF of every tracked pose, and the tracking state, for the tracking node.
+
+:class:`PoseOutputs` is what the tracking node calls once per published pose: it publishes
+the TF (:class:`~nis_slam_ros.tf_publisher.TfPublisher`) and ``nav_msgs/Odometry`` on
+``topics.odometry``:
+
+* header: the image stamp, ``map_frame``; child: ``base_frame`` (or the camera frame with
+  ``tf_mode: camera``), its pose in the map;
+* pose covariance (x, y, z, rot X, rot Y, rot Z; m^2, rad^2, map axes) from the tracker's
+  information matrix of the frame (:func:`nis_slam_core.covariance.pose_covariance`):
+  grows in the directions the depth does not constrain (a single plane: the in-plane
+  translations and the rotation about its normal), capped at ``odometry_max_variance``; the
+  first frame of a map gets zero (it defines the map), a frame whose tracker reports no
+  information matrix gets ``odometry_max_variance`` everywhere;
+* twist: the velocity from the previous pose of the same map (child frame axes, m/s and
+  rad/s), covariance ``odometry_max_variance`` (it is a finite difference, not estimated).
+
+The tracking state of the newest frame (``initialising`` before the first frame, then
+``tracking``, ``lost``, ``relocalised`` or ``recovered``) and the counts of each are in
+:meth:`PoseOutputs.status`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from geometry_msgs.msg import Twist, TwistWithCovariance, Vector3
+from geometry_msgs.msg import PoseWithCovariance
+from nav_msgs.msg import Odometry
+from scipy.spatial.transform import Rotation
+
+from nis_slam_core.covariance import pose_covariance
+
+from . import conversions as cv
+from .node_config import TrackingNodeConfig, qos_profile
+from .tf_publisher import TfPublisher
+
+TRACKING_STATES = ("initialising", "tracking", "lost", "relocalised", "recovered")
+
+
+def tracking_state(result) -> str:
+    """State of a frame from its core TrackResult (None: the first frame of a map)."""
+    if result is None:
+        return "tracking"
+    if not result.ok:
+        return "lost"
+    if result.relocalised:
+        return "relocalised"
+    return "recovered" if result.recovered else "tracking"
+
+
+@dataclass
+class _Previous:
+    stamp_ns: int
+    pose: np.ndarray  # [4,4] child frame in the map
+
+
+def body_twist(prev: np.ndarray, pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(linear [3] m/s, angular [3] rad/s) in the child frame's axes moving from ``prev`` to
+    ``pose`` (both [4,4] in the map) in ``dt`` seconds."""
+    delta = np.linalg.inv(prev) @ pose
+    return delta[:3, 3] / dt, Rotation.from_matrix(delta[:3, :3]).as_rotvec() / dt
+
+
+def odometry_message(pose: np.ndarray, covariance: np.ndarray, stamp_ns: int, frame: str, child: str,
+                     twist: tuple[np.ndarray, np.ndarray] | None, twist_variance: float) -> Odometry:
+    """nav_msgs/Odometry of a [4,4] pose with its [6,6] covariance (zero twist when None)."""
+    msg = Odometry(header=cv.make_header(stamp_ns, frame), child_frame_id=child)
+    msg.pose = PoseWithCovariance(pose=cv.matrix_to_pose(pose), covariance=covariance.reshape(-1).tolist())
+    lin, ang = twist if twist is not None else (np.zeros(3), np.zeros(3))
+    msg.twist = TwistWithCovariance(
+        twist=Twist(linear=Vector3(x=float(lin[0]), y=float(lin[1]), z=float(lin[2])),
+                    angular=Vector3(x=float(ang[0]), y=float(ang[1]), z=float(ang[2]))),
+        covariance=(np.eye(6) * twist_variance).reshape(-1).tolist())
+    return msg
+
+
+class PoseOutputs:
+    """TF + odometry + tracking state of the tracking node (see the module docstring)."""
+
+    def __init__(self, node, cfg: TrackingNodeConfig, counter):
+        self.cfg = cfg
+        self.tf = TfPublisher(node, cfg, counter)
+        self.pub = node.create_publisher(Odometry, cfg.topics.odometry.name, qos_profile(cfg.topics.odometry))
+        self.state = "initialising"
+        self.states: Counter[str] = Counter()
+        self.prev: _Previous | None = None
+
+    def publish(self, T_map_camera: np.ndarray, stamp_ns: int, image_frame_id: str, result) -> None:
+        """One tracked pose ([4,4] camera-to-map, metres) at the image stamp; ``result`` the
+        core TrackResult, None for the first frame of a map (which defines it)."""
+        self.state = tracking_state(result)
+        self.states[self.state] += 1
+        self.tf.publish(T_map_camera, stamp_ns, image_frame_id)
+        pose = self.tf.child_pose(T_map_camera)
+        max_var = self.cfg.odometry_max_variance
+        if result is None:
+            cov = np.zeros((6, 6))
+            self.prev = None  # a new map: no velocity across it
+        else:
+            cov = pose_covariance(getattr(result, "information", None), pose[:3, 3], max_var)
+        twist = None
+        if self.prev is not None and stamp_ns > self.prev.stamp_ns:
+            twist = body_twist(self.prev.pose, pose, (stamp_ns - self.prev.stamp_ns) / 1e9)
+        self.prev = _Previous(stamp_ns, pose)
+        self.pub.publish(odometry_message(pose, cov, stamp_ns, self.cfg.map_frame,
+                                          self.tf.child_frame(image_frame_id), twist, max_var))
+
+    def status(self) -> dict:
+        """Status fields: the newest frame's tracking state and the count of each state."""
+        return {"tracking_state": self.state, "tracking_states": dict(self.states), "tf_mode": self.tf.mode}
