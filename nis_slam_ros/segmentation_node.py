@@ -34,6 +34,7 @@ from nis_slam_core.segmentation import (
 )
 
 from . import conversions as cv
+from .diagnostics import NodeDiagnostics  # issue 17
 from .node_config import DEFAULT_MODEL, SegmentationNodeConfig, declare_node_config, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, status_message
 
@@ -82,6 +83,7 @@ class SegmentationNode(Node):
         t = cfg.topics
         self.pub = self.create_publisher(cv.SegmentationMsg, t.segmentation.name, qos_profile(t.segmentation))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
+        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # issue 17: /diagnostics, watchdog
         self.worker = Worker("segmentation", self._step, self.get_logger(), self.counter)
         group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(Image, t.color.name, self._on_color, qos_profile(t.color), callback_group=group)
@@ -139,6 +141,7 @@ class SegmentationNode(Node):
         fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report(),
                            "connected": self.pub.get_subscription_count() > 0}
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
+        self.diagnostics.update(fields)  # issue 17
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:
             self._last_log = now
