@@ -219,6 +219,7 @@ def cmd_run(args) -> int:
     slam = Slam(cfg, cam, n_classes, bounds=bounds, use_gt_poses=args.gt_poses, initial_pose=seq.poses_gt[0] if len(seq) else None)
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     sem_eval = _semantic_evaluation(args, seq, classes, n)
+    viewer = _run_viewer(args, cam, bounds, seq.poses_gt[0] if len(seq) else None)  # issue 17: --viewer
     stamps: list[float] = []
     t0 = time.perf_counter()
     interrupted = False
@@ -232,6 +233,8 @@ def cmd_run(args) -> int:
             if sem_eval is not None and sem_eval.wants(i) and frame.pose_gt is not None:
                 sem_eval.add(i, frame.color, frame.depth, frame.labels_gt, labels_2d, frame.pose_gt)
             res = slam.process(i, frame.color, frame.depth, sem, frame.pose_gt)
+            if viewer is not None:  # issue 17
+                viewer.frame(frame, res, slam)
             if res is not None:
                 stamps.append(float(frame.timestamp))
     except KeyboardInterrupt:
@@ -249,6 +252,8 @@ def cmd_run(args) -> int:
     mesh = slam.mesh(class_names=classes or None)
     write_ply(out / "mesh.ply", mesh)
     write_ply(out / "semantic_mesh.ply", semantic_colored(mesh))
+    if viewer is not None:  # issue 17
+        _finish_viewer(viewer, slam, mesh, n, args.viewer_hold)
     metrics: dict = {"frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost, "wall_s": wall,
                      "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}
     gt = None
@@ -279,6 +284,34 @@ def cmd_run(args) -> int:
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, dict)} | {"out": str(out)}))
     return 130 if interrupted else 0
+
+
+def _run_viewer(args, camera: Intrinsics, bounds: np.ndarray | None, first_pose: np.ndarray | None):
+    """The live web viewer of ``--viewer`` (nis_slam_core/viewer.py) looking at the map box
+    (or the first camera), or None."""
+    if not args.viewer:
+        return None
+    from .viewer import LiveViewer, RunViewer
+
+    if bounds is not None:
+        look_at, extent = bounds.mean(axis=0), float(np.max(bounds[1] - bounds[0]))
+    else:
+        look_at, extent = (np.zeros(3) if first_pose is None else first_pose[:3, 3]), 4.0
+    live = LiveViewer(web_port=args.viewer_port, grpc_port=args.viewer_port + 1, look_at=look_at, extent=extent)
+    log.info("live viewer: open %s", live.url)
+    print(json.dumps({"viewer": live.url}), flush=True)
+    return RunViewer(live, camera)
+
+
+def _finish_viewer(viewer, slam, mesh, index: int, hold: float) -> None:
+    """Show the final trajectory and mesh, then keep serving them ``hold`` s (Ctrl-C ends it)."""
+    viewer.finish(slam, mesh, index)
+    if hold > 0:
+        log.info("viewer: serving the finished run for %.0f s (Ctrl-C to stop)", hold)
+        try:
+            time.sleep(hold)
+        except KeyboardInterrupt:
+            pass
 
 
 def cmd_eval(args) -> int:
@@ -454,6 +487,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noisy-labels", action="store_true",
                    help="2-D semantics made from the dataset's ground-truth labels with boundary errors, per-view "
                    "class confusions and low edge confidence (segmentation.noisy; synthetic scenes)")
+    r.add_argument("--viewer", action="store_true", help="stream the run to a local web viewer (Rerun, in the "
+                   "browser at http://127.0.0.1:PORT)")
+    r.add_argument("--viewer-port", type=int, default=9090, help="web viewer port (PORT + 1: its data stream)")
+    r.add_argument("--viewer-hold", type=float, default=0.0, help="seconds the viewer keeps serving after the run")
     r.add_argument("--semantic-eval-frames", type=int, default=10,
                    help="frames, spread over the run, on which the 2-D input and the 3-D field's rendered "
                    "labels are scored against ground-truth labels where the dataset has them (0 = off)")

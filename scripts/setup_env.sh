@@ -17,7 +17,7 @@ fresh() { [ -f "$STAMPS/$1" ] && [ "$(cat "$STAMPS/$1")" = "$2" ]; }
 stamp() { mkdir -p "$STAMPS"; echo "$2" > "$STAMPS/$1"; }
 
 # 1. apt packages (only when missing; root on this project's machines, sudo elsewhere).
-APT_PACKAGES=(libusb-1.0-0)
+APT_PACKAGES=(libusb-1.0-0 chromium)  # chromium: the viewer's headless-browser test
 missing=()
 for p in "${APT_PACKAGES[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
