@@ -8,9 +8,12 @@ heights; so each cell's column of that height band is what decides it:
 * **observed**: some keyframe ray (the mapper's stored rays: pixel, depth, refined pose)
   passed through the column within the band, or ended in it. Cells no ray reached stay
   unknown (-1), as occupancy grids say "never observed";
-* **occupied** (100): an observed column whose SDF, sampled at the cell centre every
-  ``resolution`` m through the band, comes within ``occupied_distance`` of a surface (or
-  goes negative, behind one) anywhere in it;
+* **occupied** (100): an observed column whose SDF, sampled on a lattice of ``spacing``
+  (at most one cell, and at most half the SDF's truncation distance: a truncated SDF says
+  nothing beyond it) through the cell and the band, comes within ``occupied_distance``
+  (default 0.75 spacing) of a surface, or goes negative (behind one), anywhere in it, and
+  that has a measured surface point (a ray end) in the band within one cell: the SDF alone
+  also has small blobs in free space that rays crossed, where nothing was measured;
 * **free** (0): an observed column that is not occupied.
 
 The grid's cells are ``resolution`` m squares, row-major from ``origin`` (the corner of cell
@@ -25,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy import ndimage
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 
@@ -32,7 +36,8 @@ UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 @dataclass
 class OccupancyParams:
     """Height band (metres above the map's z = 0), cell size and the surface distance that
-    makes a column occupied (0 = 0.75 cell: the surface passes through the cell's column)."""
+    makes a column occupied (0 = 0.75 of the sample spacing: the surface passes between
+    the samples)."""
 
     resolution: float = 0.05
     min_height: float = 0.1
@@ -44,9 +49,11 @@ class OccupancyParams:
             raise ValueError(f"occupancy: need resolution > 0, max_height > min_height, occupied_distance >= 0; "
                              f"got {self.resolution}, {self.min_height} .. {self.max_height}, {self.occupied_distance}")
 
-    @property
-    def surface_distance(self) -> float:
-        return self.occupied_distance or 0.75 * self.resolution
+    def spacing(self, max_spacing: float | None) -> float:
+        """SDF sample spacing (metres): the cell, divided evenly down to ``max_spacing``."""
+        if max_spacing is None or max_spacing >= self.resolution:
+            return self.resolution
+        return self.resolution / math.ceil(self.resolution / max_spacing)
 
 
 @dataclass
@@ -101,25 +108,51 @@ def observed_columns(centres: np.ndarray, ends: np.ndarray, params: OccupancyPar
     return seen
 
 
+def surface_hits(ends: np.ndarray, params: OccupancyParams, origin: tuple[float, float],
+                 shape: tuple[int, int]) -> np.ndarray:
+    """[rows, cols] int: how many ray end points (measured surface points [N,3], world
+    metres) lie in each column within the height band."""
+    res = params.resolution
+    band = ends[(ends[:, 2] >= params.min_height) & (ends[:, 2] <= params.max_height)]
+    cols = np.floor((band[:, 0] - origin[0]) / res).astype(int)
+    rows = np.floor((band[:, 1] - origin[1]) / res).astype(int)
+    inside = (rows >= 0) & (rows < shape[0]) & (cols >= 0) & (cols < shape[1])
+    hits = np.zeros(shape, np.int64)
+    np.add.at(hits, (rows[inside], cols[inside]), 1)
+    return hits
+
+
 def occupied_columns(sdf_metres, columns: np.ndarray, params: OccupancyParams,
-                     origin: tuple[float, float]) -> np.ndarray:
+                     origin: tuple[float, float], max_spacing: float | None = None) -> np.ndarray:
     """[K] bool for the (row, col) cells ``columns`` [K,2]: whether the SDF (``sdf_metres``:
     points [M,3] world metres -> [M] signed distance metres) comes within the surface
-    distance of a surface, or below zero, at the cell centre anywhere in the band."""
+    distance of a surface, or below zero, anywhere on the cell's sample lattice in the band
+    (spacing :meth:`OccupancyParams.spacing` of ``max_spacing``)."""
     res = params.resolution
-    heights = np.arange(params.min_height, params.max_height + 1e-9, res)
+    step = params.spacing(max_spacing)
+    k = int(round(res / step))
+    heights = np.arange(params.min_height, params.max_height + 1e-9, step)
     if heights[-1] < params.max_height - 1e-9:
         heights = np.append(heights, params.max_height)
-    x = origin[0] + (columns[:, 1] + 0.5) * res
-    y = origin[1] + (columns[:, 0] + 0.5) * res
-    pts = np.stack(np.broadcast_arrays(x[:, None], y[:, None], heights[None]), axis=-1).reshape(-1, 3)
-    sdf = np.asarray(sdf_metres(pts)).reshape(len(columns), len(heights))
-    sdf = np.where(np.isfinite(sdf), sdf, np.inf)
-    return sdf.min(axis=1) <= params.surface_distance
+    sub = (np.arange(k) + 0.5) * step  # sample offsets inside a cell
+    threshold = params.occupied_distance or 0.75 * step
+    out = np.zeros(len(columns), bool)
+    per_column = k * k * len(heights)
+    chunk = max(1, 400_000 // per_column)
+    for s in range(0, len(columns), chunk):
+        c = columns[s:s + chunk]
+        x = (origin[0] + c[:, 1] * res)[:, None] + sub[None]  # [n, k]
+        y = (origin[1] + c[:, 0] * res)[:, None] + sub[None]
+        pts = np.stack(np.broadcast_arrays(x[:, :, None, None], y[:, None, :, None], heights[None, None, None]),
+                       axis=-1).reshape(-1, 3)
+        sdf = np.asarray(sdf_metres(pts)).reshape(len(c), -1)
+        sdf = np.where(np.isfinite(sdf), sdf, np.inf)
+        out[s:s + chunk] = sdf.min(axis=1) <= threshold
+    return out
 
 
 def occupancy_grid(sdf_metres, centres: np.ndarray, ends: np.ndarray, params: OccupancyParams,
-                   bounds: np.ndarray | None = None) -> OccupancyGrid2D:
+                   bounds: np.ndarray | None = None, max_spacing: float | None = None) -> OccupancyGrid2D:
     """The grid of rays (camera centres [N,3] -> surface points [N,3], world metres) and an
     SDF (see :func:`occupied_columns`), over x/y of ``bounds`` [2,3] or of the rays."""
     if bounds is None:
@@ -129,10 +162,12 @@ def occupancy_grid(sdf_metres, centres: np.ndarray, ends: np.ndarray, params: Oc
         lo, hi = np.asarray(bounds, np.float64)
     origin, shape = grid_shape(lo[:2], hi[:2], params.resolution)
     seen = observed_columns(centres, ends, params, origin, shape)
+    measured = ndimage.binary_dilation(surface_hits(ends, params, origin, shape) > 0, np.ones((3, 3), bool))
     cells = np.full(shape, UNKNOWN, np.int8)
     columns = np.argwhere(seen)
     if len(columns):
-        occupied = occupied_columns(sdf_metres, columns, params, origin)
+        near = occupied_columns(sdf_metres, columns, params, origin, max_spacing)
+        occupied = near & measured[columns[:, 0], columns[:, 1]]
         cells[columns[:, 0], columns[:, 1]] = np.where(occupied, OCCUPIED, FREE)
     return OccupancyGrid2D(cells, origin, params.resolution)
 
@@ -178,7 +213,8 @@ def mapper_occupancy(mapper, params: OccupancyParams) -> OccupancyGrid2D:
     if mapper.model is None:
         raise RuntimeError("no map yet: no keyframe was mapped")
     centres, ends = mapper_rays(mapper)
-    return occupancy_grid(model_sdf(mapper.model, mapper.cfg.model.truncation), centres, ends, params)
+    trunc = mapper.cfg.model.truncation
+    return occupancy_grid(model_sdf(mapper.model, trunc), centres, ends, params, max_spacing=0.5 * trunc)
 
 
 def iou(pred: np.ndarray, truth: np.ndarray) -> float:

@@ -6,7 +6,8 @@ probe process (this file run as a script: ``python test_tf_odometry.py probe ...
 /tf, /tf_static (transient local, as tf2 subscribes), /nis_slam/pose and the odometry. Every
 pose has one /tf message stamped like it, and ``map -> odom -> base -> camera`` (the static
 extrinsic from /tf_static) gives the published camera pose; the odometry has the configured
-frames and a finite symmetric covariance.
+frames and a finite symmetric covariance. The mapping node's /nis_slam/occupancy and
+/nis_slam/semantic_cloud (transient local) reach the probe too, in the configured map frame.
 
 Plus the pure parts: the covariance from the normal equations (a single plane leaves its
 in-plane translations unconstrained), the external odometry look-up of ``map_odom`` mode.
@@ -47,14 +48,19 @@ scene_bag = helpers.scene_bag  # the tiny synthetic bag (module-scoped fixture)
 def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
     from nis_slam_ros.bag import CAMERA_FRAME
 
-    _, bag_dir, stamps = scene_bag
+    from nis_slam_core.geometry import pose_to_tum
+
+    seq, bag_dir, stamps = scene_bag
     prefix = f"/nis_test_{os.getpid()}_tf"
+    start = " ".join(f"{v:.9f}" for v in pose_to_tum(np.asarray(seq.poses_gt[0])[None])[0])  # a z-up map
     params = helpers.write_params(
         tmp_path / "params.yaml", prefix, segmentation=None, queue=helpers.N_FRAMES + 4,
-        tracking={"map_wait_timeout": 60.0, "map_frame": MAP, "tf_mode": "base", "odom_frame": ODOM, "base_frame": BASE,
+        tracking={"map_wait_timeout": 60.0, "map_frame": MAP, "tf_mode": "base", "initial_pose": start, "odom_frame": ODOM, "base_frame": BASE,
                   "base_to_camera": BASE_TO_CAMERA, "odometry_max_variance": MAX_VARIANCE,
                   "topics": {"odometry": {"name": f"{prefix}/odometry"}}},
-        mapping={"map_frame": MAP})
+        mapping={"map_frame": MAP, "occupancy_period": 1.0, "occupancy_resolution": 0.1,
+                 "topics": {"occupancy": {"name": f"{prefix}/occupancy"},
+                            "semantic_cloud": {"name": f"{prefix}/semantic_cloud"}}})
     events = tmp_path / "events.jsonl"
     with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(21))) as kids:
         kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
@@ -68,6 +74,8 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
                          == helpers.N_FRAMES, 150, kids)
         helpers.wait_for("every odometry", lambda: sum(e["type"] == "odometry" for e in helpers.read_events(events))
                          == helpers.N_FRAMES, 30, kids)
+        helpers.wait_for("occupancy grid and cloud", lambda: {"occupancy", "cloud"} <= {
+            e["type"] for e in helpers.read_events(events)}, 60, kids)
         time.sleep(1.0)  # the last /tf message
         status = helpers.latest_status(helpers.read_events(events), "tracking_node")
         assert kids.stop("tracking") == 0 and kids.stop("mapping") == 0, kids.logs()
@@ -104,9 +112,15 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
         assert np.linalg.eigvalsh(cov).min() >= -1e-12 and np.linalg.eigvalsh(cov).max() <= MAX_VARIANCE + 1e-9
     assert not np.any(odometry[0]["covariance"])
     assert status["tracking_state"] == "tracking" and status["tf_mode"] == "base", status
+    # the mapping node's planner map and cloud, in the map frame
+    grid = [e for e in got if e["type"] == "occupancy"][-1]
+    assert grid["frame_id"] == MAP and grid["resolution"] == pytest.approx(0.1)
+    assert grid["free"] > 20 and grid["occupied"] > 5 and grid["unknown"] > 0, grid
+    cloud = [e for e in got if e["type"] == "cloud"][-1]
+    assert cloud["frame_id"] == MAP and cloud["points"] > 100 and cloud["fields"] == ["x", "y", "z", "rgb", "label"]
     assert sum(status["tracking_states"].values()) == helpers.N_FRAMES
     print(json.dumps({"tf_messages": len(dynamic), "poses": len(poses), "odometry": len(odometry),
-                      "tracking_states": status["tracking_states"]}))
+                      "tracking_states": status["tracking_states"], "occupancy": grid, "cloud_points": cloud["points"]}))
 
 
 def test_covariance_grows_where_the_depth_is_degenerate():
@@ -175,13 +189,15 @@ def _probe(argv: list[str]) -> int:
     dds.apply_dds_environment()
     import rclpy
     from geometry_msgs.msg import PoseStamped
-    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import OccupancyGrid, Odometry
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import String
     from tf2_msgs.msg import TFMessage
 
     from nis_slam_ros import conversions as cv
+    from nis_slam_ros.map_outputs import msg_to_occupancy, msg_to_semantic_cloud
     from nis_slam_ros.tf_publisher import transform_to_matrix
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -218,6 +234,19 @@ def _probe(argv: list[str]) -> int:
     node.create_subscription(Odometry, f"{args.prefix}/odometry", on_odometry, reliable)
     node.create_subscription(String, f"{args.prefix}/status", lambda m: emit("status", **json.loads(m.data)),
                              reliable)
+
+    def on_grid(msg: OccupancyGrid) -> None:
+        cells = msg_to_occupancy(msg).cells
+        emit("occupancy", frame_id=msg.header.frame_id, resolution=msg.info.resolution,
+             free=int((cells == 0).sum()), occupied=int((cells == 100).sum()), unknown=int((cells == -1).sum()))
+
+    def on_cloud(msg: PointCloud2) -> None:
+        points, _, _ = msg_to_semantic_cloud(msg)
+        emit("cloud", frame_id=msg.header.frame_id, points=len(points), fields=[f.name for f in msg.fields])
+
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node.create_subscription(OccupancyGrid, f"{args.prefix}/occupancy", on_grid, latched)
+    node.create_subscription(PointCloud2, f"{args.prefix}/semantic_cloud", on_cloud, latched)
     emit("ready")
     deadline = time.monotonic() + args.timeout
     try:
