@@ -55,6 +55,11 @@ class OccupancyParams:
             return self.resolution
         return self.resolution / math.ceil(self.resolution / max_spacing)
 
+    def surface_distance(self, max_spacing: float | None) -> float:
+        """Metres: how near a sample of the cell's lattice the surface must come to make the
+        column occupied."""
+        return self.occupied_distance or 0.75 * self.spacing(max_spacing)
+
 
 @dataclass
 class OccupancyGrid2D:
@@ -135,7 +140,7 @@ def occupied_columns(sdf_metres, columns: np.ndarray, params: OccupancyParams,
     if heights[-1] < params.max_height - 1e-9:
         heights = np.append(heights, params.max_height)
     sub = (np.arange(k) + 0.5) * step  # sample offsets inside a cell
-    threshold = params.occupied_distance or 0.75 * step
+    threshold = params.surface_distance(max_spacing)
     out = np.zeros(len(columns), bool)
     per_column = k * k * len(heights)
     chunk = max(1, 400_000 // per_column)
@@ -224,10 +229,14 @@ def iou(pred: np.ndarray, truth: np.ndarray) -> float:
 
 
 def surface_columns(vertices: np.ndarray, faces: np.ndarray, params: OccupancyParams,
-                    origin: tuple[float, float], shape: tuple[int, int], seed: int = 0) -> np.ndarray:
+                    origin: tuple[float, float], shape: tuple[int, int], margin: float = 0.0,
+                    seed: int = 0) -> np.ndarray:
     """[rows, cols] bool: the columns in which a triangle mesh (vertices [V,3], faces [F,3],
-    world metres) has surface within the height band: the ground-truth obstacles of a
-    known scene. The surface is sampled with a point every third of a cell on average."""
+    world metres) has surface within the height band, or within ``margin`` m of the column
+    sideways (the grid's own rule: :meth:`OccupancyParams.surface_distance`, so that a wall
+    lying on a cell boundary counts for the cells on both sides, as it does in the grid):
+    the ground-truth obstacles of a known scene. The surface is sampled with a point every
+    third of a cell on average."""
     import trimesh
 
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
@@ -240,10 +249,12 @@ def surface_columns(vertices: np.ndarray, faces: np.ndarray, params: OccupancyPa
     count = int(band.area / (params.resolution / 3) ** 2) + 1
     pts, _ = trimesh.sample.sample_surface(band, count, seed=seed)
     pts = pts[(pts[:, 2] >= params.min_height) & (pts[:, 2] <= params.max_height)]
-    cols = np.floor((pts[:, 0] - origin[0]) / params.resolution).astype(int)
-    rows = np.floor((pts[:, 1] - origin[1]) / params.resolution).astype(int)
-    inside = (rows >= 0) & (rows < shape[0]) & (cols >= 0) & (cols < shape[1])
-    occupied[rows[inside], cols[inside]] = True
+    for dx in (-margin, 0.0, margin):
+        for dy in (-margin, 0.0, margin):
+            cols = np.floor((pts[:, 0] + dx - origin[0]) / params.resolution).astype(int)
+            rows = np.floor((pts[:, 1] + dy - origin[1]) / params.resolution).astype(int)
+            inside = (rows >= 0) & (rows < shape[0]) & (cols >= 0) & (cols < shape[1])
+            occupied[rows[inside], cols[inside]] = True
     return occupied
 
 
