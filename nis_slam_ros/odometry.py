@@ -9,14 +9,15 @@ the TF (:class:`~nis_slam_ros.tf_publisher.TfPublisher`) and ``nav_msgs/Odometry
 * pose covariance (x, y, z, rot X, rot Y, rot Z; m^2, rad^2, map axes) from the tracker's
   information matrix of the frame (:func:`nis_slam_core.covariance.pose_covariance`):
   grows in the directions the depth does not constrain (a single plane: the in-plane
-  translations and the rotation about its normal), capped at ``odometry_max_variance``; the
-  first frame of a map gets zero (it defines the map), a frame whose tracker reports no
-  information matrix gets ``odometry_max_variance`` everywhere;
-* twist: the velocity from the previous pose of the same map (child frame axes, m/s and
-  rad/s), covariance ``odometry_max_variance`` (it is a finite difference, not estimated).
+  translations and the rotation about its normal), capped at ``odometry_max_variance``; a
+  frame whose tracker reports no information matrix gets ``odometry_max_variance``
+  everywhere;
+* twist: the velocity from the previous pose (child frame axes, m/s and rad/s; zero after a
+  stamp that went back), covariance ``odometry_max_variance`` (a finite difference, not an
+  estimate).
 
-The tracking state of the newest frame (``initialising`` before the first frame, then
-``tracking``, ``lost``, ``relocalised`` or ``recovered``) and the counts of each are in
+The tracking state of the newest frame (``initialising`` before the first frame, then the
+tracker's: ``tracking``, ``lost``, ``relocalised`` ...) and the counts of each are in
 :meth:`PoseOutputs.status`.
 """
 
@@ -37,11 +38,9 @@ from . import conversions as cv
 from .node_config import TrackingNodeConfig, qos_profile
 from .tf_publisher import TfPublisher
 
-TRACKING_STATES = ("initialising", "tracking", "lost", "relocalised", "recovered")
-
-
 def tracking_state(result) -> str:
-    """State of a frame from its core TrackResult (None: the first frame of a map)."""
+    """State of a frame from a core TrackResult (None: the first frame of a map, which
+    defines it): tracking, lost, relocalised or recovered."""
     if result is None:
         return "tracking"
     if not result.ok:
@@ -88,19 +87,16 @@ class PoseOutputs:
         self.states: Counter[str] = Counter()
         self.prev: _Previous | None = None
 
-    def publish(self, T_map_camera: np.ndarray, stamp_ns: int, image_frame_id: str, result) -> None:
-        """One tracked pose ([4,4] camera-to-map, metres) at the image stamp; ``result`` the
-        core TrackResult, None for the first frame of a map (which defines it)."""
-        self.state = tracking_state(result)
-        self.states[self.state] += 1
+    def publish(self, T_map_camera: np.ndarray, stamp_ns: int, image_frame_id: str, state: str,
+                information: np.ndarray | None = None) -> None:
+        """One tracked pose ([4,4] camera-to-map, metres) at the image stamp, its tracking
+        state and the tracker's twist information matrix [6,6] (None: unknown)."""
+        self.state = state
+        self.states[state] += 1
         self.tf.publish(T_map_camera, stamp_ns, image_frame_id)
         pose = self.tf.child_pose(T_map_camera)
         max_var = self.cfg.odometry_max_variance
-        if result is None:
-            cov = np.zeros((6, 6))
-            self.prev = None  # a new map: no velocity across it
-        else:
-            cov = pose_covariance(getattr(result, "information", None), pose[:3, 3], max_var)
+        cov = pose_covariance(information, pose[:3, 3], max_var)
         twist = None
         if self.prev is not None and stamp_ns > self.prev.stamp_ns:
             twist = body_twist(self.prev.pose, pose, (stamp_ns - self.prev.stamp_ns) / 1e9)

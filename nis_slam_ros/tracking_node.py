@@ -63,7 +63,7 @@ from . import conversions as cv
 from .diagnostics import NodeDiagnostics  # issue 17
 from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
-from .odometry import PoseOutputs  # issue 17: TF, odometry, tracking state
+from .odometry import PoseOutputs, tracking_state  # issue 17: TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
 
 NODE_NAME = "tracking_node"
@@ -486,7 +486,7 @@ class TrackingNode(Node):
         self.last_pose = pose
         self.pose_pub.publish(cv.matrix_to_pose_stamped(pose, frame.stamp_ns))
         self.pose_outputs.publish(pose, frame.stamp_ns, frame.messages[self.cfg.topics.color.name].header.frame_id,
-                                  None if first else res)  # issue 17: TF + odometry
+                                  tracking_state(None if first else res))  # issue 17: TF + odometry
         self.counter.count("poses")
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True

@@ -100,8 +100,8 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
         assert {t["stamp"] for t in e["transforms"]} == {e["transforms"][0]["stamp"]}
         chain = links[(MAP, ODOM)] @ links[(ODOM, BASE)] @ T_base_camera
         np.testing.assert_allclose(chain, poses[e["transforms"][0]["stamp"]], atol=1e-6)
-    # odometry: the base in the map, covariance zero for the first frame (it defines the map),
-    # then the fallback until the tracker reports its information matrix
+    # odometry: the base in the map, with the fallback covariance until the tracker reports
+    # its information matrix
     odometry = sorted((e for e in got if e["type"] == "odometry"), key=lambda e: e["stamp"])
     assert [e["stamp"] for e in odometry] == stamps
     assert {(e["frame_id"], e["child"]) for e in odometry} == {(MAP, BASE)}
@@ -110,7 +110,7 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
         cov = np.array(e["covariance"]).reshape(6, 6)
         assert np.all(np.isfinite(cov)) and np.allclose(cov, cov.T)
         assert np.linalg.eigvalsh(cov).min() >= -1e-12 and np.linalg.eigvalsh(cov).max() <= MAX_VARIANCE + 1e-9
-    assert not np.any(odometry[0]["covariance"])
+    assert all(np.allclose(np.array(e["covariance"]).reshape(6, 6), MAX_VARIANCE * np.eye(6)) for e in odometry)
     assert status["tracking_state"] == "tracking" and status["tf_mode"] == "base", status
     # the mapping node's planner map and cloud, in the map frame
     grid = [e for e in got if e["type"] == "occupancy"][-1]
