@@ -68,6 +68,7 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_ros import dds  # noqa: E402
 from nis_slam_ros.bag import bag_info  # noqa: E402
 from nis_slam_ros.node_config import config_from_params_file, qos_profile  # noqa: E402
+from results_file import record_result, small_image  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("demo", ROOT / "scripts" / "demo.py")
 demo = importlib.util.module_from_spec(_spec)
@@ -324,7 +325,7 @@ def run_offline(args, scene_dir: Path, params_file: Path, out: Path) -> dict:
     config = out / "slam_config.yaml"
     save_config(slam, config)  # every field: configs/synthetic.yaml underneath changes nothing
     cmd = [str(Path(sys.executable).with_name("nis-slam")), "run", str(scene_dir), "--out", str(out / "run"),
-           "--config", str(config)]
+           "--overwrite", "--config", str(config)]
     if tracking.use_segmentation:
         model, label_map = model_files(config_from_params_file(params_file, "segmentation_node")[0])
         cmd += ["--segmenter", str(model), "--semantic-eval-frames", "0"]
@@ -510,6 +511,9 @@ def main() -> int:
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(table(result))
     print(json.dumps(result), flush=True)
+    demo_params = Path(args.params).resolve() == (ROOT / "launch_scripts" / "demo_params.yaml").resolve()
+    record_result("nodes", result, parser, args,
+                  lab=(["demo params (CPU-light mapping, deep queues)"] if demo_params else []) + small_image(args.width, args.height))
     return 0
 
 

@@ -42,11 +42,13 @@ from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.eval.semantic import ConfusionMatrix
 from nis_slam_core.mesh import read_ply
 from nis_slam_core.model import load_checkpoint, save_checkpoint
-from nis_slam_core.slam import Semantics2D, Slam
+from nis_slam_core.semantics2d import Semantics2D
+from nis_slam_core.slam import Slam
 from nis_slam_core.synthetic import generate_scene
 from nis_slam_core.synthetic.classes import CLASS_IDS
 from nis_slam_core.synthetic.generate import depth_image_rgb, label_image_rgb
 from nis_slam_core.view_render import IGNORE_LABEL, ViewRenderOptions, render_view
+from results_file import record_result, small_image
 
 ROOT = Path(__file__).resolve().parents[1]
 LIGHT = {  # CPU-light mapping: fewer iterations and rays than the paper's Replica setting
@@ -225,6 +227,7 @@ def main() -> None:
         result["ar_demo"] = {"frame": frame, "at": [round(float(x), 3) for x in at], "out": args.ar_demo}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
+    record_result("render", result, p, args, lab=["CPU-light mapping config", *small_image(width, height)])
 
 
 if __name__ == "__main__":

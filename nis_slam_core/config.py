@@ -2,13 +2,18 @@
 
 The CLI, the ROS nodes and the tests all build a :class:`SlamConfig`. Defaults are the paper's
 (Implementation Details); ``configs/*.yaml`` hold the per-dataset overrides. Unknown keys and
-wrongly typed values are errors, never silently ignored.
+wrongly typed values are errors, never silently ignored, and so are values out of range: each
+section's ``validate`` (run when it is made and after every load or override) checks its own
+fields, so a negative iteration count or a zero keyframe interval is refused with the field's
+name instead of failing deep inside a run (or allocating without bound: sizes are capped).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,8 +26,51 @@ class ConfigError(ValueError):
     """A configuration file or override does not match the schema."""
 
 
+MAX_CLASSES = 1024
+"""Most semantic classes a map may have (the decoder's output layer grows with the count)."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """Allowed range of a numeric field: ``lo <= value`` (``lo < value`` when ``open_lo``),
+    ``value <= hi``; None = unbounded. Floats must also be finite."""
+
+    lo: float | None = None
+    hi: float | None = None
+    open_lo: bool = False
+
+    def check(self, value: float, where: str) -> None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}: must be a finite number, got {value}")
+        if self.lo is not None and (value <= self.lo if self.open_lo else value < self.lo):
+            raise ConfigError(f"{where}: must be {'>' if self.open_lo else '>='} {self.lo}, got {value}")
+        if self.hi is not None and value > self.hi:
+            raise ConfigError(f"{where}: must be <= {self.hi}, got {value}")
+
+
+POSITIVE = Bound(0, open_lo=True)
+NON_NEGATIVE = Bound(0)
+COUNT = Bound(1)  # at least one
+
+
+def _check_fields(obj: Any, where: str, bounds: dict[str, Bound]) -> None:
+    """Check the named fields of ``obj`` against their bounds (``where``: its config path)."""
+    for name, bound in bounds.items():
+        bound.check(getattr(obj, name), f"{where}.{name}" if where else name)
+
+
+class Validated:
+    """A config section whose fields are range-checked when it is made and by ``validate``."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self, where: str = "") -> None:
+        """Raise ConfigError naming the first field out of range (``where``: the section path)."""
+
+
 @dataclass
-class EncodingConfig:
+class EncodingConfig(Validated):
     """Spatial feature encoding of 3-D points (paper Sec. Tetrahedron-based Representation)."""
 
     kind: Literal["permutohedral", "hashgrid"] = "permutohedral"  # "hashgrid" = cube ablation
@@ -37,9 +85,17 @@ class EncodingConfig:
     backend: Literal["auto", "reference", "compiled"] = "auto"
     n_frequencies: int = 8  # positional encoding frequencies -> 6 * n = 48 channels
 
+    def validate(self, where: str = "encoding") -> None:
+        _check_fields(self, where, {
+            "n_levels": Bound(1, 32), "n_features": Bound(1, 16), "log2_hashmap_size": Bound(4, 26),
+            "finest_scale": POSITIVE, "coarsest_scale": POSITIVE, "n_frequencies": Bound(0, 32)})
+        if self.coarsest_scale < self.finest_scale:
+            raise ConfigError(f"{where}.coarsest_scale ({self.coarsest_scale}) must be >= finest_scale "
+                              f"({self.finest_scale})")
+
 
 @dataclass
-class ModelConfig:
+class ModelConfig(Validated):
     """Decoder sizes (paper: 2 FC layers, 32 wide; SDF + 15-d latent)."""
 
     hidden_dim: int = 32
@@ -47,12 +103,16 @@ class ModelConfig:
     truncation: float = 0.05  # metres; the SDF output is in units of this distance
     seed: int = 0
 
+    def validate(self, where: str = "model") -> None:
+        _check_fields(self, where, {"hidden_dim": Bound(1, 1024), "latent_dim": Bound(0, 1024),
+                                    "truncation": POSITIVE, "seed": NON_NEGATIVE})
+
 
 @dataclass
-class RenderConfig:
+class RenderConfig(Validated):
     """SDF volume rendering (paper Sec. SDF-based Volume Rendering)."""
 
-    n_uniform: int = 32  # M_c samples between near and far
+    n_uniform: int = 32  # M_c samples between near and far (tracking's "render" modes; mapping: below)
     n_surface: int = 11  # M_f samples around the measured depth
     # metres: half-width of the near-surface sample interval (the paper gives none). Samples
     # out to one truncation (0.05) reach where single-ray targets overstate the distance most
@@ -68,10 +128,28 @@ class RenderConfig:
     near: float = 0.1  # metres
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
+    # Mapping rays: M_c and where their stratified samples end for a ray with a measured depth:
+    # "far" (the paper's [near, far]) or "depth" ([near, depth + surface_range]). With 32 over
+    # [near, far] a fitted map gives weight (> 1e-4) to 6.6 of the 43 samples per ray, 0.01 of
+    # them outside the depth-guided band, and 12.6 lie behind the band, where no loss term
+    # reaches (bench_mapping_step.py, 640x480, far 5). 16 up to the depth keep the density in
+    # front of a surface 2.5 m away and drop those: 27 samples instead of 43, and mesh Acc /
+    # Comp / ratio 1.139 / 1.204 cm / 99.10 % vs 1.117 / 1.188 / 99.03 (fused kernels) and
+    # 1.179 / 1.213 / 99.01 (reference path) with 32 over [near, far] (bench_mapping.py, 100
+    # frames 320x240, 20 iterations, 100 first, far 8).
+    mapping_n_uniform: int = 16
+    mapping_uniform_span: Literal["far", "depth"] = "depth"
+
+    def validate(self, where: str = "render") -> None:
+        _check_fields(self, where, {"n_uniform": Bound(1, 1024), "n_surface": Bound(0, 1024),
+                                    "surface_range": POSITIVE, "surface_inner_range": NON_NEGATIVE,
+                                    "near": NON_NEGATIVE, "far": POSITIVE, "delta": POSITIVE})
+        if self.far <= self.near:
+            raise ConfigError(f"{where}.far ({self.far}) must be > near ({self.near})")
 
 
 @dataclass
-class LossConfig:
+class LossConfig(Validated):
     """Loss weights lambda_1..6 (paper Sec. Objective Functions).
 
     The paper lists free space 1e3 and SDF 10; with L_sdf in metres^2 as the paper writes it,
@@ -103,9 +181,14 @@ class LossConfig:
     sdf_distance: Literal["projective", "normal"] = "projective"
     sdf_min_scale: float = 0.2  # "normal": lower clamp of k (grazing rays, noisy normals)
 
+    def validate(self, where: str = "loss") -> None:
+        _check_fields(self, where, {name: NON_NEGATIVE for name in (
+            "color", "depth", "free_space", "sdf", "semantic", "smoothness", "fusion_alpha", "smoothness_points")})
+        _check_fields(self, where, {"smoothness_epsilon": POSITIVE, "sdf_min_scale": Bound(0, 1, open_lo=True)})
+
 
 @dataclass
-class OptimConfig:
+class OptimConfig(Validated):
     """Adam settings (paper: lr 0.01, betas (0.9, 0.999), eps 1e-15)."""
 
     lr: float = 0.01
@@ -113,9 +196,13 @@ class OptimConfig:
     beta2: float = 0.999
     eps: float = 1e-15
 
+    def validate(self, where: str = "optim") -> None:
+        _check_fields(self, where, {"lr": POSITIVE, "beta1": Bound(0, 0.999999), "beta2": Bound(0, 0.999999),
+                                    "eps": POSITIVE})
+
 
 @dataclass
-class MappingConfig:
+class MappingConfig(Validated):
     """Keyframe bundle adjustment (paper Sec. Mapping)."""
 
     iterations: int = 100  # per mapping step (Replica 100, ScanNet 50)
@@ -132,10 +219,20 @@ class MappingConfig:
     pose_lr: float = 1e-4
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
+    # How an iteration renders and differentiates: "fused" = the compiled CPU kernels
+    # (fused_mapping.py; needs them built and a CPU float32 map), "reference" = the torch path
+    # (render.py + losses.py), "auto" = fused where it applies, else the reference.
+    kernels: Literal["auto", "fused", "reference"] = "auto"
+
+    def validate(self, where: str = "mapping") -> None:
+        _check_fields(self, where, {
+            "iterations": NON_NEGATIVE, "first_frame_iterations": NON_NEGATIVE, "rays": Bound(1, 1 << 22),
+            "keyframe_every": COUNT, "rays_per_keyframe": Bound(1, 1 << 22), "pose_lr": NON_NEGATIVE,
+            "mesh_voxel_size": Bound(0.001, open_lo=False), "map_half_extent": POSITIVE})
 
 
 @dataclass
-class TrackingConfig:
+class TrackingConfig(Validated):
     """Per-frame pose estimation against the frozen map.
 
     ``method``: "render" is the paper's (Sec. Tracking): Adam on the rendering loss of
@@ -196,9 +293,20 @@ class TrackingConfig:
     # 67.4 -> 40.5, ICL-NUIM 69.9 -> 52.4. The rendering modes' larger batches may gain from 0.
     threads: int = 1
 
+    def validate(self, where: str = "tracking") -> None:
+        _check_fields(self, where, {
+            "iterations": NON_NEGATIVE, "rays": Bound(1, 1 << 22), "lr": POSITIVE, "delta_max": POSITIVE,
+            "delta_min": POSITIVE, "sdf_points": Bound(1, 1 << 22), "sdf_iterations": NON_NEGATIVE,
+            "sdf_huber": POSITIVE, "final_points": Bound(1, 1 << 22), "final_iterations": NON_NEGATIVE,
+            "refine_iterations": NON_NEGATIVE, "icp_weight": NON_NEGATIVE, "icp_max_distance": POSITIVE,
+            "relocalise_radius": NON_NEGATIVE, "relocalise_step": POSITIVE, "relocalise_candidates": COUNT,
+            "relocalise_factor": POSITIVE, "threads": Bound(0, 1024)})
+        if self.delta_min > self.delta_max:
+            raise ConfigError(f"{where}.delta_min ({self.delta_min}) must be <= delta_max ({self.delta_max})")
+
 
 @dataclass
-class SemanticConfig:
+class SemanticConfig(Validated):
     """Semantic field and multi-view fusion (paper Sec. Multi-view Noisy Semantic Fusion)."""
 
     n_classes: int = 10
@@ -207,14 +315,67 @@ class SemanticConfig:
     fusion_weights: Literal["confidence", "uniform"] = "confidence"  # softmax(Conf) per view (paper), or equal (ablation)
     downsample: int = 4  # semantic maps are kept at 1/downsample of the image resolution
 
+    def validate(self, where: str = "semantic") -> None:
+        _check_fields(self, where, {"n_classes": Bound(1, MAX_CLASSES), "fusion_frames": NON_NEGATIVE,
+                                    "downsample": Bound(1, 64)})
+
 
 @dataclass
-class SlamConfig:
-    """Everything NIS-SLAM needs, in one place."""
+class LiveConfig(Validated):
+    """The ``live`` schedule (``SlamConfig.schedule``): tracking never waits for mapping.
+
+    Keyframes are chosen by need (motion since the last keyframe, time) and only while the
+    mapper can absorb them (at most ``max_pending_keyframes`` sent and not yet in a received
+    map). The mapper integrates the newest keyframes, then optimises in chunks of
+    ``iterations_per_version`` iterations, publishing a map version after each, and rests
+    after ``idle_iterations`` without a new keyframe.
+    """
+
+    keyframe_translation: float = 0.08  # metres of camera motion since the last keyframe
+    keyframe_rotation: float = 0.15  # radians of camera rotation since the last keyframe
+    keyframe_interval: float = 2.0  # seconds: a keyframe at least this often while tracking
+    min_keyframe_interval: float = 0.25  # seconds between keyframes, whatever the motion
+    max_pending_keyframes: int = 1  # keyframes sent that no received map holds yet
+    # keyframes wanted while mapping was busy, kept (newest) and mapped when the input ends
+    max_deferred_keyframes: int = 16
+    input_end: float = 1.0  # seconds without a frame: the input ended, deferred keyframes are mapped
+    fusion_stride: int = 4  # every n-th tracked non-keyframe is a fusion view (segmented)
+    # The first map: few iterations so tracking can use it within about a second; the
+    # chunks that follow continue its fit.
+    first_map_iterations: int = 30
+    iterations_per_version: int = 10
+    idle_iterations: int = 300  # iterations after the newest keyframe before mapping rests
+    finish_iterations: int = 100  # iterations after the input ends, before the map is saved
+    semantic_wait: float = 1.5  # seconds a keyframe waits for its segmentation before it maps without
+    odometry_points: int = 1024  # frame-to-frame point-to-plane pairs while no map is usable
+    odometry_iterations: int = 8
+    # metres: a map-tracked pose further than this from the frame-to-frame estimate is not
+    # trusted (a young map, or one the camera has left), the odometry pose is taken; 0 = off
+    map_check: float = 0.03
+
+    def validate(self, where: str = "live") -> None:
+        _check_fields(self, where, {
+            "keyframe_translation": NON_NEGATIVE, "keyframe_rotation": NON_NEGATIVE, "keyframe_interval": POSITIVE,
+            "min_keyframe_interval": NON_NEGATIVE, "max_pending_keyframes": COUNT, "max_deferred_keyframes": COUNT,
+            "input_end": POSITIVE, "fusion_stride": COUNT, "first_map_iterations": COUNT,
+            "iterations_per_version": COUNT, "idle_iterations": NON_NEGATIVE, "finish_iterations": NON_NEGATIVE,
+            "semantic_wait": NON_NEGATIVE, "odometry_points": Bound(16), "odometry_iterations": COUNT,
+            "map_check": NON_NEGATIVE})
+
+
+@dataclass
+class SlamConfig(Validated):
+    """Everything NIS-SLAM needs, in one place.
+
+    ``schedule``: "exact" = tracking never runs ahead of the map that holds its last keyframe
+    and every ``mapping.keyframe_every``-th frame is a keyframe (the accuracy reference, any
+    input rate); "live" = tracking never waits for mapping (see :class:`LiveConfig`).
+    """
 
     device: str = "cpu"
     threads: int = 2
     seed: int = 0
+    schedule: Literal["exact", "live"] = "exact"
     encoding: EncodingConfig = field(default_factory=EncodingConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -223,6 +384,16 @@ class SlamConfig:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     semantic: SemanticConfig = field(default_factory=SemanticConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
+
+    def validate(self, where: str = "") -> None:
+        _check_fields(self, where, {"threads": Bound(1, 1024), "seed": NON_NEGATIVE})
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(f"device: expected cpu, cuda or cuda:N, got {self.device!r}")
+        for f in dataclasses.fields(self):
+            section = getattr(self, f.name)
+            if isinstance(section, Validated):
+                section.validate(f.name)
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
@@ -264,6 +435,7 @@ def config_from_dict(data: dict[str, Any], base: SlamConfig | None = None) -> Sl
     """Build a config from nested plain data (as read from YAML) over ``base`` or defaults."""
     cfg = copy.deepcopy(base) if base is not None else SlamConfig()
     _apply(cfg, data or {}, "")
+    cfg.validate()
     return cfg
 
 
@@ -289,7 +461,9 @@ def config_to_dict(cfg: SlamConfig) -> dict[str, Any]:
 
 def save_config(cfg: SlamConfig, path: str | Path) -> None:
     """Write the config as YAML (loadable by :func:`load_config`)."""
-    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    from .fileio import atomic_write_text
+
+    atomic_write_text(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
 
 def apply_overrides(cfg: SlamConfig, items: list[str]) -> SlamConfig:

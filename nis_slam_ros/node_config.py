@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -151,6 +152,7 @@ class TrackingNodeConfig(NodeCommon):
     map_wait_timeout: float = 10.0  # seconds a frame waits for that map before tracking goes on without it
     path_period: float = 1.0  # seconds between /nis_slam/path messages
     path_max_length: int = 10000  # poses in /nis_slam/path (the newest)
+    output_root: str = ""  # save_trajectory writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
     # TF (REP 105), see nis_slam_ros/tf_publisher.py. "base": map -> odom -> base_frame on
     # /tf (map -> odom identity) and base_frame -> camera on /tf_static; "map_odom": only
     # map -> odom, from an external odometry's odom -> base_frame read from /tf; "camera":
@@ -178,9 +180,11 @@ class MappingNodeConfig(NodeCommon):
     resume: bool = True  # start from checkpoint_dir's checkpoint when there is one
     mesh_period: float = 5.0  # seconds between semantic meshes (only while someone subscribes)
     mesh_voxel_size: float = 0.0  # metres; 0 = slam.mapping.mesh_voxel_size
+    mesh_max_faces: int = 300_000  # published meshes: more faces -> extracted again on a coarser grid (RViz budget)
     marker_color_by: Literal["semantic", "rgb"] = "semantic"
     label_map: str = ""  # label map YAML for meshes' class names/colours; "" = the default model's, if present
     render_max_pixels: int = 1920 * 1080  # largest width x height a render_view request may ask for
+    output_root: str = ""  # save_map writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
     # /nis_slam/occupancy (nis_slam_core/occupancy.py): the SDF between the robot's heights
     # (metres along the map's z axis, REP 103: z up) projected to a 2-D grid
     occupancy_period: float = 5.0  # seconds between grids (only while subscribed and the map changed)
@@ -273,6 +277,50 @@ def _validate(cfg: NodeCommon) -> None:
                           f"({cfg.robot_min_height})")
     if isinstance(cfg, MappingNodeConfig):
         map_bounds(cfg)
+
+
+class OutputRefused(ValueError):
+    """A save request that is not allowed: outside the output root, or over existing files."""
+
+
+def output_root(cfg: NodeCommon) -> Path:
+    """The folder a node's save services write into (``output_root``, absolute; "" =
+    ``$ROS_HOME/nis_slam``, else ``~/.ros/nis_slam``): never the node's working directory."""
+    text = getattr(cfg, "output_root", "")
+    if text:
+        return Path(text).expanduser().resolve()
+    ros_home = os.environ.get("ROS_HOME")
+    return (Path(ros_home).expanduser() if ros_home else Path.home() / ".ros").resolve() / "nis_slam"
+
+
+def resolve_output_dir(root: Path, requested: str) -> Path:
+    """The folder a save request names, inside ``root``: a relative ``requested`` is taken
+    from ``root`` ("" = ``root`` itself), an absolute one must lie inside it; symbolic links
+    are resolved first, so neither ``..`` nor a link leads out. The root is created if
+    missing, the requested folder too but only where its parent exists (no chains of new
+    folders from a typo). Raises :class:`OutputRefused` with the reason."""
+    root.mkdir(parents=True, exist_ok=True)
+    root = root.resolve()
+    if "\0" in requested:
+        raise OutputRefused("the path contains a NUL character")
+    target = Path(requested).expanduser()
+    target = (target if target.is_absolute() else root / target).resolve()
+    if target != root and root not in target.parents:
+        raise OutputRefused(f"{requested!r} is outside the output root {root} (parameter output_root)")
+    if target.exists() and not target.is_dir():
+        raise OutputRefused(f"{target} is a file, not a folder")
+    if not target.exists():
+        if not target.parent.is_dir():
+            raise OutputRefused(f"{target.parent} does not exist (only the last folder of a path is created)")
+        target.mkdir()
+    return target
+
+
+def refuse_overwrite(folder: Path, names: tuple[str, ...], overwrite: bool) -> None:
+    """Raise :class:`OutputRefused` if any of ``names`` exists in ``folder`` and not ``overwrite``."""
+    present = [n for n in names if (folder / n).exists()]
+    if present and not overwrite:
+        raise OutputRefused(f"{', '.join(present)} exist(s) in {folder}; not overwriting (set overwrite: true)")
 
 
 def parse_floats(text: str, n: int, name: str) -> tuple[float, ...] | None:

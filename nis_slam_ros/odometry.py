@@ -105,5 +105,6 @@ class PoseOutputs:
                                           self.tf.child_frame(image_frame_id), twist, max_var))
 
     def status(self) -> dict:
-        """Status fields: the newest frame's tracking state and the count of each state."""
-        return {"tracking_state": self.state, "tracking_states": dict(self.states), "tf_mode": self.tf.mode}
+        """Status fields: the count of frames in each tracking state and the TF mode (the
+        newest frame's state is the node's own ``tracking_state``)."""
+        return {"tracking_states": dict(self.states), "tf_mode": self.tf.mode}

@@ -52,7 +52,7 @@ def test_diagnostics_and_watchdog_of_idle_nodes(tmp_path):
     assert "no input for 1 s on /camera/color/image_raw, /camera/depth/image_raw, /camera/color/camera_info" \
         in trk["message"], trk
     assert f"no input for 1 s on {prefix}/keyframe" in mp["message"], mp
-    assert trk["values"]["tracking_state"] == "initialising" and trk["values"]["tf_mode"] == "base"
+    assert trk["values"]["tracking_state"] == "waiting" and trk["values"]["tf_mode"] == "base"
     assert "queued" in mp["values"] and "rate_hz.received" not in mp["values"]  # no event yet
     assert ("did not receive data for 1.0 s on topics: /camera/color/image_raw (reliable, volatile, depth 50, 0 "
             "publisher(s)); /camera/depth/image_raw") in logs["tracking"], logs["tracking"]

@@ -111,7 +111,7 @@ def write_params(path: Path, prefix: str, *, segmentation: tuple[Path, Path] | N
     services = {name: f"{prefix}/{name}" for name in ("save_map", "save_trajectory", "reset", "checkpoint")}
     slam_cfg = tiny_slam()
     for section, values in (slam or {}).items():
-        slam_cfg[section] = slam_cfg.get(section, {}) | values
+        slam_cfg[section] = slam_cfg.get(section, {}) | values if isinstance(values, dict) else values
     common = {"threads": 1, "status_period": 0.5, "log_period": 5.0, "topics": topics, "services": services,
               "slam": slam_cfg}
     sections = {
@@ -237,6 +237,30 @@ def ate_cm(poses: dict[int, np.ndarray], scene) -> float:
     return evaluate_ate(est, gt).rmse_cm
 
 
+def launch_probed(tmp_path: Path, prefix: str, bag_dir: Path, params: Path, out: Path, rate: float,
+                  domain: int) -> list[dict]:
+    """``nis-slam-launch`` on the bag at ``rate`` with a probe process listening on ``prefix``'s
+    topics; the probe's events once the launcher exited 0 (the test fails with the logs
+    otherwise)."""
+    events = tmp_path / "events.jsonl"
+    with Children(tmp_path, env_for(domain)) as kids:
+        kids.start("probe", probe_cmd(prefix, events, 170))
+        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
+        launcher = kids.start("launcher", [
+            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
+            "--params", str(params), "--rate", str(rate), "--domain-id", str(domain),
+            "--drain-timeout", "120", "--startup-timeout", "60"])
+        try:
+            rc = launcher.wait(timeout=170)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
+        got = read_events(events)
+        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
+                                                     for f in os.listdir(out / "logs"))
+        assert kids.stop("probe") == 0, kids.log("probe")
+    return got
+
+
 # --------------------------------------------------------------------------- fixtures
 
 
@@ -269,24 +293,9 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
     params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4,
                           tracking={"map_wait_timeout": 60.0})  # never gives up on a slow (loaded) mapper
     out = tmp_path / "run"
-    events = tmp_path / "events.jsonl"
     t0 = time.monotonic()
-    with Children(tmp_path, env_for(domain_id(1))) as kids:
-        kids.start("probe", probe_cmd(prefix, events, 170))
-        wait_for("probe ready", lambda: any(e["type"] == "ready" for e in read_events(events)), 60, kids)
-        launcher = kids.start("launcher", [
-            sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
-            "--params", str(params), "--rate", "1.0", "--domain-id", str(domain_id(1)),
-            "--drain-timeout", "120", "--startup-timeout", "60"])
-        try:
-            rc = launcher.wait(timeout=170)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"launcher still running after 170 s\n{kids.logs()}")
-        wall = time.monotonic() - t0
-        got = read_events(events)
-        assert rc == 0, kids.logs() + "\n" + "\n".join((out / "logs" / f).read_text()[-3000:]
-                                                     for f in os.listdir(out / "logs"))
-        assert kids.stop("probe") == 0, kids.log("probe")
+    got = launch_probed(tmp_path, prefix, bag_dir, params, out, rate=1.0, domain=domain_id(1))
+    wall = time.monotonic() - t0
 
     # every frame got exactly one pose, stamped like its image, in the "map" frame
     poses = poses_by_stamp(got)
@@ -336,6 +345,45 @@ def test_launcher_runs_the_system_on_a_bag(tmp_path, scene_bag, segmenter):
                       "tracking_latency_ms": trk["latency"], "tracking_step_ms": trk["tracking_step"],
                       "segmentation_ms": seg["latency"], "mapping_step_ms": mp["mapping_step"],
                       "keyframes": mp["keyframes"], "mesh_faces": meshes[-1]["faces"], "wall_s": round(wall, 1)}))
+
+
+def test_launcher_live_schedule_tracks_without_waiting_for_mapping(tmp_path, scene_bag, segmenter):
+    """slam.schedule live: every frame is tracked or counted as overtaken (never queued
+    behind mapping), the segmentation node segments only keyframes and fusion views, their
+    semantics join the keyframes at the mapping node, and the saved map is finished."""
+    seq, bag_dir, stamps = scene_bag
+    prefix = f"/nis_test_{os.getpid()}_l"
+    params = write_params(tmp_path / "params.yaml", prefix, segmentation=segmenter, queue=N_FRAMES + 4, slam={
+        "schedule": "live", "live": {"keyframe_translation": 0.01, "min_keyframe_interval": 0.0, "fusion_stride": 3,
+                                     "first_map_iterations": 40, "iterations_per_version": 5, "idle_iterations": 30,
+                                     "finish_iterations": 10, "semantic_wait": 5.0}})
+    out = tmp_path / "run"
+    got = launch_probed(tmp_path, prefix, bag_dir, params, out, rate=0.25, domain=domain_id(6))
+
+    summary = json.loads((out / "summary.json").read_text())
+    trk, seg, mp = summary["tracking_node"], summary["segmentation_node"], summary["mapping_node"]
+    assert summary["ok"] is True and trk["schedule"] == "live"
+    poses = poses_by_stamp(got)
+    skipped = trk["drops"].get("skipped_stale", 0)
+    assert set(poses) <= set(stamps) and len(poses) + skipped == N_FRAMES == trk["sync"]["matched"], trk
+    assert len(poses) >= N_FRAMES // 2, trk  # 7.5 Hz of 80x60 frames: tracking keeps pace
+    assert set(trk["drops"]) <= {"skipped_stale"}, trk
+    states = {k[6:]: v for k, v in trk["events"].items() if k.startswith("state_")}
+    assert sum(states.values()) == len(poses) and states.get("lost", 0) == 0, states
+    # segmentation ran on what the mapper uses, not on every camera frame
+    sent = trk["events"]["keyframes_sent"] + trk["events"].get("semantic_frames_sent", 0)
+    assert seg["events"]["received"] == sent < N_FRAMES, (seg, trk)
+    assert mp["events"]["semantics_joined"] >= 1 and mp["keyframes"] == trk["events"]["keyframes_sent"], mp
+    # the saved map holds every keyframe; the trajectory every published pose
+    from nis_slam_core.eval.ate import read_tum_trajectory
+    from nis_slam_core.model import load_checkpoint
+
+    traj = read_tum_trajectory(out / "trajectory.txt")
+    np.testing.assert_allclose(traj.timestamps, np.array(sorted(poses)) / 1e9, atol=1e-6)
+    assert ate_cm(dict(zip(sorted(poses), traj.poses)), seq) < ATE_BOUND_CM
+    assert ate_cm(poses, seq) < ATE_BOUND_CM  # as published
+    _, meta = load_checkpoint(out / "map.npz")
+    assert len(meta["extra"]["frame_indices"]) == mp["keyframes"]
 
 
 def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
@@ -504,8 +552,9 @@ def test_full_frame_queue_drops_evenly(policy):
     from nis_slam_ros.sync import SyncedFrame
     from nis_slam_ros.tracking_node import TrackingNode
 
-    node = types.SimpleNamespace(cfg=TrackingNodeConfig(queue_overflow=policy), unmapped=deque([5]),
-                                 counter=DropCounter(logging.getLogger("test")), _map_behind=lambda: True,
+    front = types.SimpleNamespace(behind=True, have_map=True, keyframe_sent=True, unmapped=deque([5]))
+    node = types.SimpleNamespace(cfg=TrackingNodeConfig(queue_overflow=policy), front=front,
+                                 counter=DropCounter(logging.getLogger("test")),
                                  frames=deque((0.0, SyncedFrame(stamp, {}, {})) for stamp in range(10)))
     TrackingNode._overflow(node)
     left = [f.stamp_ns for _, f in node.frames]
@@ -520,7 +569,7 @@ def test_mapper_state_round_trip(tmp_path, scene_bag):
 
     from nis_slam_core.config import config_from_dict
     from nis_slam_core.mapping import KeyframeInput, Mapper
-    from nis_slam_ros.mapping_node import load_mapper_state, save_mapper_state
+    from nis_slam_core.mapper_state import load_mapper_state, save_mapper_state
 
     seq, _, stamps = scene_bag
     cfg = config_from_dict(tiny_slam() | {"mapping": tiny_slam()["mapping"] | {"first_frame_iterations": 5,
