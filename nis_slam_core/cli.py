@@ -403,10 +403,13 @@ def cmd_run(args) -> int:
     # the results are written whatever further Ctrl-Cs come meanwhile
     signal.signal(signal.SIGINT, lambda *_: log.warning("still writing the results; Ctrl-C is ignored until done"))
     try:
-        return _write_results(args, out, seq, cfg, slam, segmenter, sem_eval, classes, n_classes, n, stamps,
+        code = _write_results(args, out, seq, cfg, slam, segmenter, sem_eval, classes, n_classes, n, stamps,
                               unreadable, stopped, interrupted, time.perf_counter() - t0)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
+    if viewer is not None and slam.mapper is not None and slam.mapper.model is not None:  # issue 17
+        _finish_viewer(viewer, slam, slam.mesh(class_names=classes or None), n, args.viewer_hold)
+    return code
 
 
 def _write_results(args, out: Path, seq, cfg: SlamConfig, slam: Slam | LiveSlam, segmenter, sem_eval, classes: list[str],
@@ -424,8 +427,6 @@ def _write_results(args, out: Path, seq, cfg: SlamConfig, slam: Slam | LiveSlam,
     save_checkpoint(out / "map.npz", slam.mapper.model, slam.mapper.version,
                     extra={"classes": classes, "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height]})
     mesh = slam.mesh(class_names=classes or None)
-    if viewer is not None:  # issue 17
-        _finish_viewer(viewer, slam, mesh, n, args.viewer_hold)
     with atomic_path(out / "mesh.ply") as tmp:
         write_ply(tmp, mesh)
     with atomic_path(out / "semantic_mesh.ply") as tmp:
