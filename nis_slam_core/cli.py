@@ -354,7 +354,7 @@ def cmd_run(args) -> int:
     bounds = None if room is None else np.stack([room[0] - 0.5, room[1] + 0.5])
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     sem_eval = _semantic_evaluation(args, seq, classes, n)
-    viewer = _run_viewer(args, cam, bounds, seq.poses_gt[0] if len(seq) else None)  # issue 17: --viewer
+    viewer = _run_viewer(args, cam, bounds, seq.poses_gt[0] if len(seq) else None)  # --viewer
     stamps: list[float] = []
     unreadable: list[int] = []
     stopped: str | None = None
@@ -393,7 +393,7 @@ def cmd_run(args) -> int:
             if sem_eval is not None and sem_eval.wants(i) and frame.pose_gt is not None:
                 sem_eval.add(i, frame.color, frame.depth, frame.labels_gt, labels_2d, frame.pose_gt)
             res = slam.process(i, frame.color, frame.depth, sem, frame.pose_gt)
-            if viewer is not None:  # issue 17
+            if viewer is not None:
                 viewer.frame(frame, res, slam)
             if res is not None:
                 stamps.append(float(frame.timestamp))
@@ -407,7 +407,7 @@ def cmd_run(args) -> int:
                               unreadable, stopped, interrupted, time.perf_counter() - t0)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
-    if viewer is not None and slam.mapper is not None and slam.mapper.model is not None:  # issue 17
+    if viewer is not None and slam.mapper is not None and slam.mapper.model is not None:
         _finish_viewer(viewer, slam, slam.mesh(class_names=classes or None), n, args.viewer_hold)
     return code
 

@@ -35,7 +35,7 @@ from .geometry import Intrinsics
 from .mapping import FrameError
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
-from .tracking import Tracker
+from .tracking import Tracker, TrackResult
 
 
 class TrackingState(str, Enum):
@@ -79,7 +79,9 @@ class FrameDrop(Exception):
 class TrackedFrame:
     """One processed frame. pose: [4,4] camera-to-world (metres); residual: the tracker's
     (metres; 0 for the first frame); keyframe: it is to be mapped; fusion_view: its
-    semantics are wanted for multi-view fusion."""
+    semantics are wanted for multi-view fusion; information: the map tracker's 6x6 twist
+    information (see :class:`~nis_slam_core.tracking.TrackResult`; None when the pose came
+    otherwise); degenerate: the map's geometry left some direction unconstrained."""
 
     index: int
     stamp_ns: int
@@ -88,6 +90,8 @@ class TrackedFrame:
     residual: float
     keyframe: bool
     fusion_view: bool
+    information: np.ndarray | None = None
+    degenerate: bool = False
 
     @property
     def tracked(self) -> bool:
@@ -229,6 +233,7 @@ class TrackingFrontEnd:
         self.waiting_since: float | None = None
         self.last_pose: np.ndarray | None = None
         self.map_disagreements = 0  # live frames whose map pose the odometry overruled
+        self.last_result: TrackResult | None = None  # the map tracker's, of the newest frame it tracked
         self.deferred: deque[DeferredKeyframe] = deque(maxlen=cfg.live.max_deferred_keyframes)
         self.deferred_dropped = 0  # deferred keyframes pushed out by newer ones
 
@@ -351,6 +356,7 @@ class TrackingFrontEnd:
             pose, state, residual = self._odometry(depth, index)
         else:
             pose, state, residual = self._track(color, depth, conf, index)
+        result = self.last_result if state in (TrackingState.TRACKING, TrackingState.RELOCALISED) else None
         tracked = state is not TrackingState.LOST
         decision = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
         keyframe = decision is KeyframeDecision.KEYFRAME
@@ -375,7 +381,9 @@ class TrackingFrontEnd:
         self.last_pose = pose
         if self.odometry is not None and tracked and self._new_odometry_reference(pose):
             self.odometry.set_reference(sanitize_depth(depth, self.cfg.render.far), pose)
-        return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view)
+        return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view,
+                            None if result is None else result.information,
+                            bool(result is not None and result.degenerate))
 
     def flush_deferred(self) -> list[DeferredKeyframe]:
         """The deferred keyframes, oldest first, now to be mapped (the input ended); forgotten."""
@@ -397,7 +405,7 @@ class TrackingFrontEnd:
     def _track(self, color, depth, conf, index: int) -> tuple[np.ndarray, TrackingState, float]:
         prediction = self.tracker.initial_guess()
         try:
-            res = self.tracker.track(color, depth, conf)
+            res = self.last_result = self.tracker.track(color, depth, conf)
         except FrameError as exc:
             raise FrameDrop("bad_frame", f"frame {index}: {exc}") from None
         if res.valid_pixels < self.tracker.min_valid_pixels:

@@ -70,8 +70,8 @@ from nis_slam_msgs.msg import KeyframePoses
 from nis_slam_msgs.srv import RenderView, Reset, SaveMap
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics  # issue 17
-from .map_outputs import MapOutputs  # issue 17
+from .diagnostics import NodeDiagnostics
+from .map_outputs import MapOutputs
 from .node_config import (
     DEFAULT_LABEL_MAP,
     MappingNodeConfig,
@@ -142,8 +142,8 @@ class MappingNode(Node):
         self.marker_pub = self.create_publisher(Marker, t.semantic_mesh_marker.name,
                                                 qos_profile(t.semantic_mesh_marker))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # issue 17: /diagnostics, watchdog
-        self.map_outputs = MapOutputs(self, cfg, self.counter, self.lock, lambda: self.mapper,  # issue 17:
+        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
+        self.map_outputs = MapOutputs(self, cfg, self.counter, self.lock, lambda: self.mapper,
                                       self._mesh)  # occupancy grid, semantic cloud
         self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
                                  callback_group=MutuallyExclusiveCallbackGroup())
@@ -579,9 +579,9 @@ class MappingNode(Node):
             "mesh": self.mesh_info, "mapping_step": self.step_time.report(), "render": self.render_time.report(),
             "connected": self.map_pub.get_subscription_count() > 0,
         }
-        fields |= self.map_outputs.status()  # issue 17
+        fields |= self.map_outputs.status()
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)  # issue 17
+        self.diagnostics.update(fields)
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:
             self._last_log = now

@@ -85,7 +85,7 @@ class Topics:
     semantic_mesh_marker: TopicConfig = _topic("/nis_slam/semantic_mesh_marker", durability="transient_local",
                                                depth=1)
     status: TopicConfig = _topic("/nis_slam/status", depth=10)  # std_msgs/String JSON of every node
-    # What a ROS 2 robot stack consumes (issue 17): TF as tf2 expects it (static transforms
+    # What a ROS 2 robot stack consumes: TF as tf2 expects it (static transforms
     # reliable + transient local, depth 1), odometry, the planner's 2-D map (latched), the
     # semantic map as a cloud (latched) and /diagnostics.
     tf: TopicConfig = _topic("/tf", depth=100)

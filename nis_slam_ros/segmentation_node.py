@@ -37,7 +37,7 @@ from nis_slam_core.segmentation import (
 )
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics  # issue 17
+from .diagnostics import NodeDiagnostics
 from .node_config import DEFAULT_MODEL, SegmentationNodeConfig, declare_node_config, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, status_message
 
@@ -86,7 +86,7 @@ class SegmentationNode(Node):
         t = cfg.topics
         self.pub = self.create_publisher(cv.SegmentationMsg, t.segmentation.name, qos_profile(t.segmentation))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # issue 17: /diagnostics, watchdog
+        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
         self.worker = Worker("segmentation", self._step, self.get_logger(), self.counter)
         group = MutuallyExclusiveCallbackGroup()
         self.live = self.slam_cfg.schedule == "live"
@@ -160,7 +160,7 @@ class SegmentationNode(Node):
         fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report(),
                            "connected": self.pub.get_subscription_count() > 0}
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)  # issue 17
+        self.diagnostics.update(fields)
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:
             self._last_log = now

@@ -59,10 +59,10 @@ from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics  # issue 17
+from .diagnostics import NodeDiagnostics
 from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
 from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
-from .odometry import PoseOutputs  # issue 17: TF, odometry, tracking state
+from .odometry import PoseOutputs  # TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
 
 NODE_NAME = "tracking_node"
@@ -117,8 +117,8 @@ class TrackingNode(Node):
         self.path_pub = self.create_publisher(PathMsg, t.path.name, qos_profile(t.path))
         self.kf_pub = self.create_publisher(cv.KeyframeMsg, t.keyframe.name, qos_profile(t.keyframe))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
-        self.pose_outputs = PoseOutputs(self, cfg, self.counter)  # issue 17: TF + odometry
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # issue 17: /diagnostics, watchdog
+        self.pose_outputs = PoseOutputs(self, cfg, self.counter)  # TF + odometry
+        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
         inputs_group = MutuallyExclusiveCallbackGroup()
         for topic, msg_type in ((t.color, Image), (t.depth, Image), (t.camera_info, CameraInfo)):
             self.create_subscription(msg_type, topic.name, self._input_callback(topic.name), qos_profile(topic),
@@ -417,8 +417,9 @@ class TrackingNode(Node):
             self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, False))
             self.counter.count("semantic_frames_sent")
         self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
-        self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # issue 17: TF + odometry
-                                  frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value)
+        self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # TF + odometry
+                                  frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value,
+                                  tracked.information)
         self.counter.count("poses")
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True
@@ -426,6 +427,8 @@ class TrackingNode(Node):
     def _count_state(self, tracked: TrackedFrame, front: TrackingFrontEnd) -> None:
         self.last_state = tracked.state
         self.counter.count("state_" + tracked.state.value)
+        if tracked.degenerate:
+            self.counter.count("degenerate_geometry")
         if front.map_stalled and front.behind:
             self.counter.count("tracked_ahead_of_map")
         if tracked.state is TrackingState.LOST:
@@ -517,9 +520,9 @@ class TrackingNode(Node):
             "connected": self.kf_pub.get_subscription_count() > 0
             and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),
         }
-        fields |= self.pose_outputs.status()  # issue 17: tracking state
+        fields |= self.pose_outputs.status()  # tracking state
         self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)  # issue 17
+        self.diagnostics.update(fields)
         now = time.monotonic()
         if now - self._last_log >= self.cfg.log_period:
             self._last_log = now
