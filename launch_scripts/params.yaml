@@ -40,7 +40,7 @@
         keyframe_interval: 2.0
         max_pending_keyframes: 1
         fusion_stride: 15      # a fusion view every 15 tracked frames: segmentation's CPU share
-        first_map_iterations: 30
+        first_map_iterations: 50
         iterations_per_version: 10
         idle_iterations: 200
         finish_iterations: 50

@@ -364,9 +364,10 @@ class LiveConfig(Validated):
     max_deferred_keyframes: int = 16
     input_end: float = 1.0  # seconds without a frame: the input ended, deferred keyframes are mapped
     fusion_stride: int = 4  # every n-th tracked non-keyframe is a fusion view (segmented)
-    # The first map: few iterations so tracking can use it within about a second; the
-    # chunks that follow continue its fit.
-    first_map_iterations: int = 30
+    # The first map: enough iterations that tracking against it is accurate to a few mm (30
+    # leave it ~1 cm off), few enough that it comes within seconds; the chunks that follow
+    # continue its fit.
+    first_map_iterations: int = 50
     iterations_per_version: int = 10
     idle_iterations: int = 300  # iterations after the newest keyframe before mapping rests
     finish_iterations: int = 100  # iterations after the input ends, before the map is saved
@@ -374,8 +375,9 @@ class LiveConfig(Validated):
     odometry_points: int = 1024  # frame-to-frame point-to-plane pairs while no map is usable
     odometry_iterations: int = 8
     # metres: a map-tracked pose further than this from the frame-to-frame estimate is not
-    # trusted (a young map, or one the camera has left), the odometry pose is taken; 0 = off
-    map_check: float = 0.03
+    # trusted, the odometry pose is taken; 0 = off (the default: the odometry's reference
+    # drifts, so once it has overruled the map it would keep doing so)
+    map_check: float = 0.0
 
     def validate(self, where: str = "live") -> None:
         _check_fields(self, where, {

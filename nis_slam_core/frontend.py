@@ -234,6 +234,7 @@ class TrackingFrontEnd:
         self.last_pose: np.ndarray | None = None
         self.map_disagreements = 0  # live frames whose map pose the odometry overruled
         self.last_result: TrackResult | None = None  # the map tracker's, of the newest frame it tracked
+        self.map_failed_version: int | None = None  # live: the map version that last failed to place a frame
         self.deferred: deque[DeferredKeyframe] = deque(maxlen=cfg.live.max_deferred_keyframes)
         self.deferred_dropped = 0  # deferred keyframes pushed out by newer ones
 
@@ -354,6 +355,11 @@ class TrackingFrontEnd:
             self.tracker.set_pose(pose)
         elif not self.have_map:
             pose, state, residual = self._odometry(depth, index)
+        elif self.live and self.map_failed_version == self.tracker.map_version:
+            # this map version could not place the last frame: frame to frame until a newer one
+            pose, state, residual = self._odometry(depth, index)
+            if state is TrackingState.LOST:  # the odometry lost it too: the map may still find it
+                pose, state, residual = self._track(color, depth, conf, index)
         else:
             pose, state, residual = self._track(color, depth, conf, index)
         result = self.last_result if state in (TrackingState.TRACKING, TrackingState.RELOCALISED) else None
@@ -422,6 +428,7 @@ class TrackingFrontEnd:
         odo = self.odometry.align(d, prediction)
         if res.ok and not (odo.ok and self._disagree(res.pose, odo.pose)):
             return res.pose, TrackingState.RELOCALISED if res.relocalised else TrackingState.TRACKING, res.residual
+        self.map_failed_version = self.tracker.map_version
         if odo.ok:
             self.map_disagreements += int(res.ok)
             if res.ok:  # the tracker took its own pose: replace it, keeping the velocity

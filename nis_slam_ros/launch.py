@@ -224,7 +224,7 @@ class Launcher:
                 shutil.rmtree(ckpt)
             overrides["mapping_node"] = {"checkpoint_dir": str(ckpt)}
         for name in ("tracking_node", "mapping_node"):
-            if "output_root" not in read_params_file(params, name):
+            if not read_params_file(params, name).get("output_root"):  # "" (the shipped default): OUT
                 overrides.setdefault(name, {})["output_root"] = str(self.out)
         if self.use_segmentation:
             from .segmentation_node import model_files
