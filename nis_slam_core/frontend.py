@@ -26,6 +26,7 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
+import cv2
 import numpy as np
 
 from .config import SlamConfig
@@ -96,6 +97,16 @@ class TrackedFrame:
     @property
     def tracked(self) -> bool:
         return self.state is not TrackingState.LOST
+
+
+def motion_power(delta: np.ndarray, k: float) -> np.ndarray:
+    """A rigid motion delta [4,4] repeated ``k`` (any real) times: rotation angle x k about the
+    same axis, translation x k (first order in the rotation: frame-to-frame motions are small)."""
+    rotvec = cv2.Rodrigues(np.ascontiguousarray(delta[:3, :3]))[0]
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(rotvec * k)[0]
+    out[:3, 3] = delta[:3, 3] * k
+    return out
 
 
 def rotation_angle(r: np.ndarray) -> float:
@@ -196,6 +207,7 @@ class TrackingFrontEnd:
     keyframes the map tracked against may lack before an "exact" frame waits (-1: no limit)."""
 
     odometry_reference_motion = 0.05  # metres; see _new_odometry_reference
+    max_velocity_gap = 30.0  # frame gaps beyond this: the velocity prior is not extrapolated
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
                  map_wait_timeout: float = math.inf, max_keyframes_ahead: int = 0):
@@ -235,6 +247,8 @@ class TrackingFrontEnd:
         self.map_disagreements = 0  # live frames whose map pose the odometry overruled
         self.last_result: TrackResult | None = None  # the map tracker's, of the newest frame it tracked
         self.map_failed_version: int | None = None  # live: the map version that last failed to place a frame
+        self._stamp_prev: int | None = None  # stamp (ns) of the tracker's last pose
+        self._gap: int | None = None  # ns between the tracker's last two poses (its velocity's time base)
         self.deferred: deque[DeferredKeyframe] = deque(maxlen=cfg.live.max_deferred_keyframes)
         self.deferred_dropped = 0  # deferred keyframes pushed out by newer ones
 
@@ -354,16 +368,24 @@ class TrackingFrontEnd:
             pose, state = np.asarray(gt_pose, np.float64), TrackingState.TRACKING
             self.tracker.set_pose(pose)
         elif not self.have_map:
+            self._scale_velocity(stamp_ns)
             pose, state, residual = self._odometry(depth, index)
-        elif self.live and self.map_failed_version == self.tracker.map_version:
+        elif self.live and self.map_failed_version == self.tracker.map_version and self._scale_velocity(stamp_ns):
             # this map version could not place the last frame: frame to frame until a newer one
             pose, state, residual = self._odometry(depth, index)
             if state is TrackingState.LOST:  # the odometry lost it too: the map may still find it
                 pose, state, residual = self._track(color, depth, conf, index)
         else:
+            self._scale_velocity(stamp_ns)
             pose, state, residual = self._track(color, depth, conf, index)
         result = self.last_result if state in (TrackingState.TRACKING, TrackingState.RELOCALISED) else None
         tracked = state is not TrackingState.LOST
+        if tracked:
+            if self._stamp_prev is not None and stamp_ns > self._stamp_prev:
+                self._gap = stamp_ns - self._stamp_prev
+            self._stamp_prev = int(stamp_ns)
+        else:
+            self._gap = None  # the tracker dropped its velocity
         decision = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
         keyframe = decision is KeyframeDecision.KEYFRAME
         fusion_view = False
@@ -446,6 +468,21 @@ class TrackingFrontEnd:
             return False
         rel = np.linalg.inv(a) @ b
         return bool(np.linalg.norm(rel[:3, 3]) > limit or rotation_angle(rel[:3, :3]) > 0.5 * limit)
+
+    def _scale_velocity(self, stamp_ns: int) -> bool:
+        """Scale the tracker's constant-velocity prior to the time since the last tracked frame
+        (frames skipped, dropped or thinned in between make the camera move several frames'
+        worth): its velocity is per frame gap of the last tracked pair. Always True (usable in
+        a condition chain)."""
+        t = self.tracker
+        if t.prev is None or t.prev2 is None or self._gap is None or self._stamp_prev is None:
+            return True
+        k = (stamp_ns - self._stamp_prev) / self._gap
+        if 0.0 < k <= self.max_velocity_gap and abs(k - 1.0) > 0.05:
+            delta = t.prev @ np.linalg.inv(t.prev2)  # world-frame motion over the last gap
+            t.prev2 = np.linalg.inv(motion_power(delta, k)) @ t.prev
+            self._gap = stamp_ns - self._stamp_prev
+        return True
 
     def _new_odometry_reference(self, pose: np.ndarray) -> bool:
         """Whether a tracked frame at ``pose`` replaces the odometry's reference frame: once the
