@@ -13,10 +13,11 @@ live runner and the ROS mapping node all drive it.
 - "live" schedule: keyframes queue until their semantics arrive (:meth:`add_semantics`, at
   most ``live.semantic_wait`` s), and :meth:`step` does the next slice of work: it adds the
   ready keyframes' rays (the first gets only ``live.first_map_iterations`` so tracking has a
-  map within about a second), then ``live.iterations_per_version`` iterations, whose batches
-  draw a quarter of their rays from the newest keyframe (the map is new there), until
-  ``live.idle_iterations`` passed without a keyframe. :meth:`finish` completes the pending
-  work when the input ends.
+  map within seconds), then ``live.iterations_per_version`` iterations of the map (the
+  keyframe poses stay as tracked), whose batches draw a quarter of their rays from the newest
+  keyframe (the map is new there), until ``live.idle_iterations`` passed without a keyframe.
+  :meth:`finish` completes the pending work when the input ends, the keyframe poses refined
+  with the map.
 """
 
 from __future__ import annotations
@@ -295,7 +296,10 @@ class MappingBackEnd:
                 report.dropped.append(drop)
         if self.has_map and self.iterations_since_keyframe < lc.idle_iterations:
             n = min(lc.iterations_per_version, lc.idle_iterations - self.iterations_since_keyframe)
-            self.mapper.optimize(n)
+            # the keyframe poses stay as tracked meanwhile: a fresh pose optimiser per short chunk
+            # moves every pose by about its learning rate per chunk whatever the gradient (a
+            # random walk over hundreds of chunks); finish() refines them in one run
+            self.mapper.optimize(n, optimize_poses=False)
             self.iterations_since_keyframe += n
             report.iterations = n
         return report

@@ -378,6 +378,9 @@ class LiveConfig(Validated):
     # trusted, the odometry pose is taken; 0 = off (the default: the odometry's reference
     # drifts, so once it has overruled the map it would keep doing so)
     map_check: float = 0.0
+    # metres: the map tracks a frame only within this of a keyframe it holds (looking within
+    # 45 degrees of it); farther, frames go frame to frame until the map has grown; 0 = always
+    map_reach: float = 0.4
 
     def validate(self, where: str = "live") -> None:
         _check_fields(self, where, {
@@ -386,7 +389,7 @@ class LiveConfig(Validated):
             "input_end": POSITIVE, "fusion_stride": COUNT, "first_map_iterations": COUNT,
             "iterations_per_version": COUNT, "idle_iterations": NON_NEGATIVE, "finish_iterations": NON_NEGATIVE,
             "semantic_wait": NON_NEGATIVE, "odometry_points": Bound(16), "odometry_iterations": COUNT,
-            "map_check": NON_NEGATIVE})
+            "map_check": NON_NEGATIVE, "map_reach": NON_NEGATIVE})
 
 
 @dataclass

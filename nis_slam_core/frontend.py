@@ -370,8 +370,10 @@ class TrackingFrontEnd:
         elif not self.have_map:
             self._scale_velocity(stamp_ns)
             pose, state, residual = self._odometry(depth, index)
-        elif self.live and self.map_failed_version == self.tracker.map_version and self._scale_velocity(stamp_ns):
-            # this map version could not place the last frame: frame to frame until a newer one
+        elif self.live and self._scale_velocity(stamp_ns) and (
+                self.map_failed_version == self.tracker.map_version or not self._near_map(self.tracker.initial_guess())):
+            # this map version could not place the last frame, or the camera is beyond what the
+            # map holds (its keyframes): frame to frame until a newer map or a nearer view
             pose, state, residual = self._odometry(depth, index)
             if state is TrackingState.LOST:  # the odometry lost it too: the map may still find it
                 pose, state, residual = self._track(color, depth, conf, index)
@@ -468,6 +470,19 @@ class TrackingFrontEnd:
             return False
         rel = np.linalg.inv(a) @ b
         return bool(np.linalg.norm(rel[:3, 3]) > limit or rotation_angle(rel[:3, :3]) > 0.5 * limit)
+
+    def _near_map(self, pose: np.ndarray) -> bool:
+        """Whether a camera at ``pose`` [4,4] sees what the map holds: within
+        ``live.map_reach`` metres of a keyframe the map holds, looking within 45 degrees of
+        its direction. Tracking against a map far from every keyframe fits the few points
+        inside it and slides."""
+        reach = self.cfg.live.map_reach
+        mapped = [self.known_keyframes[k] for k in self.known_keyframes if k not in self.unmapped]
+        for kf in mapped or self.path.keyframes.values():
+            if (np.linalg.norm(kf[:3, 3] - pose[:3, 3]) <= reach
+                    and float(kf[:3, 2] @ pose[:3, 2]) >= math.cos(math.radians(45.0))):
+                return True
+        return reach <= 0
 
     def _scale_velocity(self, stamp_ns: int) -> bool:
         """Scale the tracker's constant-velocity prior to the time since the last tracked frame
