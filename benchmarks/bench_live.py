@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_live.py [--sequences synthetic,fr2desk,7scenes] [--frames 300]
                                               [--seed 11] [--rate 1.0] [--params launch_scripts/params.yaml]
-                                              [--out out/bench_live] [--no-reference] [--no-cli]
+                                              [--out out/bench_live] [--reference SEQS] [--no-cli]
                                               [--set SECTION.KEY=VALUE ...]
 
 Per sequence, the bag (640x480 as recorded, depth 16UC1 mm as drivers send it) is played at
@@ -265,7 +265,8 @@ def main() -> int:
     ap.add_argument("--params", type=Path, default=ROOT / "launch_scripts" / "params.yaml")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
-    ap.add_argument("--no-reference", action="store_true", help="skip the exact-schedule nis-slam run")
+    ap.add_argument("--reference", default="synthetic,fr2desk,7scenes",
+                    help="sequences that also get the exact-schedule nis-slam run ('' = none)")
     ap.add_argument("--no-cli", action="store_true", help="skip nis-slam run --live on the synthetic scene")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a slam.* parameter of every node (a lab result), e.g. live.map_check=0")
@@ -287,7 +288,7 @@ def main() -> int:
         live = run_nodes(args, bag, params, out / "run", seq)
         slam = config_from_params_file(params, "tracking_node")[1]
         exact = live_cli = None
-        if not args.no_reference:
+        if name in args.reference.split(","):
             slam.schedule = "exact"
             save_config(slam, out / "exact_config.yaml")
             exact = run_cli(args, folder, out / "exact_config.yaml", out / "exact", False, seq)
