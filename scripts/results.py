@@ -293,7 +293,52 @@ def nodes_headline(f: dict) -> str:
             f"{fmt(f.get('ate_ratio'))}); image-to-pose latency median {fmt(f.get('latency_ms_median'), 0)} ms")
 
 
+def live_headline(f: dict) -> str:
+    parts = []
+    for name, r in (f.get("sequences") or {}).items():
+        n = r.get("nodes") or {}
+        parts.append(f"{name}: {pct(n.get('pose_fraction'))} % of frames posed, latency p50/p95 "
+                     f"{fmt(n.get('latency_p50_ms'), 0)}/{fmt(n.get('latency_p95_ms'), 0)} ms, ATE as published "
+                     f"{fmt(n.get('ate_published_cm'))} cm (exact {fmt((r.get('exact') or {}).get('ate_saved_cm'))})")
+    return "; ".join(parts)
+
+
+def live_detail(f: dict) -> tuple[list[str], list[list[str]]]:
+    header = ["sequence", "frames", "posed %", "latency p50 / p95 ms", "ATE published cm", "ATE saved cm",
+              "ATE exact cm", "final map s", "mesh Acc / Comp cm (exact)", "CPU % trk / map / seg",
+              "peak RSS MiB trk / map", "targets missed"]
+    rows = []
+    for name, r in (f.get("sequences") or {}).items():
+        n, e = r.get("nodes") or {}, r.get("exact") or {}
+        m, me, p = n.get("mesh") or {}, e.get("mesh") or {}, n.get("processes") or {}
+        cpu = " / ".join(fmt((p.get(k) or {}).get("cpu_percent"), 0) for k in ("tracking_node", "mapping_node",
+                                                                             "segmentation_node"))
+        rss = " / ".join(fmt((p.get(k) or {}).get("rss_mib"), 0) for k in ("tracking_node", "mapping_node"))
+        mesh = (f"{fmt(m.get('accuracy_cm'))} / {fmt(m.get('completion_cm'))}"
+                + (f" ({fmt(me.get('accuracy_cm'))} / {fmt(me.get('completion_cm'))})" if me else "")) if m else "-"
+        missed = ", ".join(k for k, ok in (r.get("checks") or {}).items() if not ok) or "none"
+        rows.append([name, fmt(r.get("frames")), pct(n.get("pose_fraction")),
+                     f"{fmt(n.get('latency_p50_ms'), 0)} / {fmt(n.get('latency_p95_ms'), 0)}",
+                     fmt(n.get("ate_published_cm"), 3), fmt(n.get("ate_saved_cm"), 3), fmt(e.get("ate_saved_cm"), 3),
+                     fmt(n.get("final_map_s"), 1), mesh, cpu, rss, missed])
+    cli = next((r.get("cli_live") for r in (f.get("sequences") or {}).values() if r.get("cli_live")), None)
+    if cli:
+        rows.append(["synthetic, nis-slam run --live (one process)", "", pct(cli.get("pose_fraction")),
+                     f"{fmt(cli.get('latency_p50_ms'), 0)} / {fmt(cli.get('latency_p95_ms'), 0)}",
+                     fmt(cli.get("ate_published_cm"), 3), fmt(cli.get("ate_saved_cm"), 3), "", fmt(cli.get("final_map_s"), 1),
+                     f"{fmt((cli.get('mesh') or {}).get('accuracy_cm'))} / {fmt((cli.get('mesh') or {}).get('completion_cm'))}",
+                     "", "", ""])
+    return header, rows
+
+
 VIEWS: dict[str, View] = {
+    "live": View(
+        "bench_live.py",
+        "Live operation: each sequence's bag played at 1x (30 Hz, 640x480) into the three nodes with "
+        "`launch_scripts/params.yaml` (live schedule), probed from a separate process: frames that got a pose, "
+        "image-to-pose latency, ATE of the poses as published, seconds from the last image to the saved map, "
+        "per-node CPU and peak RSS; next to `nis-slam run` on the exact schedule with the same core config.",
+        live_headline, detail=live_detail),
     "encoding": View(
         "bench_encoding.py",
         "Encoding forward + backward (gradients to the table and the positions) on random points in a 4 m cube: "
