@@ -24,13 +24,12 @@ then
 
 The bag carries the scene's depth as 32FC1 metres by default, so both runs see the same input
 (``--depth-encoding 16UC1``: millimetres, as most drivers send it; the scene's PNGs hold 0.2 mm
-steps, and at slam seed 0 the mm bag alone took the nodes from 0.32 to 0.43 cm against 0.36 cm
-offline).
+steps, so millimetres alone cost the nodes accuracy the offline run does not lose).
 
 Steps 1-3 run once per ``--slam-seeds`` seed (``slam.seed`` in the params; default 0,1,2): the
 two runs part by small numerical differences (float32 message round trips, thread timing)
-and from then on sample other rays and pixels, which moves the ATE as much as the seed does
-(offline 0.36 / 0.30 / 0.27 cm at seeds 0 / 1 / 2 on 120 frames), so one pair says little.
+and from then on sample other rays and pixels, which moves the ATE as much as the seed does,
+so one pair says little.
 ``ate_within_10pct``: the nodes' mean ATE over the seeds is at most 1.1 times the offline
 mean. Latency, CPU, memory and meshes are the first seed's runs.
 

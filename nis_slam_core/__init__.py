@@ -9,9 +9,8 @@ import os
 
 # OpenMP threads (PyTorch's runtime and the one the encoding kernels link) spin-wait for work
 # by default. Where other processes compete for the cores (the three nodes on one 2-core robot,
-# a shared machine) spinning threads starve the working ones: on this project's loaded 2-core
-# box SDF tracking took 2.3 s instead of 60 ms per frame; on an idle machine it makes no
-# difference. OpenMP reads this when it loads, so it takes effect where nis_slam_core is
+# a shared machine) spinning threads starve the working ones by orders of magnitude; on an
+# idle machine it makes no difference. OpenMP reads this when it loads, so it takes effect where nis_slam_core is
 # imported before torch (the CLI, the nodes); a value the user set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 

@@ -240,7 +240,7 @@ def open_input(args) -> RGBDSequence:
     :func:`~.datasets.base.read_camera_file`) or ``--default-intrinsics``. Distorted TUM
     (Freiburg 1 / 2) images are undistorted with the published coefficients unless
     ``--no-undistort``, as the tracking node does with a distorted CameraInfo: the core's
-    camera is a pinhole (TUM fr2/desk ATE 0.85 -> 0.75 cm, benchmarks/bench_tracking.py)."""
+    camera is a pinhole (the Freiburg lenses' distortion otherwise costs accuracy)."""
     intr = _floats(args.intrinsics, 4, "--intrinsics") if args.intrinsics else None
     if intr is not None and args.default_intrinsics:
         raise ValueError("--intrinsics and --default-intrinsics exclude each other")

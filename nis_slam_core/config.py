@@ -118,25 +118,17 @@ class RenderConfig(Validated):
     # out to one truncation (0.05) reach where single-ray targets overstate the distance most
     # (another surface near the ray, oblique incidence) and leave the zero level behind
     # observed surfaces; half of them within +- surface_inner_range keeps the band covered
-    # and the level in place. Mean SDF at observed points of tests/core/test_sdf_bias.py's box:
-    # +2.6 mm (0.05 alone), +0.5 mm (0.02 alone), +1.0 mm (0.05 with inner 0.015; BA drift
-    # 0.9 vs 1.4 mm). ATE cm (bench_tracking.py, small budget; 0.05 alone -> 0.02 alone ->
-    # 0.05 with inner 0.015): synthetic room 0.29 -> 0.40 -> 0.20, TUM fr2/desk (3 seeds)
-    # 0.94 -> 0.84 -> 0.87, ICL-NUIM 0.15 -> 0.31 -> 0.17.
+    # and the level in place (tests/core/test_sdf_bias.py, benchmarks/bench_sdf_bias.py).
     surface_range: float = 0.05
     surface_inner_range: float = 0.015  # metres; > 0: half of the M_f samples from +- this (sample_depths)
     near: float = 0.1  # metres
     far: float = 5.0  # metres; also the largest depth used
     delta: float = 0.005  # metres: width of the Gaussian bell weight exp(-sdf^2 / delta^2)
     # Mapping rays: M_c and where their stratified samples end for a ray with a measured depth:
-    # "far" (the paper's [near, far]) or "depth" ([near, depth + surface_range]). With 32 over
-    # [near, far] a fitted map gives weight (> 1e-4) to 6.6 of the 43 samples per ray, 0.01 of
-    # them outside the depth-guided band, and 12.6 lie behind the band, where no loss term
-    # reaches (bench_mapping_step.py, 640x480, far 5). 16 up to the depth keep the density in
-    # front of a surface 2.5 m away and drop those: 27 samples instead of 43, and mesh Acc /
-    # Comp / ratio 1.139 / 1.204 cm / 99.10 % vs 1.117 / 1.188 / 99.03 (fused kernels) and
-    # 1.179 / 1.213 / 99.01 (reference path) with 32 over [near, far] (bench_mapping.py, 100
-    # frames 320x240, 20 iterations, 100 first, far 8).
+    # "far" (the paper's [near, far]) or "depth" ([near, depth + surface_range]). Samples
+    # behind the depth-guided band carry no weight and no loss reaches them, so ending the
+    # stratified ones at the measured depth keeps the density where it counts with fewer
+    # samples per ray, at the same mesh quality (benchmarks/bench_mapping_step.py counts them).
     mapping_n_uniform: int = 16
     mapping_uniform_span: Literal["far", "depth"] = "depth"
 
@@ -172,12 +164,9 @@ class LossConfig(Validated):
     # multiplies it by k = |n . (x, y, 1)| (n the depth map's surface normal at the pixel),
     # the distance to the surface's tangent plane. The projective distance is an upper bound
     # of the true one (1 / cos too long at oblique incidence, and blind to other surfaces
-    # near the ray), which leaves the zero level slightly behind observed surfaces: +2.6 vs
-    # +1.2 mm mean SDF at observed points in tests/core/test_sdf_bias.py's box (+0.5 vs
-    # +0.1 mm with render.surface_range 0.02), 22% less mean |SDF| on a synthetic room
-    # (benchmarks/bench_sdf_bias.py). It did not turn into better tracking or meshes there
-    # (surface_range 0.05, pose_lr 1e-4: ATE 0.28 vs 0.33 cm synthetic, 0.92 vs 0.96 cm TUM
-    # fr2/desk; mesh accuracy 1.09 vs 1.11 cm), so the paper's stays the default.
+    # near the ray), which leaves the zero level slightly behind observed surfaces; "normal"
+    # removes most of that bias (benchmarks/bench_sdf_bias.py) but did not give better
+    # tracking or meshes, so the paper's stays the default.
     sdf_distance: Literal["projective", "normal"] = "projective"
     sdf_min_scale: float = 0.2  # "normal": lower clamp of k (grazing rays, noisy normals)
 
@@ -213,9 +202,8 @@ class MappingConfig(Validated):
     optimize_poses: bool = True
     # Adam learning rate of the keyframe pose corrections (the paper gives none). Each mapping
     # step starts a fresh pose optimiser, whose first steps move every pose by about this much
-    # per iteration whatever the gradient; at 1e-3 (rad, m) BA walked GT keyframe poses of the
-    # synthetic room 7 mm / 0.3 deg off in 30 steps (benchmarks/bench_sdf_bias.py
-    # --optimize-poses), a misregistered map whose SDF at observed points grows with depth.
+    # per iteration whatever the gradient; larger rates walk correct keyframe poses off
+    # (benchmarks/bench_sdf_bias.py --optimize-poses): a misregistered map.
     pose_lr: float = 1e-4
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
@@ -250,28 +238,21 @@ class TrackingConfig(Validated):
     delta_min: float = 0.005  # metres, end of the sine schedule
     confidence_sampling: bool = True  # False: uniform pixel sampling (ablation)
     progressive_delta: bool = True  # False: fixed delta (ablation)
-    # "sdf": depth pixels aligned to the surface per frame. 8192 gains little on Kinect depth
-    # for 4x the time. ATE cm 2048 -> 8192 (bench_tracking.py --set threads=1, small mapping
-    # budget, distorted TUM images): TUM fr2/desk 0.85 -> 0.82, fr1/desk 0.28 -> 0.26,
-    # 7-Scenes 0.79 -> 0.72 (Open3D 0.86 / 0.31 / 4.17); 27-33 -> 113-139 ms per frame.
+    # "sdf": depth pixels aligned to the surface per frame; four times as many gain little on
+    # Kinect depth for four times the time (benchmarks/bench_tracking.py).
     sdf_points: int = 2048
     sdf_iterations: int = 8  # "sdf": Levenberg-Marquardt steps (one SDF forward + backward each)
     sdf_huber: float = 0.01  # metres: Huber threshold on the point-to-surface distance
     # "sdf" modes: after those steps, final_iterations more on a fresh, denser draw of
     # final_points points: near the optimum one Gauss-Newton step on more points averages depth
     # quantisation at a fraction of the cost of aligning them all from the start. It pays on
-    # clean depth, not on Kinect noise, so it is off here and on in configs/replica.yaml. ATE cm
-    # / ms per frame off -> 4096 -> 8192 (bench_tracking.py --set threads=1, one loaded core):
-    # ICL-NUIM 0.033 / 17.5 -> 0.023 / 30.6 -> 0.013 / 50.9 (Open3D 0.030); TUM fr2/desk 0.75 /
-    # 41.7 -> 0.77 / 50.6 -> 0.72 / 58.8 (Open3D 0.83); fr1/desk 0.25 -> 0.30 (4096) -> 0.27.
+    # clean depth, not on Kinect noise, so it is off here and on in configs/replica.yaml.
     final_points: int = 8192
     final_iterations: int = 0
     refine_iterations: int = 5  # "sdf+render": rendering-based Adam steps after the SDF stage
     # SDF modes: weight of point-to-plane residuals against the last well-tracked frame's depth
     # (projective association, pairs within icp_max_distance metres) relative to the SDF
-    # residuals; 0 = off (the map alone, as the paper). ATE cm at 0 -> 1 (bench_tracking.py,
-    # small budget, 2048 points, one run each): TUM fr2/desk 0.91 -> 0.96, fr1/desk 0.35 ->
-    # 0.29, 7-Scenes 0.71 -> 0.72, ICL-NUIM 0.17 -> 0.11: no consistent gain, so off.
+    # residuals; 0 = off (the map alone, as the paper): it gave no consistent gain.
     icp_weight: float = 0.0
     icp_max_distance: float = 0.05
     # Re-localisation when a frame cannot be tracked from the prediction nor the last good pose,
@@ -289,11 +270,9 @@ class TrackingConfig(Validated):
     # of up to photometric_points textured pixels (gradient >= photometric_min_gradient per
     # pixel after a Gaussian blur of photometric_blur pixels) against the last well-tracked
     # frame's image, relative to the SDF residuals (metres, weighted 1/depth^2); 0 = off.
-    # Off by default: at 0.05 (bench_tracking.py, small mapping budget, loaded 2-core box) the
-    # tuning seed's stress scenes gained (wall 54.8 -> 0.37 cm ATE over 120 frames, corridor
-    # 0.24, untextured corridor 9.2 -> 8.0 over 30) but the held-out seed lost: wall 19.4 ->
-    # 56.0 cm, wall above floor 20.3 -> 21.3, furnished room 0.22 -> 0.36 (60-90 frames):
-    # the first tracked frame has no reference, and the map's bias along the wall then wins.
+    # Off by default: it helped the tuning seed's stress scenes but not the held-out seed's
+    # (the first tracked frame has no reference image, and the map's bias along a wall then
+    # wins; benchmarks/bench_tracking.py has the stress scenes).
     photometric_weight: float = 0.0
     photometric_points: int = 2048
     photometric_huber: float = 0.03
@@ -302,19 +281,14 @@ class TrackingConfig(Validated):
     # SDF modes: a direction of the final normal equations is weak (TrackResult.degenerate)
     # when its marginal information per depth point (camera-centred translation or rotation,
     # the SDF term's units: a point at 1 m depth facing it adds 1; see degeneracy.py) is
-    # below this. Translation, per point, median over 30-frame runs (synthetic config, small
-    # mapping budget), depth terms alone -> with photometric_weight 0.05: one wall 0.001 ->
-    # 0.017, wall above floor 0.002 -> 0.09, corridor 0.008 -> 0.039, untextured corridor
-    # 0.008 -> 0.008, furnished room 0.005 -> 0.023. Depth alone cannot tell a corridor from
-    # a room (its map edge at the depth limit pins the walk a little), so 0.003 flags the
-    # wall views only; with the photometric term on, 0.012 also flags the untextured corridor.
+    # below this. Depth alone cannot tell a corridor from a furnished room, so the default
+    # flags views of a single wall; with the photometric term on, about four times this also
+    # flags an untextured corridor.
     degenerate_information: float = 0.003
     # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops
     # on 2048 points are too small for a second thread: waking it (passive OpenMP waits, see
-    # nis_slam_core/__init__.py) costs more than it saves. bench_tracking.py --modes sdf (code
-    # at 54ab0e1, mapping on two threads, two runs), tracking ms per frame on two threads ->
-    # one: synthetic 40.0 -> 24.3, fr2/desk 71.8 -> 35.8, fr1/desk 88.8 -> 36.3, 7-Scenes
-    # 67.4 -> 40.5, ICL-NUIM 69.9 -> 52.4. The rendering modes' larger batches may gain from 0.
+    # nis_slam_core/__init__.py) costs more than it saves. The rendering modes' larger
+    # batches may gain from 0.
     threads: int = 1
 
     def validate(self, where: str = "tracking") -> None:

@@ -211,7 +211,7 @@ class Mapper:
             self._bounds = np.stack([centre - half, centre + half])
         self.model = ImplicitMap(self.cfg, self._bounds, self.n_classes).to(self.device)
         o = self.cfg.optim
-        # fused: one pass over the ~2M map parameters instead of one per Adam op (4x faster on CPU)
+        # fused: one pass over the ~2M map parameters instead of one per Adam op
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps,
                                           fused=True)
 
@@ -258,7 +258,7 @@ class Mapper:
         """Rays from the whole database plus a quarter from the newest keyframe's full image;
         the first keyframe's batches come all from its full image (Co-SLAM's first-frame
         initialisation: the database holds only ``rays_per_keyframe`` of its pixels, and a map
-        fitted to those alone sat ~1 cm behind the surface everywhere else)."""
+        fitted to those alone sits behind the surface everywhere else)."""
         db = self.db.tensors()
         n_new = n_rays // 4 if len(self.frame_indices) > 1 else n_rays
         idx = torch.randint(len(db["u"]), (n_rays - n_new,), generator=self.gen)

@@ -366,8 +366,7 @@ def _wait_for_subscribers(pubs: dict, count: int, timeout: float,
 
 def _stamp_groups(messages, limit: int = 64):
     """Consecutive (connection, stamp, data) items with equal stamps, at most ``limit`` per
-    group. Reading a whole group before its publish time keeps the bag reads (~1-2 ms per
-    image) out of the schedule of messages that share a stamp (colour, depth, camera info)."""
+    group. Reading a whole group before its publish time keeps the bag reads out of the schedule of messages that share a stamp (colour, depth, camera info)."""
     group: list = []
     for item in messages:
         if group and (item[1] != group[0][1] or len(group) >= limit):

@@ -496,8 +496,8 @@ def semantic_mesh_to_marker_cdr(mesh: SemanticMesh, color_by: str = "semantic",
                                 ns: str = "nis_slam_mesh", marker_id: int = 0) -> bytes:
     """The Marker of :func:`semantic_mesh_to_marker` as serialized CDR bytes, for
     ``Publisher.publish(bytes)`` on a Marker publisher: the corner arrays are written with
-    numpy into rclpy's own serialization of the point-less marker (~100x faster for a mesh of
-    100k triangles). Byte-compatible with rclpy's serialization of the object form."""
+    numpy into rclpy's own serialization of the point-less marker (building one Point message
+    per corner is far too slow for a large mesh). Byte-compatible with rclpy's serialization of the object form."""
     from rclpy.serialization import serialize_message
 
     xyz, rgba = _marker_corners(mesh, color_by)

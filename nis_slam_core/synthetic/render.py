@@ -1,8 +1,7 @@
 """Ray-cast rendering of a synthetic :class:`~nis_slam_core.synthetic.layout.Scene`.
 
-Rays are cast with Embree (``embreex``; ~0.1 s for 640x480 rays on one core here, about as
-fast as Open3D's RaycastingScene and 3x faster than trimesh's wrapper around the same
-library). Camera-frame ray directions have z = 1, so the hit distance *is* the depth along
+Rays are cast with Embree (``embreex``: as fast as Open3D's RaycastingScene, and faster than
+trimesh's wrapper around the same library). Camera-frame ray directions have z = 1, so the hit distance *is* the depth along
 the optical axis. Colour = texture albedo (world-fixed, mip-mapped) x view-independent
 Lambertian shading from the scene's point lights plus ambient light, so a surface point has
 the same colour in every view.
