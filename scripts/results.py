@@ -567,11 +567,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results-dir", type=Path, default=ROOT / "results")
     p.add_argument("--page", type=Path, default=ROOT / "docs" / "results.md")
     p.add_argument("--readme", type=Path, action="append",
-                   help="files with a results block (default: README.md and docs/README.draft.md)")
+                   help="files with a results block (default: README.md)")
     p.add_argument("--link", default="docs/results.md",
                    help="the results page as the blocks link it (default: from the repository root, as README.md does)")
     a = p.parse_args(argv)
-    readmes = a.readme or [ROOT / "README.md", ROOT / "docs" / "README.draft.md"]
+    readmes = a.readme or [ROOT / "README.md"]
     try:
         records = load_records(a.results_dir)
     except ResultsError as exc:
