@@ -100,8 +100,7 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
         assert {t["stamp"] for t in e["transforms"]} == {e["transforms"][0]["stamp"]}
         chain = links[(MAP, ODOM)] @ links[(ODOM, BASE)] @ T_base_camera
         np.testing.assert_allclose(chain, poses[e["transforms"][0]["stamp"]], atol=1e-6)
-    # odometry: the base in the map, with the fallback covariance until the tracker reports
-    # its information matrix
+    # odometry: the base in the map, its covariance from the tracker's information matrix
     odometry = sorted((e for e in got if e["type"] == "odometry"), key=lambda e: e["stamp"])
     assert [e["stamp"] for e in odometry] == stamps
     assert {(e["frame_id"], e["child"]) for e in odometry} == {(MAP, BASE)}
@@ -110,7 +109,11 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
         cov = np.array(e["covariance"]).reshape(6, 6)
         assert np.all(np.isfinite(cov)) and np.allclose(cov, cov.T)
         assert np.linalg.eigvalsh(cov).min() >= -1e-12 and np.linalg.eigvalsh(cov).max() <= MAX_VARIANCE + 1e-9
-    assert all(np.allclose(np.array(e["covariance"]).reshape(6, 6), MAX_VARIANCE * np.eye(6)) for e in odometry)
+    # the first frame has no fit (the capped fallback); frames tracked against the map carry the
+    # tracker's information matrix: constrained directions get far less than the cap
+    covs = [np.array(e["covariance"]).reshape(6, 6) for e in odometry]
+    assert np.allclose(covs[0], MAX_VARIANCE * np.eye(6))
+    assert any(np.linalg.eigvalsh(c).min() < 1e-3 * MAX_VARIANCE for c in covs[1:])
     assert status["tracking_state"] == "tracking" and status["tf_mode"] == "base", status
     # the mapping node's planner map and cloud, in the map frame
     grid = [e for e in got if e["type"] == "occupancy"][-1]
