@@ -255,7 +255,7 @@ def open_input(args) -> RGBDSequence:
 def _run_live(args, seq, cfg: SlamConfig, n_classes: int, segmenter, bounds, n: int):
     """The live schedule on the first ``n`` frames, replayed at ``args.rate`` x their
     recorded pace (frames decoded into memory first, as a camera driver would deliver them):
-    (LiveSlam, the sequence's timestamps of its trajectory, unreadable frames, interrupted)."""
+    (LiveSlam, unreadable frames, interrupted)."""
     from tqdm import tqdm
 
     frames, unreadable = [], []
@@ -286,8 +286,7 @@ def _run_live(args, seq, cfg: SlamConfig, n_classes: int, segmenter, bounds, n: 
     t0 = time.perf_counter()
     slam.finish()
     slam.stats.finish_s = time.perf_counter() - t0
-    ids, _ = slam.trajectory()
-    return slam, [float(seq.timestamps[i]) for i in ids], unreadable, interrupted
+    return slam, unreadable, interrupted
 
 
 def _live_metrics(slam: LiveSlam, seq, n: int, out: Path) -> dict:
@@ -355,7 +354,6 @@ def cmd_run(args) -> int:
     n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
     sem_eval = _semantic_evaluation(args, seq, classes, n)
     viewer = _run_viewer(args, cam, bounds, seq.poses_gt[0] if len(seq) else None)  # --viewer
-    stamps: list[float] = []
     unreadable: list[int] = []
     stopped: str | None = None
     t0 = time.perf_counter()
@@ -365,7 +363,7 @@ def cmd_run(args) -> int:
     previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     if args.live:
         torch.set_num_threads(1)  # tracking and mapping threads: one core each
-        slam, stamps, unreadable, interrupted = _run_live(args, seq, cfg, n_classes, segmenter, bounds, n)
+        slam, unreadable, interrupted = _run_live(args, seq, cfg, n_classes, segmenter, bounds, n)
         if sem_eval is not None:
             for i in filter(sem_eval.wants, range(n)):
                 if i in unreadable:
@@ -395,16 +393,13 @@ def cmd_run(args) -> int:
             res = slam.process(i, frame.color, frame.depth, sem, frame.pose_gt)
             if viewer is not None:
                 viewer.frame(frame, res, slam)
-            if res is not None:
-                stamps.append(float(frame.timestamp))
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing what was computed so far")
     # the results are written whatever further Ctrl-Cs come meanwhile
     signal.signal(signal.SIGINT, lambda *_: log.warning("still writing the results; Ctrl-C is ignored until done"))
     try:
-        code = _write_results(args, out, seq, cfg, slam, segmenter, sem_eval, classes, n_classes, n, stamps,
-                              unreadable, stopped, interrupted, time.perf_counter() - t0)
+        code = _write_results(args, out, seq, cfg, slam, segmenter, sem_eval, classes, n_classes, n, unreadable, stopped, interrupted, time.perf_counter() - t0)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
     if viewer is not None and slam.mapper is not None and slam.mapper.model is not None:
@@ -413,14 +408,17 @@ def cmd_run(args) -> int:
 
 
 def _write_results(args, out: Path, seq, cfg: SlamConfig, slam: Slam | LiveSlam, segmenter, sem_eval, classes: list[str],
-                   n_classes: int, n: int, stamps: list[float], unreadable: list[int], stopped: str | None,
+                   n_classes: int, n: int, unreadable: list[int], stopped: str | None,
                    interrupted: bool, wall: float) -> int:
     """Write the run's outputs into ``out``, each atomically, metrics.json last; the exit code."""
     cam: Intrinsics = seq.intrinsics
     if slam.mapper is None or slam.mapper.model is None:
         log.error("no frame could be used (%d unreadable); nothing written but config.yaml", len(unreadable))
         return 1
-    _, poses = slam.trajectory()
+    # the stamps of the trajectory's own frames: an interrupt may come between a frame's pose
+    # and anything the loop does after it
+    ids, poses = slam.trajectory()
+    stamps = [float(seq.timestamps[i]) for i in ids]
     est = Trajectory(np.asarray(stamps), poses)
     with atomic_path(out / "trajectory.txt") as tmp:
         write_tum_trajectory(tmp, est)

@@ -55,6 +55,27 @@ def test_run_writes_every_output(scene, tmp_path, gt_poses):
         assert metrics["ate"]["ate_rmse_cm"] < 20.0  # a sanity bound for 8 iterations on 80x60 frames
 
 
+def test_run_live_replays_in_real_time(scene, tmp_path):
+    """--live: the sequence replayed at its recorded pace on the live schedule; the poses as
+    they were produced go to trajectory_live.txt, the refined ones to trajectory.txt, and
+    metrics.json accounts for every frame (posed, skipped, dropped)."""
+    room, cfg = scene
+    out = tmp_path / "out"
+    assert main(["run", str(room), "--out", str(out), "--config", str(cfg), "--live", "--rate", "0.5",
+                 "--labels-dir", str(room / "labels"), "--semantic-eval-frames", "0"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    live = metrics["live"]
+    assert metrics["schedule"] == "live" and live["offered"] == 12
+    assert live["with_pose"] + live["skipped"] + live["dropped"] == 12 and live["with_pose"] >= 4
+    assert live["keyframes"] >= 1 and live["latency_ms_p50"] is not None
+    published = read_tum_trajectory(out / "trajectory_live.txt")
+    refined = read_tum_trajectory(out / "trajectory.txt")
+    assert len(published) == len(refined) == live["with_pose"]
+    np.testing.assert_allclose(published.timestamps, refined.timestamps)
+    assert live["ate_as_published"]["ate_rmse_cm"] < 20.0 and (out / "mesh.ply").is_file()
+    assert main(["run", str(room), "--out", str(tmp_path / "o2"), "--live", "--gt-poses"]) == 2
+
+
 def test_eval_and_errors(scene, tmp_path, capsys):
     room, cfg = scene
     gt = room / "poses.txt"
