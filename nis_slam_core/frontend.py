@@ -367,19 +367,9 @@ class TrackingFrontEnd:
         elif gt_pose is not None:
             pose, state = np.asarray(gt_pose, np.float64), TrackingState.TRACKING
             self.tracker.set_pose(pose)
-        elif not self.have_map:
-            self._scale_velocity(stamp_ns)
-            pose, state, residual = self._odometry(depth, index)
-        elif self.live and self._scale_velocity(stamp_ns) and (
-                self.map_failed_version == self.tracker.map_version or not self._near_map(self.tracker.initial_guess())):
-            # this map version could not place the last frame, or the camera is beyond what the
-            # map holds (its keyframes): frame to frame until a newer map or a nearer view
-            pose, state, residual = self._odometry(depth, index)
-            if state is TrackingState.LOST:  # the odometry lost it too: the map may still find it
-                pose, state, residual = self._track(color, depth, conf, index)
         else:
             self._scale_velocity(stamp_ns)
-            pose, state, residual = self._track(color, depth, conf, index)
+            pose, state, residual = self._estimate(color, depth, conf, index)
         result = self.last_result if state in (TrackingState.TRACKING, TrackingState.RELOCALISED) else None
         tracked = state is not TrackingState.LOST
         if tracked:
@@ -431,6 +421,19 @@ class TrackingFrontEnd:
         self.last_kf, self.keyframe_sent = self._kf_undo
         self.unmapped.pop()
         self.policy.since_keyframe = self.cfg.mapping.keyframe_every
+
+    def _estimate(self, color, depth, conf, index: int) -> tuple[np.ndarray, TrackingState, float]:
+        """(pose, state, residual) of a frame after the first: against the map where it can
+        place the frame, else frame to frame (no map yet; live: a map version that could not
+        place the last frame, or a camera beyond the keyframes the map holds)."""
+        if not self.have_map:
+            return self._odometry(depth, index)
+        if self.live and (self.map_failed_version == self.tracker.map_version
+                          or not self._near_map(self.tracker.initial_guess())):
+            pose, state, residual = self._odometry(depth, index)
+            if state is not TrackingState.LOST:
+                return pose, state, residual  # else the map may still find it
+        return self._track(color, depth, conf, index)
 
     def _track(self, color, depth, conf, index: int) -> tuple[np.ndarray, TrackingState, float]:
         prediction = self.tracker.initial_guess()
@@ -484,20 +487,18 @@ class TrackingFrontEnd:
                 return True
         return reach <= 0
 
-    def _scale_velocity(self, stamp_ns: int) -> bool:
+    def _scale_velocity(self, stamp_ns: int) -> None:
         """Scale the tracker's constant-velocity prior to the time since the last tracked frame
         (frames skipped, dropped or thinned in between make the camera move several frames'
-        worth): its velocity is per frame gap of the last tracked pair. Always True (usable in
-        a condition chain)."""
+        worth): its velocity is per frame gap of the last tracked pair."""
         t = self.tracker
         if t.prev is None or t.prev2 is None or self._gap is None or self._stamp_prev is None:
-            return True
+            return
         k = (stamp_ns - self._stamp_prev) / self._gap
         if 0.0 < k <= self.max_velocity_gap and abs(k - 1.0) > 0.05:
             delta = t.prev @ np.linalg.inv(t.prev2)  # world-frame motion over the last gap
             t.prev2 = np.linalg.inv(motion_power(delta, k)) @ t.prev
             self._gap = stamp_ns - self._stamp_prev
-        return True
 
     def _new_odometry_reference(self, pose: np.ndarray) -> bool:
         """Whether a tracked frame at ``pose`` replaces the odometry's reference frame: once the
