@@ -9,12 +9,8 @@ pure part: status fields -> key/values and input counts.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import signal
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -79,43 +75,22 @@ def test_status_fields_to_key_values():
 
 def _probe(argv: list[str]) -> int:
     """Record /diagnostics as JSON lines until SIGINT or --timeout."""
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--events", required=True)
-    parser.add_argument("--timeout", type=float, required=True)
-    args = parser.parse_args(argv)
+    return helpers.run_probe(argv, "nis_slam_test_diag_probe", _subscribe)
 
-    from nis_slam_ros import dds
 
-    dds.apply_dds_environment()
-    import rclpy
+def _subscribe(node, emit, args) -> None:
+    """The probe's subscriptions; ``emit(kind, **fields)`` writes one event."""
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rclpy.signals import SignalHandlerOptions
-
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-    node = rclpy.create_node("nis_slam_test_diag_probe")
-    out = open(args.events, "a", buffering=1)
 
     def on_diagnostics(msg: DiagnosticArray) -> None:
         for s in msg.status:
-            out.write(json.dumps({"type": "diagnostics", "t": time.time(), "name": s.name,
-                                  "level": int.from_bytes(s.level, "little") if isinstance(s.level, bytes)
-                                  else int(s.level), "message": s.message, "hardware_id": s.hardware_id,
-                                  "values": {kv.key: kv.value for kv in s.values}}) + "\n")
+            emit("diagnostics", name=s.name, message=s.message, hardware_id=s.hardware_id,
+                 level=int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level),
+                 values={kv.key: kv.value for kv in s.values})
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics,
                              QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    deadline = time.monotonic() + args.timeout
-    try:
-        while not stop and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    finally:
-        out.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
 
 
 if __name__ == "__main__":

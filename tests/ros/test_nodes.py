@@ -690,21 +690,51 @@ def test_ros2_launch_file_builds_the_node_system(tmp_path):
 # --------------------------------------------------------------------------- probe process
 
 
-def _probe(argv: list[str]) -> int:
-    """Subscribe to the node system's outputs (poses, meshes, statuses) and the colour topic;
-    append each as one JSON line to --events until SIGINT or --timeout."""
+def run_probe(argv: list[str], node_name: str, subscribe) -> int:
+    """A probe process: ``subscribe(node, emit, args)`` creates its subscriptions on a node of
+    its own; every event ``emit(kind, **fields)`` is one JSON line (with its wall time) in
+    --events, until SIGINT or --timeout seconds. Arguments: --events, --timeout, --prefix."""
     parser = argparse.ArgumentParser()
-    parser.add_argument("--prefix", required=True)
+    parser.add_argument("--prefix", default="")
     parser.add_argument("--events", required=True)
     parser.add_argument("--timeout", type=float, required=True)
     args = parser.parse_args(argv)
-
     dds.apply_dds_environment()
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    stop = []
+    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+    node = rclpy.create_node(node_name)
+    out = open(args.events, "a", buffering=1)
+
+    def emit(kind: str, **fields) -> None:
+        out.write(json.dumps({"type": kind, "t": time.time()} | fields) + "\n")
+
+    deadline = time.monotonic() + args.timeout
+    try:
+        subscribe(node, emit, args)
+        while not stop and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    finally:
+        out.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _probe(argv: list[str]) -> int:
+    """Subscribe to the node system's outputs (poses, meshes, statuses) and the colour topic;
+    append each as one JSON line to --events until SIGINT or --timeout."""
+    return run_probe(argv, "nis_slam_test_probe", _subscribe)
+
+
+def _subscribe(node, emit, args) -> None:
+    """The probe's subscriptions; ``emit(kind, **fields)`` writes one event."""
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Path as PathMsg
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import Image
     from std_msgs.msg import String
     from visualization_msgs.msg import Marker
@@ -712,15 +742,6 @@ def _probe(argv: list[str]) -> int:
     from nis_slam_msgs.msg import SemanticMesh
     from nis_slam_ros import conversions as cv
     from nis_slam_ros.bag import COLOR_TOPIC
-
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-    node = rclpy.create_node("nis_slam_test_probe")
-    out = open(args.events, "a", buffering=1)
-
-    def emit(kind: str, **fields) -> None:
-        out.write(json.dumps({"type": kind, "t": time.time()} | fields) + "\n")
 
     def on_pose(msg: PoseStamped) -> None:
         emit("pose", stamp=cv.stamp_to_ns(msg.header.stamp), frame_id=msg.header.frame_id,
@@ -752,15 +773,6 @@ def _probe(argv: list[str]) -> int:
     node.create_subscription(Image, COLOR_TOPIC, lambda m: emit("color", stamp=cv.stamp_to_ns(m.header.stamp)),
                              QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
     emit("ready")
-    deadline = time.monotonic() + args.timeout
-    try:
-        while not stop and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    finally:
-        out.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
 
 
 if __name__ == "__main__":

@@ -15,11 +15,8 @@ in-plane translations unconstrained), the external odometry look-up of ``map_odo
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -181,20 +178,14 @@ def test_odom_transforms_interpolate_at_the_stamp():
 def _probe(argv: list[str]) -> int:
     """Record /tf, /tf_static, poses, odometry and statuses as JSON lines until SIGINT or
     --timeout."""
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--prefix", required=True)
-    parser.add_argument("--events", required=True)
-    parser.add_argument("--timeout", type=float, required=True)
-    args = parser.parse_args(argv)
+    return helpers.run_probe(argv, "nis_slam_test_tf_probe", _subscribe)
 
-    from nis_slam_ros import dds
 
-    dds.apply_dds_environment()
-    import rclpy
+def _subscribe(node, emit, args) -> None:
+    """The probe's subscriptions; ``emit(kind, **fields)`` writes one event."""
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid, Odometry
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import String
     from tf2_msgs.msg import TFMessage
@@ -202,15 +193,6 @@ def _probe(argv: list[str]) -> int:
     from nis_slam_ros import conversions as cv
     from nis_slam_ros.map_outputs import msg_to_occupancy, msg_to_semantic_cloud
     from nis_slam_ros.tf_publisher import transform_to_matrix
-
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-    node = rclpy.create_node("nis_slam_test_tf_probe")
-    out = open(args.events, "a", buffering=1)
-
-    def emit(kind: str, **fields) -> None:
-        out.write(json.dumps({"type": kind, "t": time.time()} | fields) + "\n")
 
     def on_tf(kind: str):
         def callback(msg: TFMessage) -> None:
@@ -251,15 +233,6 @@ def _probe(argv: list[str]) -> int:
     node.create_subscription(OccupancyGrid, f"{args.prefix}/occupancy", on_grid, latched)
     node.create_subscription(PointCloud2, f"{args.prefix}/semantic_cloud", on_cloud, latched)
     emit("ready")
-    deadline = time.monotonic() + args.timeout
-    try:
-        while not stop and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    finally:
-        out.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
 
 
 if __name__ == "__main__":
