@@ -26,13 +26,12 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
-import cv2
 import numpy as np
 
 from .config import SlamConfig
 from .datasets.base import sanitize_depth
 from .frame_odometry import FrameOdometry
-from .geometry import Intrinsics
+from .geometry import Intrinsics, so3_exp, so3_log
 from .mapping import FrameError
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
@@ -102,16 +101,15 @@ class TrackedFrame:
 def motion_power(delta: np.ndarray, k: float) -> np.ndarray:
     """A rigid motion delta [4,4] repeated ``k`` (any real) times: rotation angle x k about the
     same axis, translation x k (first order in the rotation: frame-to-frame motions are small)."""
-    rotvec = cv2.Rodrigues(np.ascontiguousarray(delta[:3, :3]))[0]
     out = np.eye(4)
-    out[:3, :3] = cv2.Rodrigues(rotvec * k)[0]
+    out[:3, :3] = so3_exp(so3_log(delta[:3, :3]) * k)
     out[:3, 3] = delta[:3, 3] * k
     return out
 
 
 def rotation_angle(r: np.ndarray) -> float:
     """Angle (radians) of a 3x3 rotation matrix."""
-    return float(math.acos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(so3_log(r)))
 
 
 class KeyframePolicy:

@@ -283,6 +283,13 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return v * scale[..., None]
 
 
+def body_twist(prev: np.ndarray, pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(linear [3] m/s, angular [3] rad/s) in the moving frame's own axes, going from ``prev``
+    to ``pose`` (both [4,4] in a fixed frame) in ``dt`` seconds."""
+    delta = np.linalg.inv(prev) @ pose
+    return delta[:3, 3] / dt, so3_log(delta[:3, :3]) / dt
+
+
 def _eye_like(x: Array, n: int) -> Array:
     if _is_torch(x):
         import torch

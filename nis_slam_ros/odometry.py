@@ -30,37 +30,18 @@ import numpy as np
 from geometry_msgs.msg import Twist, TwistWithCovariance, Vector3
 from geometry_msgs.msg import PoseWithCovariance
 from nav_msgs.msg import Odometry
-from scipy.spatial.transform import Rotation
 
 from nis_slam_core.covariance import pose_covariance
+from nis_slam_core.geometry import body_twist
 
 from . import conversions as cv
 from .node_config import TrackingNodeConfig, qos_profile
 from .tf_publisher import TfPublisher
 
-def tracking_state(result) -> str:
-    """State of a frame from a core TrackResult (None: the first frame of a map, which
-    defines it): tracking, lost, relocalised or recovered."""
-    if result is None:
-        return "tracking"
-    if not result.ok:
-        return "lost"
-    if result.relocalised:
-        return "relocalised"
-    return "recovered" if result.recovered else "tracking"
-
-
 @dataclass
 class _Previous:
     stamp_ns: int
     pose: np.ndarray  # [4,4] child frame in the map
-
-
-def body_twist(prev: np.ndarray, pose: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(linear [3] m/s, angular [3] rad/s) in the child frame's axes moving from ``prev`` to
-    ``pose`` (both [4,4] in the map) in ``dt`` seconds."""
-    delta = np.linalg.inv(prev) @ pose
-    return delta[:3, 3] / dt, Rotation.from_matrix(delta[:3, :3]).as_rotvec() / dt
 
 
 def odometry_message(pose: np.ndarray, covariance: np.ndarray, stamp_ns: int, frame: str, child: str,
