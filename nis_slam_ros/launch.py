@@ -74,12 +74,12 @@ from .node_config import (
     read_params_file,
     write_params_file,
 )
-from .node_runtime import PARENT_PID_ENV
+from .node_runtime import EXIT_STOPPED_LATE, PARENT_PID_ENV, SHUTDOWN_DEADLINE_S
 
 log = logging.getLogger("nis_slam_launch")
 
 REPO = Path(__file__).resolve().parents[1]
-SIGINT_GRACE_S = 20.0  # a mapping step in progress finishes first
+SIGINT_GRACE_S = SHUTDOWN_DEADLINE_S + 5.0  # a node bounds its own shutdown by SHUTDOWN_DEADLINE_S
 SIGTERM_GRACE_S = 5.0
 LOST_FRACTION_UNHEALTHY = 0.05  # tracking is unhealthy when more of its frames were lost
 POSED_FRACTION_HEALTHY = 0.5  # ... or when fewer of the camera frames got a pose
@@ -595,8 +595,12 @@ class Launcher:
         self.close_ros()
         summary["exit_codes"] = exits
         summary["faults"], summary["restarts"], summary["replays"] = self.faults, self.restarts, self.replays
-        failed = [n for n, code in exits.items() if code != 0]
+        late = [n for n, code in exits.items() if code == EXIT_STOPPED_LATE]
+        failed = [n for n, code in exits.items() if code not in (0, EXIT_STOPPED_LATE)]
+        summary["stopped_late"] = late
         summary["ok"] = ok and not failed
+        if late:  # its outputs were saved before; what held it is in its log
+            log.warning("node(s) ran into their shutdown deadline: %s (thread stacks in %s)", late, self.logs)
         if failed:
             log.error("node(s) failed: %s (logs in %s)", failed, self.logs)
         self.out.mkdir(parents=True, exist_ok=True)

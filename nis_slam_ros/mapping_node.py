@@ -183,7 +183,7 @@ class MappingNode(Node):
     def shutdown(self) -> None:
         with self.cond:
             self.cond.notify_all()
-        if not self.worker.stop(timeout=30.0):
+        if not self.worker.stop(timeout=8.0):
             self.get_logger().warning("mapping step still running at shutdown")
 
     # ------------------------------------------------------------------ checkpoints

@@ -9,6 +9,7 @@ thread per node, so the executor keeps servicing subscriptions, services and tim
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import json
 import logging
 import os
@@ -130,6 +131,8 @@ class Worker:
         return not self.thread.is_alive()
 
 
+SHUTDOWN_DEADLINE_S = 15.0  # s from the stop signal to exit; under the launcher's SIGINT grace
+EXIT_STOPPED_LATE = 4  # exit status of a node whose shutdown ran into SHUTDOWN_DEADLINE_S
 PARENT_PID_ENV = "NIS_SLAM_PARENT_PID"  # set by nis-slam-launch for the processes it starts
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -149,6 +152,22 @@ def exit_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def stop_by_deadline(seconds: float, logger) -> None:
+    """Bound the rest of this process's life, interpreter exit included, to ``seconds``: a
+    callback or library thread that never returns must not hold the launcher past its SIGINT
+    grace. Past the deadline every thread's stack goes to stderr (the node's log) and the
+    process exits with :data:`EXIT_STOPPED_LATE`; its saved outputs were written before."""
+
+    def watch() -> None:
+        time.sleep(seconds)
+        logger.error(f"shutdown did not finish within {seconds:g} s: the stacks of all threads follow; exiting")
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        os._exit(EXIT_STOPPED_LATE)
+
+    threading.Thread(target=watch, name="shutdown-deadline", daemon=True).start()
+
+
 def set_threads(n: int) -> None:
     """torch intra-op threads (and inter-op where still allowed) of this process."""
     import torch
@@ -165,7 +184,8 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
     ``make_node()`` (a Node with ``start()`` / ``shutdown()``), a MultiThreadedExecutor.
 
     Exit status: 0 after a signal, 2 when the node could not start (bad configuration or
-    input files: logged), 1 when the executor failed."""
+    input files: logged), 1 when the executor failed, :data:`EXIT_STOPPED_LATE` when the
+    shutdown itself did not finish in :data:`SHUTDOWN_DEADLINE_S`."""
     from . import dds
 
     dds.apply_dds_environment()
@@ -214,9 +234,14 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
         while not stop.wait(0.5):
             pass
         node.get_logger().info("shutting down")
+        stop_by_deadline(SHUTDOWN_DEADLINE_S, node.get_logger())
+        t0 = time.monotonic()
         node.shutdown()
+        t1 = time.monotonic()
         executor.shutdown(timeout_sec=5.0)
         spinner.join(5.0)
+        t2 = time.monotonic()
+        node.get_logger().info(f"stopped: node {t1 - t0:.2f} s, executor {t2 - t1:.2f} s")
         status = 1 if failed else 0
     finally:
         if node is not None:

@@ -1,0 +1,36 @@
+"""node_runtime: the shutdown deadline that keeps a hung node from holding its launcher."""
+
+import subprocess
+import sys
+import textwrap
+import time
+
+from nis_slam_ros.node_runtime import EXIT_STOPPED_LATE
+
+HUNG = textwrap.dedent("""
+    import logging, threading
+    from nis_slam_ros.node_runtime import stop_by_deadline
+
+    def callback_that_never_returns():
+        threading.Event().wait()
+
+    threading.Thread(target=callback_that_never_returns, name="stuck-callback").start()  # not a daemon
+    stop_by_deadline(0.5, logging.getLogger("probe"))
+    # main returns here: interpreter exit joins the stuck thread for ever without the deadline
+""")
+
+
+def test_a_shutdown_that_hangs_ends_at_the_deadline_with_every_stack_logged():
+    t0 = time.monotonic()
+    run = subprocess.run([sys.executable, "-c", HUNG], capture_output=True, text=True, timeout=30)
+    assert run.returncode == EXIT_STOPPED_LATE, run.stderr
+    assert time.monotonic() - t0 < 15.0
+    assert "shutdown did not finish within 0.5 s" in run.stderr
+    assert "callback_that_never_returns" in run.stderr  # the stuck thread's stack, for whoever reads the log
+
+
+def test_a_shutdown_that_finishes_keeps_its_own_exit_status():
+    quick = "from nis_slam_ros.node_runtime import stop_by_deadline\nimport logging, sys\n" \
+            "stop_by_deadline(5.0, logging.getLogger('probe'))\nsys.exit(0)\n"
+    run = subprocess.run([sys.executable, "-c", quick], capture_output=True, text=True, timeout=30)
+    assert run.returncode == 0, run.stderr
