@@ -355,6 +355,9 @@ class LiveConfig(Validated):
     # metres: the map tracks a frame only within this of a keyframe it holds (looking within
     # 45 degrees of it); farther, frames go frame to frame until the map has grown; 0 = always
     map_reach: float = 0.4
+    # seconds a frame may wait for tracking (see nis_slam_core.frame_queue): a slow step is
+    # caught up instead of skipping a frame; older frames are skipped; 0 = the newest only
+    max_frame_age: float = 0.1
 
     def validate(self, where: str = "live") -> None:
         _check_fields(self, where, {
@@ -363,7 +366,7 @@ class LiveConfig(Validated):
             "input_end": POSITIVE, "fusion_stride": COUNT, "first_map_iterations": COUNT,
             "iterations_per_version": COUNT, "idle_iterations": NON_NEGATIVE, "finish_iterations": NON_NEGATIVE,
             "semantic_wait": NON_NEGATIVE, "odometry_points": Bound(16), "odometry_iterations": COUNT,
-            "map_check": NON_NEGATIVE, "map_reach": NON_NEGATIVE})
+            "map_check": NON_NEGATIVE, "map_reach": NON_NEGATIVE, "max_frame_age": NON_NEGATIVE})
 
 
 @dataclass

@@ -4,9 +4,9 @@
 :class:`~nis_slam_core.backend.MappingBackEnd` as the ROS nodes do on ``slam.schedule: live``,
 with the two exchanging keyframes, map snapshots and refined keyframe poses through small
 locked mailboxes instead of DDS. :func:`replay` plays a sequence at its recorded rate (or a
-multiple of it): a frame whose successor is already due when tracking is free again is
-skipped and counted, never queued, as the tracking node does with a camera that does not wait.
-So the live accuracy (of the poses as they were produced, before later refinement) is
+multiple of it) as a camera that does not wait: a frame that waited longer than
+``live.max_frame_age`` for tracking is skipped and counted, as in the tracking node. So the
+live accuracy (of the poses as they were produced, before later refinement) is
 measurable without ROS.
 """
 
@@ -22,6 +22,7 @@ import numpy as np
 
 from .backend import Keyframe, MappingBackEnd, MappingDrop, View
 from .config import SlamConfig
+from .frame_queue import FrameQueue
 from .frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
 from .geometry import Intrinsics
 from .mesh import SemanticMesh
@@ -37,7 +38,7 @@ SemanticsSource = Callable[[int], Semantics2D | None]
 
 @dataclass
 class LiveStats:
-    """Counts of a live run: frames offered, skipped (overtaken while tracking was busy),
+    """Counts of a live run: frames offered, skipped (too old when tracking got to them),
     dropped (unusable), per tracking state; keyframes; latencies (s, frame due -> pose)."""
 
     offered: int = 0
@@ -211,35 +212,37 @@ class LiveSlam:
 def replay(slam: LiveSlam, frames: Iterator[tuple[int, float, np.ndarray, np.ndarray]], rate: float = 1.0,
            progress: Callable[[int], None] | None = None) -> None:
     """Play (index, timestamp s, color, depth) frames into ``slam`` at ``rate`` times their
-    recorded pace, as a camera that does not wait: each frame is due at its timestamp; when
-    tracking is free, the newest due frame is tracked and those it overtook are skipped
-    (counted). Latency = end of tracking minus due time. Frames should be in memory already
-    (decoding here would count as tracking time)."""
+    recorded pace, as a camera that does not wait: each frame is due at its timestamp and
+    waits for tracking in a :class:`~nis_slam_core.frame_queue.FrameQueue` of
+    ``slam.live.max_frame_age`` s, as in the tracking node; the frames it skips are counted.
+    Latency = end of tracking minus due time. Frames should be in memory already (decoding
+    here would count as tracking time)."""
     if rate <= 0:
         raise ValueError(f"rate must be > 0, got {rate}")
     stats = slam.stats
+    queue: FrameQueue[tuple[int, float, np.ndarray, np.ndarray]] = FrameQueue(slam.cfg.live.max_frame_age)
     it = iter(frames)
-    cur = next(it, None)
-    t_wall = t_first = 0.0
-    if cur is not None:
-        t_wall, t_first = time.monotonic(), cur[1]
+    nxt = next(it, None)
+    t_wall = time.monotonic()
+    t_first = nxt[1] if nxt is not None else 0.0
 
     def due(frame) -> float:
         return t_wall + (frame[1] - t_first) / rate
 
-    while cur is not None:
-        stats.offered += 1
-        wait = due(cur) - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        nxt = next(it, None)
-        while nxt is not None and due(nxt) <= time.monotonic():
-            stats.skipped += 1
+    while nxt is not None or len(queue):
+        if not len(queue):  # tracking is free before the next frame: wait for it
+            time.sleep(max(0.0, due(nxt) - time.monotonic()))
+        now = time.monotonic()
+        while nxt is not None and due(nxt) <= now:  # the frames the camera gave meanwhile
             stats.offered += 1
-            cur, nxt = nxt, next(it, None)
-        index, stamp, color, depth = cur
+            stats.skipped += len(queue.put(nxt, due(nxt)))
+            nxt = next(it, None)
+        waiting, skipped = queue.take(time.monotonic())
+        stats.skipped += len(skipped)
+        if waiting is None:
+            continue
+        index, stamp, color, depth = waiting.item
         if slam.process(index, int(round(stamp * 1e9)), color, depth) is not None:
-            stats.latencies.append(time.monotonic() - due(cur))
+            stats.latencies.append(time.monotonic() - waiting.arrived)
         if progress is not None:
             progress(stats.offered)
-        cur = nxt

@@ -15,9 +15,10 @@ trajectory, map-version policy, reset and join) and publishes what it decides.
   tracking goes on against the map it has until a newer one catches up); every
   ``slam.mapping.keyframe_every``-th tracked frame is a keyframe; the tracked non-keyframes'
   semantics go to the mapping node for multi-view fusion.
-* ``slam.schedule: live``: tracking never waits for mapping nor for segmentation. The worker
-  takes the newest matched frame; frames that a newer one overtook while it worked are
-  skipped (counted ``skipped_stale``), never queued. Keyframes are taken by need at the rate
+* ``slam.schedule: live``: tracking never waits for mapping nor for segmentation. Matched
+  frames wait in arrival order (:class:`~nis_slam_core.frame_queue.FrameQueue`), each at most
+  ``slam.live.max_frame_age`` s, so a slow step is caught up; older ones are skipped (counted
+  ``skipped_stale``). Keyframes are taken by need at the rate
   mapping absorbs; every ``slam.live.fusion_stride``-th tracked frame is a fusion view. Both
   go out without semantics: the segmentation node segments them and the mapping node joins
   its output to them. Until the first map arrives frames are tracked frame to frame.
@@ -52,6 +53,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
+from nis_slam_core.frame_queue import FrameQueue, Waiting
 from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.semantics2d import Semantics2D, resize_semantics, semantic_size
@@ -95,7 +97,8 @@ class TrackingNode(Node):
         self.sync_lock = threading.Lock()
         self._sync_drops = dict.fromkeys(SYNC_REASONS, 0)
         self.cond = threading.Condition()  # guards frames, pending_* and busy
-        self.frames: deque[tuple[float, SyncedFrame]] = deque()
+        self.frames: deque[tuple[float, SyncedFrame]] = deque()  # exact: every frame, (arrival s, frame)
+        self.live_frames: FrameQueue[SyncedFrame] = FrameQueue(self.slam_cfg.live.max_frame_age)
         self.pending_map: MapUpdate | None = None
         self.pending_poses: deque[KeyframePoses] = deque(maxlen=16)  # small messages: all, in order
         self.busy = False
@@ -170,15 +173,18 @@ class TrackingNode(Node):
     def _enqueue(self, frame: SyncedFrame) -> None:
         self.counter.count("frames_synced")
         with self.cond:
-            if self.live:  # the newest frame only: one that waits is overtaken
-                if self.frames:
-                    old = self.frames.popleft()[1]
-                    self.counter.drop("skipped_stale", f"frame @ {old.stamp_ns} ns overtaken by a newer one while "
-                                      "tracking was busy")
-            elif len(self.frames) >= self.cfg.frame_queue_size:
-                self._overflow()
-            self.frames.append((time.monotonic(), frame))
+            if self.live:
+                self._skip_stale(self.live_frames.put(frame, time.monotonic()))
+            else:
+                if len(self.frames) >= self.cfg.frame_queue_size:
+                    self._overflow()
+                self.frames.append((time.monotonic(), frame))
             self.cond.notify()
+
+    def _skip_stale(self, skipped: list[Waiting[SyncedFrame]]) -> None:
+        for old in skipped:
+            self.counter.drop("skipped_stale", f"frame @ {old.item.stamp_ns} ns waited more than "
+                              f"{self.live_frames.max_age:.3f} s (slam.live.max_frame_age) for tracking")
 
     def _overflow(self) -> None:
         """The exact schedule's frame queue is full (lock: cond). "thin": drop every other
@@ -249,11 +255,18 @@ class TrackingNode(Node):
                     if len(msg.frame_indices):
                         self._apply_poses(msg)
         with self.cond:
-            idle = not self.frames or self._waits(time.monotonic())
+            if self.live:
+                waiting, skipped = self.live_frames.take(time.monotonic())
+                self._skip_stale(skipped)
+                idle = waiting is None
+                if not idle:
+                    received, frame = waiting.arrived, waiting.item
+            else:
+                idle = not self.frames or self._waits(time.monotonic())
+                if not idle:
+                    received, frame = self.frames.popleft()
             if idle:
                 self.cond.wait(0.1)
-            else:
-                received, frame = self.frames.popleft()
             self.busy = not idle
         if idle:
             with self.state:
@@ -302,7 +315,7 @@ class TrackingNode(Node):
         self.counter.count("map_updates_applied")
         if not had_map:
             waited = time.monotonic() - self.waiting_since if self.waiting_since is not None else 0.0
-            self.get_logger().info(f"map v{msg.version} received (waited {waited:.1f} s, {len(self.frames)} frames "
+            self.get_logger().info(f"map v{msg.version} received (waited {waited:.1f} s, {len(self.frames) + len(self.live_frames)} frames "
                                    "queued): tracking against the map")
         self.waiting_since = None
 
@@ -497,7 +510,7 @@ class TrackingNode(Node):
     def _publish_status(self) -> None:
         front = self.front
         with self.cond:
-            queued, busy = len(self.frames), self.busy
+            queued, busy = len(self.frames) + len(self.live_frames), self.busy
             waiting = front is not None and front.keyframe_sent and (not front.have_map or (
                 not front.live and not front.map_stalled and 0 <= front.max_keyframes_ahead < len(front.unmapped)))
             unmapped = len(front.unmapped) if front is not None else 0
