@@ -14,7 +14,8 @@ the map, the bag replayed from its last pose). Reported per run: exit code, rest
 ``trajectory.txt`` / frames (coverage), ATE, mesh accuracy / completion (``demo.evaluate``);
 for the drill whether the restarted tracking node's poses run without a gap to the last frame
 (every frame after the restart got a pose), and whether its mesh accuracy and completion are
-within 10 % of the undisturbed run's. Prints a table, then one JSON line.
+within 10 % of the undisturbed run's. Prints a table, then one JSON line, also appended to
+``results/fault_drill.jsonl``.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from results_file import record_result, small_image  # noqa: E402
 _spec = importlib.util.spec_from_file_location("demo", ROOT / "scripts" / "demo.py")
 demo = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(demo)
@@ -154,6 +157,8 @@ def main() -> int:
         print(f"{name:12s} exit {r['exit']} restarts {r['restarts']} poses {r['poses']}/{r['frames']} "
               f"ATE {r['ate_rmse_cm']:.2f} cm accuracy {m.get('accuracy_cm', float('nan')):.2f} cm "
               f"completion {m.get('completion_cm', float('nan')):.2f} cm wall {r['wall_s']} s")
+    record_result("fault_drill", result, parser, args,
+                  lab=["demo params (launch_scripts/demo_params.yaml)", *small_image(args.width, args.height)])
     print(json.dumps(result))
     return 0
 

@@ -6,6 +6,7 @@
 /**:
   ros__parameters:
     threads: 0                 # torch / onnxruntime threads; 0 = slam.threads
+    nice: 0                    # 0..19 added to the process's nice value (lower CPU priority)
     status_period: 1.0         # s between status messages on topics.status
     log_period: 10.0           # s between progress log lines
     config_file: ""            # optional core config YAML under slam.* (e.g. configs/tum.yaml)
@@ -50,6 +51,7 @@ segmentation_node:
     model: ""                  # .onnx; "" = models/nis_segmenter.onnx of the checkout
     label_map: ""              # "" = <model stem>.labels.yaml beside the model, or its metadata
     queue_size: 2
+    nice: 5                    # raises the nice value: tracking gets the CPU first
 
 tracking_node:
   ros__parameters:
@@ -67,6 +69,7 @@ tracking_node:
 mapping_node:
   ros__parameters:
     keyframe_queue_size: 16
+    nice: 10                   # background work: tracking gets the CPU first when cores are short
     checkpoint_dir: ""         # "" = no checkpoints (nis-slam-launch sets OUT/checkpoints)
     checkpoint_every: 5        # keyframes
     resume: true

@@ -80,7 +80,7 @@ from .node_config import (
     node_options,
     qos_profile,
 )
-from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
+from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, set_threads, status_message
 
 NODE_NAME = "mapping_node"
 STATE_FILE = "mapper_state.npz"
@@ -99,6 +99,7 @@ class MappingNode(Node):
     def __init__(self):
         super().__init__(NODE_NAME, **node_options())
         self.cfg, self.slam_cfg = declare_node_config(self, MappingNodeConfig)
+        lower_priority(self.cfg.nice, self.get_logger())
         cfg, t = self.cfg, self.cfg.topics
         set_threads(cfg.threads)
         torch.manual_seed(self.slam_cfg.seed)

@@ -113,6 +113,9 @@ class NodeCommon:
     """Settings every node has."""
 
     threads: int = 0  # torch (and onnxruntime) threads; 0 = slam.threads
+    # CPU priority: how much to raise this node's nice value (0..19); background nodes set it
+    # so tracking gets the CPU first when the cores are short
+    nice: int = 0
     status_period: float = 1.0  # seconds between status messages
     log_period: float = 10.0  # seconds between progress log lines
     config_file: str = ""  # core SlamConfig YAML applied under the slam.* parameters
@@ -249,6 +252,8 @@ def node_config_from_dict(cls: type[NodeCommon], data: Mapping[str, Any]) -> Nod
 def _validate(cfg: NodeCommon) -> None:
     if cfg.threads < 0:
         raise ConfigError(f"threads must be >= 0, got {cfg.threads}")
+    if not 0 <= cfg.nice <= 19:
+        raise ConfigError(f"nice must be in 0..19, got {cfg.nice}")
     for name in ("status_period", "log_period"):
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")

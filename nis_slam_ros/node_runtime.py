@@ -168,6 +168,21 @@ def stop_by_deadline(seconds: float, logger) -> None:
     threading.Thread(target=watch, name="shutdown-deadline", daemon=True).start()
 
 
+def lower_priority(nice: int, logger) -> None:
+    """Raise the nice value of the calling thread, and so of every thread it starts later
+    (Linux keeps it per thread), by ``nice`` (0..19): background work (mapping,
+    segmentation) then leaves the CPU to tracking whenever the cores are short. Call first
+    in the node's constructor, before its worker, executor and inference threads exist."""
+    if nice <= 0:
+        return
+    try:
+        now = os.nice(nice)
+    except OSError as exc:
+        logger.warning(f"could not lower this node's priority by {nice}: {exc}")
+        return
+    logger.info(f"nice {now}: this node yields the CPU to higher-priority processes")
+
+
 def set_threads(n: int) -> None:
     """torch intra-op threads (and inter-op where still allowed) of this process."""
     import torch

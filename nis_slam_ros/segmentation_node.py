@@ -39,7 +39,7 @@ from nis_slam_core.segmentation import (
 from . import conversions as cv
 from .diagnostics import NodeDiagnostics
 from .node_config import DEFAULT_MODEL, SegmentationNodeConfig, declare_node_config, node_options, qos_profile
-from .node_runtime import DropCounter, Latency, Worker, run_node, status_message
+from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, status_message
 
 NODE_NAME = "segmentation_node"
 
@@ -66,6 +66,7 @@ class SegmentationNode(Node):
     def __init__(self):
         super().__init__(NODE_NAME, **node_options())
         self.cfg, self.slam_cfg = declare_node_config(self, SegmentationNodeConfig)
+        lower_priority(self.cfg.nice, self.get_logger())
         cfg = self.cfg
         model, label_file = model_files(cfg)
         label_map: LabelMap | None = load_label_map(label_file) if label_file is not None else None

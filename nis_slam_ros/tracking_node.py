@@ -63,7 +63,7 @@ from nis_slam_msgs.srv import SaveMap
 from . import conversions as cv
 from .diagnostics import NodeDiagnostics
 from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
-from .node_runtime import DropCounter, Latency, Worker, run_node, set_threads, status_message
+from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, set_threads, status_message
 from .odometry import PoseOutputs  # TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
 
@@ -83,6 +83,7 @@ class TrackingNode(Node):
     def __init__(self):
         super().__init__(NODE_NAME, **node_options())
         self.cfg, self.slam_cfg = declare_node_config(self, TrackingNodeConfig)
+        lower_priority(self.cfg.nice, self.get_logger())
         cfg, t = self.cfg, self.cfg.topics
         set_threads(cfg.threads)
         self.live = self.slam_cfg.schedule == "live"

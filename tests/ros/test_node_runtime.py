@@ -34,3 +34,19 @@ def test_a_shutdown_that_finishes_keeps_its_own_exit_status():
             "stop_by_deadline(5.0, logging.getLogger('probe'))\nsys.exit(0)\n"
     run = subprocess.run([sys.executable, "-c", quick], capture_output=True, text=True, timeout=30)
     assert run.returncode == 0, run.stderr
+
+
+def test_lower_priority_applies_to_the_threads_a_node_starts_afterwards():
+    probe = textwrap.dedent("""
+        import logging, os, threading
+        from nis_slam_ros.node_runtime import lower_priority
+        before = os.getpriority(os.PRIO_PROCESS, 0)
+        lower_priority(3, logging.getLogger("probe"))
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(os.getpriority(os.PRIO_PROCESS, 0)))
+        t.start(); t.join()
+        print(before, os.getpriority(os.PRIO_PROCESS, 0), seen[0])
+    """)
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
+    before, main, worker = map(int, run.stdout.split())
+    assert main == worker == min(19, before + 3), run.stderr

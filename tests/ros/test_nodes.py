@@ -519,6 +519,9 @@ def test_params_files_map_onto_the_typed_configs(tmp_path):
     trk, slam = config_from_params_file(demo, "tracking_node")
     assert (trk.frame_queue_size, trk.threads, trk.topics.color.reliability) == (600, 1, "reliable")
     assert (slam.tracking.iterations, slam.encoding.log2_hashmap_size, slam.optim.lr) == (15, 14, 0.01)
+    shipped = REPO / "launch_scripts" / "params.yaml"  # background nodes yield the CPU to tracking
+    assert [config_from_params_file(shipped, n)[0].nice for n in ("tracking_node", "segmentation_node",
+                                                                  "mapping_node")] == [0, 5, 10]
     path = write_params(tmp_path / "p.yaml", "/x", segmentation=None, queue=7,
                         tracking={"initial_pose": "1 2 3 0 0 0 1"}, mapping={"map_bounds": "-1 -2 -3 1 2 3"})
     values = read_params_file(path, "tracking_node")
@@ -530,7 +533,7 @@ def test_params_files_map_onto_the_typed_configs(tmp_path):
     np.testing.assert_array_equal(map_bounds(mp), [[-1, -2, -3], [1, 2, 3]])
     assert unknown_keys(values | {"frame_queue_sise": 3}) == ["frame_queue_sise"]
     bad = {"slam": {"tracking": {"iterationz": 3}}, "frame_queue_size": "many", "topics": {"pose": {"depth": 0}},
-           "initial_pose": "0 0 0 0 0 0 0", "sync_slop": -1.0}
+           "initial_pose": "0 0 0 0 0 0 0", "sync_slop": -1.0, "nice": 20}
     for key, value in bad.items():
         write_params_file(tmp_path / "bad.yaml", {"tracking_node": {key: value}})
         with pytest.raises(ConfigError):
