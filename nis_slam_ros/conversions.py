@@ -322,6 +322,38 @@ def matrix_to_pose_stamped(T: np.ndarray, stamp_ns: int = 0,
     return PoseStamped(header=make_header(stamp_ns, frame_id), pose=matrix_to_pose(T))
 
 
+class PathPoses:
+    """The PoseStamped list of a nav_msgs/Path over the newest ``max_length`` poses of a
+    trajectory that grows and whose poses get refined. Messages are kept between calls and
+    built again only for poses (or stamps) that changed, so publishing a long path costs
+    its new and refined poses, not its length."""
+
+    def __init__(self, max_length: int, frame_id: str = MAP_FRAME):
+        self.max_length = max_length
+        self.frame_id = frame_id
+        self._stamps = np.zeros(0, np.int64)
+        self._poses = np.zeros((0, 4, 4))
+        self._msgs: list[PoseStamped] = []
+
+    def update(self, stamps_ns: np.ndarray, poses: np.ndarray) -> list[PoseStamped]:
+        """``stamps_ns`` [N] (increasing), ``poses`` [N,4,4] camera-to-map (m): the messages
+        of the newest ``max_length``."""
+        stamps = np.asarray(stamps_ns, np.int64)[-self.max_length:]
+        poses = np.asarray(poses, np.float64)[-self.max_length:]
+        start = int(np.searchsorted(self._stamps, stamps[0])) if len(stamps) else 0
+        kept = min(len(self._stamps) - start, len(stamps))
+        if kept > 0 and np.array_equal(self._stamps[start:start + kept], stamps[:kept]):
+            msgs = self._msgs[start:start + kept]
+            moved = ~np.all(self._poses[start:start + kept] == poses[:kept], axis=(1, 2))
+            for i in np.flatnonzero(moved):
+                msgs[i] = matrix_to_pose_stamped(poses[i], int(stamps[i]), self.frame_id)
+        else:
+            kept, msgs = 0, []
+        msgs += [matrix_to_pose_stamped(poses[i], int(stamps[i]), self.frame_id) for i in range(kept, len(stamps))]
+        self._stamps, self._poses, self._msgs = stamps.copy(), poses.copy(), msgs
+        return list(msgs)
+
+
 def pose_stamped_to_matrix(msg: PoseStamped) -> np.ndarray:
     """geometry_msgs/PoseStamped -> 4x4 (its stamp: ``stamp_to_ns(msg.header.stamp)``)."""
     return pose_to_matrix(msg.pose)

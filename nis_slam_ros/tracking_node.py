@@ -119,6 +119,7 @@ class TrackingNode(Node):
 
         self.pose_pub = self.create_publisher(cv.PoseStamped, t.pose.name, qos_profile(t.pose))
         self.path_pub = self.create_publisher(PathMsg, t.path.name, qos_profile(t.path))
+        self.path_poses = cv.PathPoses(cfg.path_max_length)
         self.kf_pub = self.create_publisher(cv.KeyframeMsg, t.keyframe.name, qos_profile(t.keyframe))
         self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
         self.pose_outputs = PoseOutputs(self, cfg, self.counter)  # TF + odometry
@@ -473,9 +474,8 @@ class TrackingNode(Node):
             return
         self.last_path, self.path_dirty = now, False
         ids, stamps, poses = self.front.trajectory()
-        keep = slice(max(0, len(ids) - self.cfg.path_max_length), len(ids))
         msg = PathMsg(header=cv.make_header(int(stamps[-1]) if len(ids) else 0, cv.MAP_FRAME))
-        msg.poses = [cv.matrix_to_pose_stamped(p, int(s)) for s, p in zip(stamps[keep], poses[keep])]
+        msg.poses = self.path_poses.update(stamps, poses)
         self.path_pub.publish(msg)
 
     # ------------------------------------------------------------------ services, status

@@ -572,3 +572,23 @@ def test_every_built_message_survives_rclpy_serialization(rng):
         a, b = decode(msg), decode(back)
         np.testing.assert_array_equal(np.asarray(a if not isinstance(a, Intrinsics) else a.K),
                                       np.asarray(b if not isinstance(b, Intrinsics) else b.K))
+
+
+def test_path_poses_rebuilds_only_new_and_refined_poses():
+    poses = np.stack([make_pose(so3_exp(np.array([0.0, 0.05 * i, 0.0])), np.array([0.1 * i, 0, 0]))
+                      for i in range(8)])
+    stamps = np.arange(8, dtype=np.int64) * 33_000_000
+    path = cv.PathPoses(max_length=5)
+    first = path.update(stamps[:6], poses[:6])
+    assert [cv.stamp_to_ns(m.header.stamp) for m in first] == list(stamps[1:6])  # the newest five
+    refined = poses.copy()
+    refined[4, 0, 3] += 0.01  # bundle adjustment moved one pose
+    second = path.update(stamps, refined)
+    assert [cv.stamp_to_ns(m.header.stamp) for m in second] == list(stamps[3:8])
+    assert second[0] is first[2] and second[2] is first[4]  # unchanged: the same messages
+    assert second[1] is not first[3]  # pose 4 rebuilt
+    for m, T in zip(second, refined[3:]):
+        np.testing.assert_allclose(cv.pose_stamped_to_matrix(m), T, atol=1e-9)
+    after_reset = path.update(stamps[:2] + 5, poses[:2])  # a new map: other stamps, all rebuilt
+    assert [cv.stamp_to_ns(m.header.stamp) for m in after_reset] == list(stamps[:2] + 5)
+    assert path.update(stamps[:0], poses[:0]) == []
