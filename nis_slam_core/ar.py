@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, ray_directions
 from .model import ImplicitMap
 from .view_render import ViewRenderOptions, render_pixels
 
@@ -155,8 +155,7 @@ def rasterize_object(obj: VirtualObject, pose: np.ndarray, camera: Intrinsics, n
         normal = np.cross(tri_v[:, 1] - tri_v[:, 0], tri_v[:, 2] - tri_v[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
         pix = np.nonzero(covered)[0]
-        ray = np.stack([(pix % w - camera.cx) / camera.fx, (pix // w - camera.cy) / camera.fy,
-                        np.ones(len(pix))], 1) @ pose[:3, :3].T
+        ray = ray_directions(camera, pix % w, pix // w) @ pose[:3, :3].T
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
         shade = ambient + (1.0 - ambient) * np.abs((normal * ray).sum(1))
         color[covered] *= shade[:, None]

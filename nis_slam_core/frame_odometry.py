@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 from .lie import se3_exp_np
 from .plane_target import PlaneTarget
 
@@ -43,7 +43,7 @@ def sample_points(depth: np.ndarray, camera: Intrinsics, n: int, rng: np.random.
         vv, uu = vv[keep], uu[keep]
     z = sub[vv, uu].astype(np.float64)
     u, v = uu * stride + ox, vv * stride + oy
-    return np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], axis=1)
+    return backproject_pixels(camera, u, v, z)
 
 
 class FrameOdometry:

@@ -50,6 +50,7 @@ __all__ = [
     "ray_directions",
     "ray_directions_grid",
     "camera_rays_world",
+    "backproject_pixels",
     "backproject_depth",
     "project_points",
 ]
@@ -432,6 +433,12 @@ def camera_rays_world(c2w: Array, dirs_cam: Array) -> tuple[Array, Array]:
     return np.broadcast_to(t, dirs.shape).copy(), dirs
 
 
+def backproject_pixels(intr: Intrinsics, u: Array, v: Array, z: Array) -> Array:
+    """Camera-frame points ``(..., 3)`` metres of pixels ``(u, v)`` at depth ``z`` (metres,
+    all the same shape ``(...)``): ``z * ((u - cx) / fx, (v - cy) / fy, 1)``. numpy or torch."""
+    return ray_directions(intr, u, v) * z[..., None]
+
+
 def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Depth image (H, W) metres -> camera-frame points (H, W, 3); pixels with depth 0 give
     the origin (mask them with ``depth > 0``)."""
@@ -440,7 +447,8 @@ def backproject_depth(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
         raise ValueError(
             f"depth shape {depth.shape} does not match intrinsics {intr.height}x{intr.width}"
         )
-    return ray_directions_grid(intr) * depth[..., None]
+    u, v = pixel_grid(intr.width, intr.height)
+    return backproject_pixels(intr, u, v, depth)
 
 
 def project_points(points_cam: Array, intr: Intrinsics) -> tuple[Array, Array]:

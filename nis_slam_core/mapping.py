@@ -22,7 +22,7 @@ import torch
 
 from .config import SlamConfig
 from .datasets.base import sanitize_depth
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 from .lie import se3_exp
 from .fused_mapping import fused_applies, fused_mapping_loss
 from .losses import LossTerms, distance_scale, smoothness_loss, total_loss
@@ -243,8 +243,7 @@ class Mapper:
 
     def _observe(self, u: np.ndarray, v: np.ndarray, d: np.ndarray, pose: np.ndarray) -> None:
         """Grow the observed-space box (for mesh extraction bounds)."""
-        cam = self.camera
-        pts = np.stack([(u - cam.cx) / cam.fx * d, (v - cam.cy) / cam.fy * d, d], axis=1) @ pose[:3, :3].T + pose[:3, 3]
+        pts = backproject_pixels(self.camera, u, v, d) @ pose[:3, :3].T + pose[:3, 3]
         self.observed_min = np.minimum(self.observed_min, pts.min(axis=0))
         self.observed_max = np.maximum(self.observed_max, pts.max(axis=0))
 

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from .geometry import backproject_pixels
+
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100
 
 
@@ -185,7 +187,7 @@ def mapper_rays(mapper) -> tuple[np.ndarray, np.ndarray]:
     centres, ends = [], []
     for pose, u, v, d in zip(poses, mapper.db.u, mapper.db.v, mapper.db.depth):
         u, v, d = u.numpy().astype(np.float64), v.numpy().astype(np.float64), d.numpy().astype(np.float64)
-        local = np.stack([(u - cam.cx) / cam.fx * d, (v - cam.cy) / cam.fy * d, d], axis=1)
+        local = backproject_pixels(cam, u, v, d)
         ends.append(local @ pose[:3, :3].T + pose[:3, 3])
         centres.append(np.broadcast_to(pose[:3, 3], ends[-1].shape))
     if not ends:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 
 
 def intensity(color: np.ndarray, blur_sigma: float) -> np.ndarray:
@@ -76,7 +76,7 @@ def select_pixels(grey: np.ndarray, gradient: tuple[np.ndarray, np.ndarray], dep
     a = arg[cy, cx]
     v, u = cy * s + a // s, cx * s + a % s
     z = depth[v, u].astype(np.float64)
-    cam = np.stack([(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z], axis=1)
+    cam = backproject_pixels(camera, u, v, z)
     return PhotoPoints(cam, grey[v, u].astype(np.float64))
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 
 
 @dataclass
@@ -43,8 +43,7 @@ class PlaneTarget:
         self.camera = camera
 
     def _backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
-        c = self.camera
-        return np.stack([(u - c.cx) / c.fx * d, (v - c.cy) / c.fy * d, d], axis=-1)
+        return backproject_pixels(self.camera, u, v, d)
 
     def match(self, q: np.ndarray, max_distance: float) -> PlaneMatch:
         """Associate world points q [N,3] (metres): projection into the reference camera,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 
 
 @dataclass
@@ -67,8 +67,7 @@ class FeatureRelocaliser:
                 z = depth[np.clip(np.round(v).astype(int), 0, depth.shape[0] - 1),
                           np.clip(np.round(u).astype(int), 0, depth.shape[1] - 1)]
                 ok = z > 0
-                cam = self.camera
-                pc = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)[ok]
+                pc = backproject_pixels(self.camera, u, v, z)[ok]
                 self.reference = Reference(pixels[ok], pc @ pose[:3, :3].T + pose[:3, 3], desc[ok])
         return self.reference
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 
 
 @dataclass
@@ -44,7 +44,7 @@ def fuse_into(keyframe: SemanticView, others: list[SemanticView], camera: Intrin
     cam = camera.resized(w, h)
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     d = keyframe.depth.astype(np.float64)
-    pts = np.stack([(u - cam.cx) / cam.fx * d, (v - cam.cy) / cam.fy * d, d], axis=-1).reshape(-1, 3)
+    pts = backproject_pixels(cam, u, v, d).reshape(-1, 3)
     world = pts @ keyframe.pose[:3, :3].T + keyframe.pose[:3, 3]
     valid_kf = (d.reshape(-1) > 0)
     logits, warped = [], []

@@ -52,7 +52,7 @@ from .lie import se3_exp, se3_exp_np
 from .losses import total_loss
 from .datasets.base import sanitize_depth
 from .degeneracy import analyse
-from .geometry import Intrinsics
+from .geometry import Intrinsics, backproject_pixels
 from .mapping import FrameError
 from .model import ImplicitMap, MapSnapshot
 from .photometric import PhotoMatch, PhotometricTarget, PhotoPoints, image_gradient, intensity, select_pixels
@@ -292,7 +292,7 @@ class Tracker:
             race = -torch.log(torch.rand(len(valid), generator=self.gen, dtype=torch.float64)).numpy() / weight[valid]
             valid = valid[np.argpartition(race, n)[:n]]
         z, u, v = d[valid], uu.reshape(-1)[valid], vv.reshape(-1)[valid]
-        pts = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
+        pts = backproject_pixels(cam, u, v, z)
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
     def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, gradient: bool = True,

@@ -11,7 +11,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 
 from .eval.raster import render_depth
-from .geometry import Intrinsics, look_at_pose
+from .geometry import Intrinsics, backproject_pixels, look_at_pose
 from .mesh import SemanticMesh
 
 
@@ -42,7 +42,7 @@ def mesh_preview(mesh: SemanticMesh, pose: np.ndarray, camera: Intrinsics, color
         return out
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     d = np.where(hit, depth, 0.0)
-    pts = np.stack([(u - camera.cx) / camera.fx * d, (v - camera.cy) / camera.fy * d, d], -1)
+    pts = backproject_pixels(camera, u, v, d)
     n = np.cross(np.gradient(pts, axis=1), np.gradient(pts, axis=0))
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     view = pts / np.maximum(np.linalg.norm(pts, axis=-1, keepdims=True), 1e-12)

@@ -140,3 +140,19 @@ def test_intrinsics_resize_and_validation():
     for bad in ((0, 1, 0, 0, 2, 2), (1, 1, np.nan, 0, 2, 2), (1, 1, 0, 0, 0, 2)):
         with pytest.raises(ValueError):
             g.Intrinsics(*bad)
+
+
+def test_backproject_pixels_inverts_project_points_in_numpy_and_torch():
+    K = g.Intrinsics(fx=500.0, fy=480.0, cx=319.5, cy=239.5, width=640, height=480)
+    rng = np.random.default_rng(3)
+    u, v, z = rng.uniform(0, 640, 50), rng.uniform(0, 480, 50), rng.uniform(0.3, 6.0, 50)
+    pts = g.backproject_pixels(K, u, v, z)
+    assert pts.shape == (50, 3)
+    np.testing.assert_allclose(pts[:, 2], z)
+    uv, depth = g.project_points(pts, K)
+    np.testing.assert_allclose(uv, np.stack([u, v], 1), atol=1e-9)
+    np.testing.assert_allclose(depth, z)
+    t = g.backproject_pixels(K, torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(z))
+    np.testing.assert_allclose(t.numpy(), pts)
+    grid = g.backproject_pixels(K, *g.pixel_grid(4, 3), np.full((3, 4), 2.0))  # image-shaped input
+    assert grid.shape == (3, 4, 3) and np.allclose(grid[..., 2], 2.0)
