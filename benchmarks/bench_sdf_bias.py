@@ -36,7 +36,7 @@ import torch  # noqa: E402
 
 from nis_slam_core.config import SlamConfig, apply_overrides, config_from_dict, load_config  # noqa: E402
 from nis_slam_core.datasets import open_sequence  # noqa: E402
-from nis_slam_core.datasets.base import sanitize_depth  # noqa: E402
+from nis_slam_core.frames import sanitize_depth  # noqa: E402
 from nis_slam_core.geometry import Intrinsics  # noqa: E402
 from nis_slam_core.mapping import KeyframeInput, Mapper  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402

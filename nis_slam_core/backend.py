@@ -32,7 +32,8 @@ import torch
 
 from .config import SemanticConfig, SlamConfig
 from .geometry import Intrinsics
-from .mapping import FrameError, KeyframeInput, Mapper
+from .frames import FrameError
+from .mapping import KeyframeInput, Mapper
 from .semantic_fusion import SemanticView, fuse_into
 from .semantics2d import Semantics2D, semantic_size, semantic_view
 

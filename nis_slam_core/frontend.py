@@ -29,10 +29,9 @@ from enum import Enum
 import numpy as np
 
 from .config import SlamConfig
-from .datasets.base import sanitize_depth
 from .frame_odometry import FrameOdometry
 from .geometry import Intrinsics, so3_exp, so3_log
-from .mapping import FrameError
+from .frames import FrameError, sanitize_depth
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
 from .tracking import Tracker, TrackResult

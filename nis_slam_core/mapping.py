@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .config import SlamConfig
-from .datasets.base import sanitize_depth
+from .frames import FrameError, sanitize_depth
 from .geometry import Intrinsics, backproject_pixels
 from .lie import se3_exp
 from .fused_mapping import fused_applies, fused_mapping_loss
@@ -71,10 +71,6 @@ class StageClock:
 def _untimed(name: str) -> contextlib.nullcontext:
     """The stage context of a mapper without a clock."""
     return contextlib.nullcontext()
-
-
-class FrameError(ValueError):
-    """A frame cannot be used (wrong size, no valid depth, non-finite pose)."""
 
 
 def _sem_at(sem: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -50,10 +50,9 @@ import torch
 from .config import SlamConfig
 from .lie import se3_exp, se3_exp_np
 from .losses import total_loss
-from .datasets.base import sanitize_depth
 from .degeneracy import analyse
 from .geometry import Intrinsics, backproject_pixels
-from .mapping import FrameError
+from .frames import FrameError, sanitize_depth
 from .model import ImplicitMap, MapSnapshot
 from .photometric import PhotoMatch, PhotometricTarget, PhotoPoints, image_gradient, intensity, select_pixels
 from .plane_target import PlaneMatch, PlaneTarget

@@ -13,6 +13,7 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
+from nis_slam_core.frames import sanitize_depth
 from nis_slam_core.geometry import Intrinsics, is_rigid_transform
 
 log = logging.getLogger(__name__)
@@ -42,17 +43,6 @@ class RGBDFrame:
     depth: np.ndarray
     pose_gt: np.ndarray | None
     labels_gt: np.ndarray | None = None
-
-
-def sanitize_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
-    """Depth (H, W) in metres -> float32 copy with NaN, inf, values <= 0 and values above
-    ``max_depth`` (if given) set to 0 (= invalid)."""
-    d = np.array(depth, dtype=np.float32, copy=True)
-    bad = ~np.isfinite(d) | (d <= 0)
-    if max_depth is not None:
-        bad |= d > max_depth
-    d[bad] = 0.0
-    return d
 
 
 def _check_file(path: Path) -> None:

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from nis_slam_core.config import config_from_dict
-from nis_slam_core.mapping import FrameError, Mapper
+from nis_slam_core.frames import FrameError
+from nis_slam_core.mapping import Mapper
 from nis_slam_core.render import pixel_rays, render_rays, sample_depths
 
 

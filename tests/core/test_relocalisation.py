@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from nis_slam_core.datasets import open_sequence
-from nis_slam_core.datasets.base import sanitize_depth
+from nis_slam_core.frames import sanitize_depth
 from nis_slam_core.relocalisation import FeatureRelocaliser
 from nis_slam_core.synthetic import generate_scene
 

@@ -9,7 +9,8 @@ import torch
 
 from nis_slam_core.config import ConfigError, config_from_dict
 from nis_slam_core.geometry import Intrinsics
-from nis_slam_core.mapping import FrameError, KeyframeInput, Mapper
+from nis_slam_core.frames import FrameError
+from nis_slam_core.mapping import KeyframeInput, Mapper
 from nis_slam_core.tracking import Tracker, progressive_delta
 
 CAM = Intrinsics(fx=50.0, fy=50.0, cx=31.5, cy=23.5, width=64, height=48)
