@@ -51,7 +51,6 @@ import numpy as np
 import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
@@ -70,7 +69,6 @@ from nis_slam_msgs.msg import KeyframePoses
 from nis_slam_msgs.srv import RenderView, Reset, SaveMap
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics
 from .map_outputs import MapOutputs
 from .node_config import (
     DEFAULT_LABEL_MAP,
@@ -80,7 +78,7 @@ from .node_config import (
     node_options,
     qos_profile,
 )
-from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, set_threads, status_message
+from .node_runtime import DropCounter, Latency, StatusReporter, Worker, lower_priority, run_node, set_threads
 
 NODE_NAME = "mapping_node"
 STATE_FILE = "mapper_state.npz"
@@ -109,7 +107,6 @@ class MappingNode(Node):
         if cfg.label_map or label_file.is_file():
             label_map = load_label_map(label_file)
             self.class_names, self.class_colors = list(label_map.names), label_map.colors
-        self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
         self.step_time = Latency()
         self.cond = threading.Condition()
@@ -142,8 +139,7 @@ class MappingNode(Node):
         self.mesh_pub = self.create_publisher(cv.SemanticMeshMsg, t.semantic_mesh.name, qos_profile(t.semantic_mesh))
         self.marker_pub = self.create_publisher(Marker, t.semantic_mesh_marker.name,
                                                 qos_profile(t.semantic_mesh_marker))
-        self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
+        self.status = StatusReporter(self, cfg, NODE_NAME)  # status topic, /diagnostics + watchdog, progress log
         self.map_outputs = MapOutputs(self, cfg, self.counter, self.lock, lambda: self.mapper,
                                       self._mesh)  # occupancy grid, semantic cloud
         self.create_subscription(cv.KeyframeMsg, t.keyframe.name, self._on_keyframe, qos_profile(t.keyframe),
@@ -160,7 +156,6 @@ class MappingNode(Node):
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(cfg.mesh_period, self._mesh_tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
-        self._last_log = time.monotonic()
         self.worker = Worker("mapping", self._step, self.get_logger(), self.counter)
         m, e, lc = self.slam_cfg.mapping, self.slam_cfg.encoding, self.slam_cfg.live
         checkpoints = f"{self.checkpoint_dir} every {cfg.checkpoint_every} keyframes" if self.checkpoint_dir else "off"
@@ -581,15 +576,10 @@ class MappingNode(Node):
             "connected": self.map_pub.get_subscription_count() > 0,
         }
         fields |= self.map_outputs.status()
-        self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)
-        now = time.monotonic()
-        if now - self._last_log >= self.cfg.log_period:
-            self._last_log = now
-            e = counts["events"]
-            self.get_logger().info(
-                f"{e.get('keyframes_mapped', 0)} keyframes mapped of {e.get('received', 0)} messages, {queued} queued, "
-                f"map v{self.published_version}, drops {counts['drops']}, step {self.step_time.report()}")
+        e = counts["events"]
+        self.status.report(fields, lambda: (
+            f"{e.get('keyframes_mapped', 0)} keyframes mapped of {e.get('received', 0)} messages, {queued} queued, "
+            f"map v{self.published_version}, drops {counts['drops']}, step {self.step_time.report()}"))
 
 
 def main(argv: list[str] | None = None) -> int:

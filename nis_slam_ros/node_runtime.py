@@ -91,6 +91,36 @@ class Latency:
                     "max_ms": round(self.max, 2)}
 
 
+class StatusReporter:
+    """A node's status surface: the JSON status message on ``topics.status``, /diagnostics
+    with the input watchdog (:class:`~nis_slam_ros.diagnostics.NodeDiagnostics`) and a
+    progress log line every ``log_period`` s. :meth:`report` is called from the node's status
+    timer with that node's fields."""
+
+    def __init__(self, node, cfg, node_name: str):
+        from std_msgs.msg import String
+
+        from .diagnostics import NodeDiagnostics
+        from .node_config import qos_profile
+
+        self.node_name = node_name
+        self.started = time.monotonic()
+        self._publisher = node.create_publisher(String, cfg.topics.status.name, qos_profile(cfg.topics.status))
+        self.diagnostics = NodeDiagnostics(node, cfg, node_name)
+        self._logger = node.get_logger()
+        self._log_period = cfg.log_period
+        self._last_log = time.monotonic()
+
+    def report(self, fields: dict[str, Any], progress: Callable[[], str]) -> None:
+        """Publish ``fields`` (status + diagnostics); log ``progress()`` when one is due."""
+        self._publisher.publish(status_message(self.node_name, self.started, fields))
+        self.diagnostics.update(fields)
+        now = time.monotonic()
+        if now - self._last_log >= self._log_period:
+            self._last_log = now
+            self._logger.info(progress())
+
+
 def status_message(node_name: str, started: float, fields: dict[str, Any]):
     """std_msgs/String holding one JSON object: node name, uptime (s) and ``fields``."""
     from std_msgs.msg import String

@@ -25,7 +25,6 @@ import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-from std_msgs.msg import String
 
 from nis_slam_core.segmentation import (
     LabelMap,
@@ -37,9 +36,8 @@ from nis_slam_core.segmentation import (
 )
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics
 from .node_config import DEFAULT_MODEL, SegmentationNodeConfig, declare_node_config, node_options, qos_profile
-from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, status_message
+from .node_runtime import DropCounter, Latency, StatusReporter, Worker, lower_priority, run_node
 
 NODE_NAME = "segmentation_node"
 
@@ -78,7 +76,6 @@ class SegmentationNode(Node):
         self.get_logger().info(
             f"model {model} ({self.segmenter.output_format}, {cfg.threads} thread(s), providers "
             f"{self.segmenter.providers}); classes {self.class_names or 'from the first output'}")
-        self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()
         self.queue: deque[tuple[float, Image, tuple[int, int] | None]] = deque()  # (received, image, (h, w) out)
@@ -86,8 +83,7 @@ class SegmentationNode(Node):
         self.busy = False
         t = cfg.topics
         self.pub = self.create_publisher(cv.SegmentationMsg, t.segmentation.name, qos_profile(t.segmentation))
-        self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
+        self.status = StatusReporter(self, cfg, NODE_NAME)  # status topic, /diagnostics + watchdog, progress log
         self.worker = Worker("segmentation", self._step, self.get_logger(), self.counter)
         group = MutuallyExclusiveCallbackGroup()
         self.live = self.slam_cfg.schedule == "live"
@@ -97,7 +93,6 @@ class SegmentationNode(Node):
         else:
             self.create_subscription(Image, t.color.name, self._on_color, qos_profile(t.color), callback_group=group)
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
-        self._last_log = time.monotonic()
 
     def start(self) -> None:
         self.worker.start()
@@ -160,14 +155,9 @@ class SegmentationNode(Node):
         counts = self.counter.snapshot()
         fields = counts | {"queued": queued, "idle": not busy and not queued, "latency": self.latency.report(),
                            "connected": self.pub.get_subscription_count() > 0}
-        self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)
-        now = time.monotonic()
-        if now - self._last_log >= self.cfg.log_period:
-            self._last_log = now
-            self.get_logger().info(f"segmented {counts['events'].get('published', 0)} of "
-                                   f"{counts['events'].get('received', 0)} images, drops {counts['drops']}, "
-                                   f"latency {self.latency.report()}")
+        self.status.report(fields, lambda: (
+            f"segmented {counts['events'].get('published', 0)} of {counts['events'].get('received', 0)} images, "
+            f"drops {counts['drops']}, latency {self.latency.report()}"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,7 +50,6 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
-from std_msgs.msg import String
 
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.frame_queue import FrameQueue, Waiting
@@ -61,9 +60,8 @@ from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
 from . import conversions as cv
-from .diagnostics import NodeDiagnostics
 from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
-from .node_runtime import DropCounter, Latency, Worker, lower_priority, run_node, set_threads, status_message
+from .node_runtime import DropCounter, Latency, StatusReporter, Worker, lower_priority, run_node, set_threads
 from .odometry import PoseOutputs  # TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
 
@@ -87,7 +85,6 @@ class TrackingNode(Node):
         cfg, t = self.cfg, self.cfg.topics
         set_threads(cfg.threads)
         self.live = self.slam_cfg.schedule == "live"
-        self.started = time.monotonic()
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()  # frame set complete -> pose published (queueing included)
         self.step_time = Latency()  # decoding + tracking + publishing of one frame
@@ -121,9 +118,8 @@ class TrackingNode(Node):
         self.path_pub = self.create_publisher(PathMsg, t.path.name, qos_profile(t.path))
         self.path_poses = cv.PathPoses(cfg.path_max_length)
         self.kf_pub = self.create_publisher(cv.KeyframeMsg, t.keyframe.name, qos_profile(t.keyframe))
-        self.status_pub = self.create_publisher(String, t.status.name, qos_profile(t.status))
         self.pose_outputs = PoseOutputs(self, cfg, self.counter)  # TF + odometry
-        self.diagnostics = NodeDiagnostics(self, cfg, NODE_NAME)  # /diagnostics, watchdog
+        self.status = StatusReporter(self, cfg, NODE_NAME)  # status topic, /diagnostics + watchdog, progress log
         inputs_group = MutuallyExclusiveCallbackGroup()
         for topic, msg_type in ((t.color, Image), (t.depth, Image), (t.camera_info, CameraInfo)):
             self.create_subscription(msg_type, topic.name, self._input_callback(topic.name), qos_profile(topic),
@@ -141,7 +137,6 @@ class TrackingNode(Node):
         self.create_service(SaveMap, cfg.services.save_trajectory, self._save_trajectory,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(cfg.status_period, self._publish_status, callback_group=MutuallyExclusiveCallbackGroup())
-        self._last_log = time.monotonic()
         self.worker = Worker("tracking", self._step, self.get_logger(), self.counter)
         schedule = ("live: keyframes by need, never waiting for the map" if self.live else
                     f"exact: keyframe every {self.slam_cfg.mapping.keyframe_every} frames")
@@ -535,17 +530,12 @@ class TrackingNode(Node):
             and (self.seg_sub is None or self.seg_sub.get_publisher_count() > 0),
         }
         fields |= self.pose_outputs.status()  # tracking state
-        self.status_pub.publish(status_message(NODE_NAME, self.started, fields))
-        self.diagnostics.update(fields)
-        now = time.monotonic()
-        if now - self._last_log >= self.cfg.log_period:
-            self._last_log = now
-            e = counts["events"]
-            self.get_logger().info(
-                f"{e.get('poses', 0)} poses from {e.get('frames_synced', 0)} synchronised frames "
-                f"({e.get('keyframes_sent', 0)} keyframes, {e.get('lost', 0)} lost, state {fields['tracking_state']}), "
-                f"{queued} queued, map v{fields['map_version']}, drops {counts['drops']}, per frame "
-                f"{self.step_time.report()}, latency {self.latency.report()}")
+        e = counts["events"]
+        self.status.report(fields, lambda: (
+            f"{e.get('poses', 0)} poses from {e.get('frames_synced', 0)} synchronised frames "
+            f"({e.get('keyframes_sent', 0)} keyframes, {e.get('lost', 0)} lost, state {fields['tracking_state']}), "
+            f"{queued} queued, map v{fields['map_version']}, drops {counts['drops']}, per frame "
+            f"{self.step_time.report()}, latency {self.latency.report()}"))
 
 
 def main(argv: list[str] | None = None) -> int:
