@@ -128,7 +128,7 @@ term reaches them), over one batch of the mapper's rays."""
     with torch.no_grad():
         b = mapper._batch(cfg.mapping.rays)
         c2w = torch.stack(mapper.poses0)[b["kf"]]
-        rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
+        rays = pixel_rays(c2w, b["u"], b["v"], cam)
         z = sample_depths(b["depth"], r.mapping_n_uniform, r.n_surface, r.near, r.far, r.surface_range, mapper.gen,
                           inner_range=r.surface_inner_range, uniform_to_depth=r.mapping_uniform_span == "depth")
         w = render_rays(mapper.model, rays, z, r.delta, color=False, semantics=False).weights

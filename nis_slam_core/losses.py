@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from .config import LossConfig
+from .geometry import Intrinsics, ray_directions
 from .model import ImplicitMap
 from .render import RenderResult
 
@@ -40,8 +41,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / n.clamp(min=1)
 
 
-def distance_scale(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, min_scale: float,
-                   step: int = 3) -> np.ndarray:
+def distance_scale(depth: np.ndarray, camera: Intrinsics, min_scale: float, step: int = 3) -> np.ndarray:
     """Per-pixel factor k [H,W] (float32) from projective to tangent-plane distance.
 
     A sample at depth z on the ray through pixel (u, v) lies (D - z) * k from the plane
@@ -63,8 +63,9 @@ def distance_scale(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float
     den = cv2.boxFilter(valid, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
     ds = np.where(den > 0, num / np.maximum(den, 1.0), 0.0).astype(np.float32)
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-    x, y = (u - cx) / fx, (v - cy) / fy
-    p = np.stack([x * ds, y * ds, ds], axis=-1)
+    rays = ray_directions(camera, u, v)
+    x, y = rays[..., 0], rays[..., 1]
+    p = rays * ds[..., None]
     s = step
     du = p[s:-s, 2 * s:] - p[s:-s, :-2 * s]
     dv = p[2 * s:, s:-s] - p[:-2 * s, s:-s]

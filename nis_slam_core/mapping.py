@@ -177,7 +177,7 @@ class Mapper:
         lc, cam = self.cfg.loss, self.camera
         if lc.sdf_distance != "normal":
             return None
-        return distance_scale(depth, cam.fx, cam.fy, cam.cx, cam.cy, lc.sdf_min_scale)
+        return distance_scale(depth, cam, lc.sdf_min_scale)
 
     def _check(self, kf: KeyframeInput) -> tuple[np.ndarray, np.ndarray]:
         cam = self.camera
@@ -304,7 +304,7 @@ class Mapper:
                 b = self._batch(m.rays)
             with stage("sample"):
                 c2w = (se3_exp(delta) @ poses0)[b["kf"]]  # one exponential per keyframe, not per ray
-                rays = pixel_rays(c2w, b["u"], b["v"], cam.fx, cam.fy, cam.cx, cam.cy)
+                rays = pixel_rays(c2w, b["u"], b["v"], cam)
                 z = sample_depths(b["depth"], r.mapping_n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen,
                                   inner_range=r.surface_inner_range,
                                   uniform_to_depth=r.mapping_uniform_span == "depth")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .geometry import Intrinsics, ray_directions
 from .model import ImplicitMap
 
 
@@ -39,9 +40,10 @@ class RenderResult:
     weights: torch.Tensor
 
 
-def pixel_rays(c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor, fx: float, fy: float, cx: float, cy: float) -> Rays:
-    """Rays through pixels (u, v) [R] of a camera with pose c2w [4,4] or per-ray poses [R,4,4]."""
-    dirs_cam = torch.stack([(u - cx) / fx, (v - cy) / fy, torch.ones_like(u)], dim=-1)
+def pixel_rays(c2w: torch.Tensor, u: torch.Tensor, v: torch.Tensor, camera: Intrinsics) -> Rays:
+    """Rays through pixels (u, v) [R] of ``camera`` with pose c2w [4,4] or per-ray poses
+    [R,4,4]; directions have z = 1 in the camera frame (depth along them is metres of z)."""
+    dirs_cam = ray_directions(camera, u, v)
     if c2w.dim() == 2:
         return Rays(origins=c2w[:3, 3].expand_as(dirs_cam), directions=dirs_cam @ c2w[:3, :3].T)
     return Rays(origins=c2w[:, :3, 3], directions=torch.einsum("rij,rj->ri", c2w[:, :3, :3], dirs_cam))

@@ -241,7 +241,7 @@ class Tracker:
             idx = torch.multinomial(prob, t.rays, replacement=True, generator=self.gen)
             u, v = (idx % width).float(), (idx // width).float()
             c2w = se3_exp(xi) @ init_t
-            rays = pixel_rays(c2w, u, v, cam.fx, cam.fy, cam.cx, cam.cy)
+            rays = pixel_rays(c2w, u, v, cam)
             d = depth[idx]
             z = sample_depths(d, r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, self.gen)
             delta = progressive_delta(i, iterations, t.delta_max, t.delta_min) if t.progressive_delta else r.delta
@@ -261,7 +261,7 @@ class Tracker:
         cam, r = self.camera, self.cfg.render
         pick = valid_idx[torch.randperm(len(valid_idx), generator=self.gen)[:2048]]
         u, v = (pick % cam.width).float(), (pick // cam.width).float()
-        rays = pixel_rays(torch.tensor(pose, dtype=torch.float32), u, v, cam.fx, cam.fy, cam.cx, cam.cy)
+        rays = pixel_rays(torch.tensor(pose, dtype=torch.float32), u, v, cam)
         with torch.no_grad():
             z = sample_depths(depth[pick], r.n_uniform, r.n_surface, r.near, r.far, r.surface_range, perturb=False)
             res = render_rays(self.model, rays, z, r.delta, color=False, semantics=False)

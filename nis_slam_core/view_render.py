@@ -311,7 +311,7 @@ def _over_tiles(model: ImplicitMap, pose, camera: Intrinsics, u, v, start, tile_
     with torch.no_grad():
         for i in range(0, max(n, 1), tile_pixels):  # an empty batch still yields empty outputs
             sl = slice(i, min(n, i + tile_pixels))
-            rays = pixel_rays(c2w, u_t[sl], v_t[sl], camera.fx, camera.fy, camera.cx, camera.cy)
+            rays = pixel_rays(c2w, u_t[sl], v_t[sl], camera)
             lo, hi = _box_interval(rays, model.bounds, res.near, res.far)
             if start_t is not None:
                 lo = torch.maximum(lo, start_t[sl])

@@ -4,6 +4,7 @@ import numpy as np
 import torch
 
 from nis_slam_core.config import LossConfig
+from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.losses import distance_scale, sdf_losses, total_loss
 from nis_slam_core.render import RenderResult
 
@@ -55,13 +56,13 @@ def test_distance_scale_of_a_tilted_plane():
     fx = fy = 100.0
     cx, cy, w, h = 39.5, 29.5, 80, 60
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x, y = (u - cx) / fx, (v - cy) / fy
+    y = (v - cy) / fy
     n = np.array([0.0, -np.sin(1.2), -np.cos(1.2)])  # a floor-like plane 69 degrees from fronto-parallel
     depth = (-1.0 / (n[1] * y + n[2])).astype(np.float32)  # plane n . p = 1 seen by rays (x, y, 1)
     depth[depth <= 0] = 0
     depth[:, :5] = 0.0  # invalid columns
     depth[40:, 50:] *= 0.5  # an occlusion edge
-    k = distance_scale(depth, fx, fy, cx, cy, min_scale=0.2)
+    k = distance_scale(depth, Intrinsics(fx, fy, cx, cy, w, h), min_scale=0.2)
     expect = np.clip(np.abs(n[1] * y + n[2]), 0.2, None)
     inner = np.zeros((h, w), bool)
     inner[6:34, 12:44] = True
@@ -69,5 +70,5 @@ def test_distance_scale_of_a_tilted_plane():
     assert np.all(k[:, :5] == 1.0)  # no normal: projective
     assert np.all(k[38:43, 50] == 1.0)  # across the edge: projective
     assert np.all(k >= 0.2)
-    fronto = distance_scale(np.full((h, w), 2.0, np.float32), fx, fy, cx, cy, 0.2)
+    fronto = distance_scale(np.full((h, w), 2.0, np.float32), Intrinsics(fx, fy, cx, cy, w, h), 0.2)
     assert np.allclose(fronto, 1.0, atol=1e-5)

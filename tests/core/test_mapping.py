@@ -30,7 +30,7 @@ def test_map_learns_the_wall(wall):
     held_out = make(9, 0.05)
     v, u = np.mgrid[2:CAM.height:5, 2:CAM.width:5].reshape(2, -1)
     ut, vt = torch.tensor(u, dtype=torch.float32), torch.tensor(v, dtype=torch.float32)
-    rays = pixel_rays(torch.tensor(held_out.pose, dtype=torch.float32), ut, vt, CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    rays = pixel_rays(torch.tensor(held_out.pose, dtype=torch.float32), ut, vt, CAM)
     gt = torch.tensor(held_out.depth[v, u])
     r = mapper.cfg.render
     with torch.no_grad():

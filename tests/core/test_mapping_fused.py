@@ -54,7 +54,7 @@ def _loss(model, fused: bool, with_sem: bool, with_scale: bool, delta: torch.Ten
     poses0[1, :3, 3] = torch.tensor([0.1, 0.0, -0.05])
     kf = torch.arange(96) % 2
     c2w = se3_exp(delta[kf]) @ poses0[kf]
-    rays = pixel_rays(c2w, u, v, 50.0, 50.0, 32.0, 24.0)
+    rays = pixel_rays(c2w, u, v, Intrinsics(50.0, 50.0, 32.0, 24.0, 64, 48))
     sc = scale if with_scale else None
     st, sf = (sem, fused_t) if with_sem else (None, None)
     if fused:

@@ -2,6 +2,7 @@
 
 import torch
 
+from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.render import bell_weights, pixel_rays, sample_depths
 
 
@@ -18,7 +19,7 @@ def test_pixel_rays_project_back():
     c2w = _pose(0.3, [1.0, -2.0, 0.5])
     u = torch.tensor([0.0, 320.0, 639.0])
     v = torch.tensor([0.0, 240.0, 479.0])
-    rays = pixel_rays(c2w, u, v, fx, fy, cx, cy)
+    rays = pixel_rays(c2w, u, v, Intrinsics(fx, fy, cx, cy, 640, 480))
     z = torch.tensor([0.7, 1.5, 3.0])
     world = rays.origins + z[:, None] * rays.directions
     cam = (world - c2w[:3, 3]) @ c2w[:3, :3]
@@ -26,7 +27,7 @@ def test_pixel_rays_project_back():
     assert torch.allclose(fx * cam[:, 0] / cam[:, 2] + cx, u, atol=1e-3)
     assert torch.allclose(fy * cam[:, 1] / cam[:, 2] + cy, v, atol=1e-3)
     # per-ray poses give the same rays
-    batched = pixel_rays(c2w.expand(3, 4, 4), u, v, fx, fy, cx, cy)
+    batched = pixel_rays(c2w.expand(3, 4, 4), u, v, Intrinsics(fx, fy, cx, cy, 640, 480))
     assert torch.allclose(batched.directions, rays.directions) and torch.allclose(batched.origins, rays.origins)
 
 

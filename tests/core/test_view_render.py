@@ -151,8 +151,7 @@ def test_coarse_steps_never_jump_the_negative_band():
 
     m = Banded(config_from_dict(TINY), [[-5, -5, -1], [5, 5, 5]], 2)
     v, u = np.mgrid[0:CAM.height:3, 0:CAM.width:3].reshape(2, -1)
-    rays = pixel_rays(torch.eye(4), torch.tensor(u, dtype=torch.float32), torch.tensor(v, dtype=torch.float32),
-                      CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    rays = pixel_rays(torch.eye(4), torch.tensor(u, dtype=torch.float32), torch.tensor(v, dtype=torch.float32), CAM)
     n = len(u)
     start = 0.1 + 0.05 * torch.rand(n, generator=torch.Generator().manual_seed(0))  # every phase of the step
     hit, depth = surface_search(m, rays, start, torch.full((n,), 6.0), step=0.95 * m.cfg.model.truncation)
@@ -174,7 +173,7 @@ def test_floaters_are_stepped_over():
 
     m = Floater(config_from_dict(TINY), [[-5, -5, -1], [5, 5, 5]], 2)
     n = 50
-    rays = pixel_rays(torch.eye(4), torch.linspace(0, 79, n), torch.linspace(0, 59, n), CAM.fx, CAM.fy, CAM.cx, CAM.cy)
+    rays = pixel_rays(torch.eye(4), torch.linspace(0, 79, n), torch.linspace(0, 59, n), CAM)
     start, end = torch.full((n,), 0.1), torch.full((n,), 6.0)
     hit, depth = surface_search(m, rays, start, end, step=0.02, confirm=1.0)
     assert hit.all() and float((depth - 2.0).abs().max()) < 1e-3
