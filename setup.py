@@ -36,6 +36,7 @@ setup(
             "nis-slam = nis_slam_core.cli:main",
             "nis-slam-bag = nis_slam_ros.bag_cli:main",
             "nis-slam-launch = nis_slam_ros.launch:main",
+            "nis-slam-view = nis_slam_ros.viewer:main",
             "segmentation_node = nis_slam_ros.segmentation_node:main",
             "tracking_node = nis_slam_ros.tracking_node:main",
             "mapping_node = nis_slam_ros.mapping_node:main",

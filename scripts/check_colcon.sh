@@ -41,6 +41,7 @@ cd /tmp
 BIN="$WS/install/nis_slam_ros/bin"
 [[ -d "$BIN" ]] || BIN="$WS/install/nis_slam_ros/lib/nis_slam_ros"
 "$BIN/nis-slam" --help > /dev/null
+"$BIN/nis-slam-view" --help > /dev/null
 for node in tracking_node mapping_node; do
   log="$WS/$node.log"
   ROS_DOMAIN_ID=$(( ($$ % 200) + 20 )) "$BIN/$node" > "$log" 2>&1 &

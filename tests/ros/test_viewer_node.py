@@ -1,0 +1,135 @@
+"""nis-slam-view over real DDS, in a real headless Chromium.
+
+A publisher process (this file run as a script: ``python test_viewer_node.py publish``)
+plays what the nodes publish, on the default topics of a private ROS domain: camera info and
+colour images, /nis_slam/pose along an arc, /nis_slam/path, a semantic mesh (a box whose
+faces carry classes) and a status message. The viewer process (``python -m
+nis_slam_ros.viewer``) serves Rerun's web viewer; Chromium opens it and the screenshot shows
+the trajectory (orange) and the semantic mesh (class colours) in the 3-D view.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+for path in (REPO, HERE, HERE.parent):  # the publisher script runs outside pytest
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+import test_nodes as helpers  # noqa: E402
+
+TRAJECTORY_RGB = np.array([255, 140, 0])
+
+
+def _scene():
+    """Poses [N,4,4] on an arc looking at a labelled 2 m box at the origin (z up)."""
+    import trimesh
+
+    from nis_slam_core.geometry import look_at_pose
+    from nis_slam_core.mesh import SemanticMesh
+
+    box = trimesh.creation.box(extents=(2.0, 2.0, 1.0)).subdivide().subdivide()
+    labels = (np.floor(box.vertices[:, 0] + 1.0) + 2 * (box.vertices[:, 2] > 0)).astype(np.int32)
+    mesh = SemanticMesh(box.vertices, box.faces, labels=labels)
+    poses = [look_at_pose(np.array([4.0 * np.cos(a), 4.0 * np.sin(a), 2.0]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+             for a in np.linspace(0.0, 1.5, 30)]
+    return np.stack(poses), mesh
+
+
+def _publish(seconds: float) -> int:
+    """Publish the scene on the default topics until ``seconds`` have passed."""
+    from nav_msgs.msg import Path as PathMsg
+    from sensor_msgs.msg import CameraInfo, Image
+    from std_msgs.msg import String
+
+    from geometry_msgs.msg import PoseStamped
+    from nis_slam_core.geometry import Intrinsics
+    from nis_slam_msgs.msg import SemanticMesh
+    from nis_slam_ros import conversions as cv
+    from nis_slam_ros import dds
+    from nis_slam_ros.node_config import TrackingNodeConfig, qos_profile
+
+    dds.apply_dds_environment()
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node("viewer_test_publisher")
+    t = TrackingNodeConfig().topics
+    pubs = {name: node.create_publisher(kind, getattr(t, name).name, qos_profile(getattr(t, name)))
+            for name, kind in (("color", Image), ("camera_info", CameraInfo), ("pose", PoseStamped),
+                               ("path", PathMsg), ("semantic_mesh", SemanticMesh), ("status", String))}
+    poses, mesh = _scene()
+    camera = Intrinsics(80.0, 80.0, 39.5, 29.5, 80, 60)
+    rgb = np.zeros((60, 80, 3), np.uint8)
+    rgb[:, :, 2] = 200
+    start = time.monotonic()
+    i = 0
+    while time.monotonic() - start < seconds:
+        k = i % len(poses)
+        stamp = 1_000_000_000 + 33_333_333 * i
+        pubs["camera_info"].publish(cv.intrinsics_to_camera_info(camera, stamp, "camera"))
+        pubs["color"].publish(cv.rgb_to_image(rgb, stamp, "camera"))
+        pubs["pose"].publish(cv.matrix_to_pose_stamped(poses[k], stamp))
+        if k == len(poses) - 1:
+            path = PathMsg(header=cv.make_header(stamp, cv.MAP_FRAME))
+            path.poses = [cv.matrix_to_pose_stamped(p, stamp) for p in poses]
+            pubs["path"].publish(path)
+            pubs["semantic_mesh"].publish(cv.semantic_mesh_to_msg(mesh, 1 + i // len(poses), stamp))
+            pubs["status"].publish(String(data=json.dumps({"node": "tracking_node", "poses": i + 1})))
+        i += 1
+        rclpy.spin_once(node, timeout_sec=0.03)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def count_near(img: np.ndarray, rgb, tol: int) -> int:
+    return int((np.abs(img[..., :3].astype(int) - np.asarray(rgb)).max(axis=-1) <= tol).sum())
+
+
+def test_viewer_node_draws_what_the_nodes_publish(tmp_path):
+    import cv2
+
+    from headless_browser import HeadlessBrowser, chromium_path
+
+    assert chromium_path() is not None, "chromium is not installed (apt-get install chromium)"
+    port = 20000 + (os.getpid() * 13) % 20000
+    with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(31))) as kids:
+        viewer = kids.start("viewer", [sys.executable, "-m", "nis_slam_ros.viewer", "--port", str(port),
+                                       "--image-every", "5"])
+        kids.start("publisher", [sys.executable, str(Path(__file__).resolve()), "publish", "150"])
+        url = helpers.wait_for("viewer URL", lambda: next(
+            (json.loads(line)["viewer"] for line in kids.log("viewer").splitlines() if line.startswith('{"viewer"')),
+            None), 60, kids)
+        assert url.startswith(f"http://127.0.0.1:{port}/?url=")
+        shot = tmp_path / "viewer_node.png"
+        with HeadlessBrowser(1280, 800) as browser:
+            browser.open(url)
+            found = {}
+            for _ in range(40):  # until drawn (WASM start + software rendering)
+                time.sleep(2)
+                img = cv2.cvtColor(cv2.imread(str(browser.screenshot(shot))), cv2.COLOR_BGR2RGB)
+                view = img[60:, : int(0.7 * img.shape[1])]  # the 3-D view
+                orange = count_near(view, TRAJECTORY_RGB, 30)
+                saturated = int((view.astype(int).max(-1) - view.astype(int).min(-1) > 40).sum())
+                found = {"trajectory": orange, "mesh": saturated - orange, "pixels": view.shape[0] * view.shape[1]}
+                if 20 < orange < 0.05 * found["pixels"] and found["mesh"] > 0.01 * found["pixels"]:
+                    break
+            title = browser.evaluate("document.title")
+        assert viewer.poll() is None, kids.logs()  # still serving
+        assert kids.stop("viewer") == 0, kids.logs()
+    assert "rerun" in str(title).lower(), title
+    assert 20 < found["trajectory"] < 0.05 * found["pixels"], found
+    assert found["mesh"] > 0.01 * found["pixels"], found
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "publish":
+    sys.exit(_publish(float(sys.argv[2])))
