@@ -190,7 +190,11 @@ def stop_by_deadline(seconds: float, logger) -> None:
 
     def watch() -> None:
         time.sleep(seconds)
-        logger.error(f"shutdown did not finish within {seconds:g} s: the stacks of all threads follow; exiting")
+        message = f"shutdown did not finish within {seconds:g} s: the stacks of all threads follow; exiting"
+        try:
+            logger.error(message)
+        except Exception:  # noqa: BLE001 - rclpy's logging may be gone by now; the exit must happen
+            print(message, file=sys.stderr)
         faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
         sys.stderr.flush()
         os._exit(EXIT_STOPPED_LATE)
