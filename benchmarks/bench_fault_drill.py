@@ -12,8 +12,8 @@ machine the system runs far behind the bag, so the playback clock says nothing);
 restarts both (the mapping node resuming from its checkpoint, the tracking node re-joining
 the map, the bag replayed from its last pose). Reported per run: exit code, restarts, poses in
 ``trajectory.txt`` / frames (coverage), ATE, mesh accuracy / completion (``demo.evaluate``);
-for the drill whether the restarted tracking node's poses run without a gap to the last frame
-(every frame after the restart got a pose), and whether its mesh accuracy and completion are
+for the drill whether ``trajectory.txt`` holds every frame once, in order (every frame after
+the restart got a pose), and whether its mesh accuracy and completion are
 within 10 % of the undisturbed run's. Prints a table, then one JSON line, also appended to
 ``results/fault_drill.jsonl``.
 """
@@ -107,12 +107,15 @@ def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills:
             if "mesh" in metrics else None}
 
 
-def tail_without_gap(run: Path, stamps: np.ndarray, first_own: int) -> bool:
-    """The last ``first_own`` poses of trajectory.txt are the sequence's last frames, one each."""
+def every_frame_posed(run: Path, stamps: np.ndarray) -> bool:
+    """trajectory.txt holds every frame of the sequence once, in order. The launcher writes the
+    dead tracking node's published poses, then the restarted node's own (``trajectory_sources``),
+    so this says no frame after the restart lacks a pose, also when the node was killed after
+    the last frame had its pose (no own poses then)."""
     from nis_slam_core.eval.ate import read_tum_trajectory
 
     traj = np.round(read_tum_trajectory(run / "trajectory.txt").timestamps, 6)
-    return first_own > 0 and np.array_equal(traj[-first_own:], np.round(stamps[-first_own:], 6))
+    return bool(np.array_equal(traj, np.round(stamps, 6)))
 
 
 def main() -> int:
@@ -143,8 +146,8 @@ def main() -> int:
     from nis_slam_core.datasets import open_sequence
 
     stamps = np.asarray(open_sequence(scene_dir).timestamps)
-    own = (drill["trajectory_sources"] or {}).get("tracking_node", 0)
-    drill["every_frame_after_restart_posed"] = tail_without_gap(out / "drill", stamps, own)
+    drill["every_frame_after_restart_posed"] = every_frame_posed(out / "drill", stamps)
+    drill["tracking_killed_after_last_pose"] = (drill["trajectory_sources"] or {}).get("tracking_node", 0) == 0
     within = None
     if plain["mesh"] and drill["mesh"]:
         within = all(drill["mesh"][k] <= 1.1 * plain["mesh"][k] for k in ("accuracy_cm", "completion_cm"))
@@ -157,7 +160,8 @@ def main() -> int:
         print(f"{name:12s} exit {r['exit']} restarts {r['restarts']} poses {r['poses']}/{r['frames']} "
               f"ATE {r['ate_rmse_cm']:.2f} cm accuracy {m.get('accuracy_cm', float('nan')):.2f} cm "
               f"completion {m.get('completion_cm', float('nan')):.2f} cm wall {r['wall_s']} s")
-    record_result("fault_drill", result, parser, args,
+    parsed = argparse.Namespace(**{k: v for k, v in vars(args).items() if k != "no_segmentation"})
+    record_result("fault_drill", result, parser, parsed,
                   lab=["demo params (launch_scripts/demo_params.yaml)", *small_image(args.width, args.height)])
     print(json.dumps(result))
     return 0

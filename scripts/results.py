@@ -293,6 +293,15 @@ def nodes_headline(f: dict) -> str:
             f"{fmt(f.get('ate_ratio'))}); image-to-pose latency median {fmt(f.get('latency_ms_median'), 0)} ms")
 
 
+def fault_drill_headline(f: dict) -> str:
+    u, d = f.get("undisturbed") or {}, f.get("drill") or {}
+    um, dm = u.get("mesh") or {}, d.get("mesh") or {}
+    return (f"mapping and tracking nodes SIGKILLed once each: exit {fmt(d.get('exit'))}, {fmt(d.get('poses'))}/"
+            f"{fmt(d.get('frames'))} frames posed, ATE {fmt(d.get('ate_rmse_cm'))} cm (undisturbed "
+            f"{fmt(u.get('ate_rmse_cm'))}), mesh Acc / Comp {fmt(dm.get('accuracy_cm'))} / {fmt(dm.get('completion_cm'))} "
+            f"cm (undisturbed {fmt(um.get('accuracy_cm'))} / {fmt(um.get('completion_cm'))})")
+
+
 def live_headline(f: dict) -> str:
     parts = []
     for name, r in (f.get("sequences") or {}).items():
@@ -419,6 +428,17 @@ VIEWS: dict[str, View] = {
                    f"{pct(f.get('miou_3d_fusion'))} % (3-D field, fusion)"),
         detail=semantic_detail,
         plot=Plot("mIoU per label source", lambda f: {k: f.get(f"miou_{k}") for k, _ in SEMANTIC_ROWS}, draw_semantic)),
+    "fault_drill": View(
+        "bench_fault_drill.py",
+        "Fault drill: the node system on a 300-frame synthetic room (demo params), once undisturbed and once with "
+        "the mapping node SIGKILLed at a third of the keyframes and the tracking node at two thirds; the launcher "
+        "restarts both (resume from the checkpoint, re-join, replay).",
+        fault_drill_headline,
+        columns=[c("drill exit", "drill.exit", 0), c("poses", "drill.poses", 0), c("frames", "drill.frames", 0),
+                 c("ATE cm", "drill.ate_rmse_cm"), c("ATE undisturbed cm", "undisturbed.ate_rmse_cm"),
+                 c("accuracy cm", "drill.mesh.accuracy_cm"), c("completion cm", "drill.mesh.completion_cm"),
+                 c("accuracy undisturbed cm", "undisturbed.mesh.accuracy_cm"),
+                 c("completion undisturbed cm", "undisturbed.mesh.completion_cm")]),
     "nodes": View(
         "bench_nodes.py",
         "The ROS 2 node system (segmentation, tracking, mapping nodes and the bag player as separate processes) "
