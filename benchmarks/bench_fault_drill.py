@@ -8,7 +8,8 @@ Scene, bag and anchored params as ``make demo`` makes them (``scripts/demo.py``,
 segmentation node). Run 1 is undisturbed. In run 2 the mapping node is killed once a third of
 the frames are mapped and the tracking node once two thirds are (progress from the mapping
 node's checkpoint log lines, "K keyframes", times ``mapping.keyframe_every``: on a loaded
-machine the system runs far behind the bag, so the playback clock says nothing); the launcher
+machine the system runs far behind the bag), or at that fraction of the playback time if that
+comes first (so the tracking node dies while frames still arrive); the launcher
 restarts both (the mapping node resuming from its checkpoint, the tracking node re-joining
 the map, the bag replayed from its last pose). Reported per run: exit code, restarts, poses in
 ``trajectory.txt`` / frames (coverage), ATE, mesh accuracy / completion (``demo.evaluate``);
@@ -62,8 +63,12 @@ def keyframes_mapped(log: Path) -> int:
     return max((int(k) for k in CHECKPOINT.findall(log.read_text())), default=0)
 
 
-def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills: list[tuple[int, str]]) -> dict:
-    """nis-slam-launch on the bag; ``kills``: (keyframes mapped, node) SIGKILLed then."""
+def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int,
+               kills: list[tuple[float, int, str]]) -> dict:
+    """nis-slam-launch on the bag; ``kills``: (fraction, keyframes, node): the node is SIGKILLed
+    once that many keyframes are mapped or that fraction of the playback time has passed,
+    whichever comes first (a slow machine maps far behind the bag; a fast one maps the last
+    keyframes after the bag has ended)."""
     cmd, env = demo.launch_command(bag_dir, run, params, args.rate, domain)
     log = run.parent / f"{run.name}.launch.err"
     run.parent.mkdir(parents=True, exist_ok=True)
@@ -80,8 +85,8 @@ def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills:
                 raise RuntimeError(f"the launcher exited {proc.returncode} before playing; see {log}")
             time.sleep(0.2)
         started = time.monotonic()
-        for keyframes, name in kills:
-            while keyframes_mapped(mapping_log) < keyframes:
+        for fraction, keyframes, name in kills:
+            while keyframes_mapped(mapping_log) < keyframes and time.monotonic() - started < fraction * playback:
                 if proc.poll() is not None:
                     raise RuntimeError(f"the launcher exited {proc.returncode} before {name} was killed; see {log}")
                 time.sleep(0.2)
@@ -89,8 +94,9 @@ def run_system(args, bag_dir: Path, params: Path, run: Path, domain: int, kills:
             if pid is None:
                 raise RuntimeError(f"{name} is not running at {keyframes} keyframes; see {log}")
             os.kill(pid, signal.SIGKILL)
-            killed.append({"node": name, "keyframes": keyframes, "at_s": round(time.monotonic() - started, 1)})
-            print(f"[drill] killed {name} at {keyframes} keyframes, {killed[-1]['at_s']} s after the player "
+            mapped = keyframes_mapped(mapping_log)
+            killed.append({"node": name, "keyframes": mapped, "at_s": round(time.monotonic() - started, 1)})
+            print(f"[drill] killed {name} at {mapped} keyframes, {killed[-1]['at_s']} s after the player "
                   "started", flush=True)
         stdout, _ = proc.communicate(timeout=playback + 1200)
     finally:
@@ -141,8 +147,8 @@ def main() -> int:
 
     every = config_from_params_file(params, "mapping_node")[1].mapping.keyframe_every
     third = max(1, args.frames // every // 3)
-    drill = run_system(args, bag_dir, params, out / "drill", domain, [(third, "mapping_node"),
-                                                                      (2 * third, "tracking_node")])
+    drill = run_system(args, bag_dir, params, out / "drill", domain, [(1 / 3, third, "mapping_node"),
+                                                                      (2 / 3, 2 * third, "tracking_node")])
     from nis_slam_core.datasets import open_sequence
 
     stamps = np.asarray(open_sequence(scene_dir).timestamps)
