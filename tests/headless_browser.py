@@ -135,3 +135,26 @@ class HeadlessBrowser:
         path = Path(path)
         path.write_bytes(base64.b64decode(data))
         return path
+
+
+TRAJECTORY_RGB = (255, 140, 0)  # the viewer's trajectory line
+
+
+def rerun_view_drawn(browser: HeadlessBrowser, shot: Path, tries: int = 30, period: float = 2.0) -> dict[str, int]:
+    """Screenshot Rerun's page every ``period`` s until its 3-D view (the left 70 %) shows the
+    trajectory (orange pixels, under 5 % of the view) and a mesh (other saturated pixels, over
+    1 %), at most ``tries`` times; the counts of the last screenshot."""
+    import cv2
+    import numpy as np
+
+    found: dict[str, int] = {}
+    for _ in range(tries):  # WASM start-up and software rendering take a while
+        time.sleep(period)
+        img = cv2.cvtColor(cv2.imread(str(browser.screenshot(shot))), cv2.COLOR_BGR2RGB)
+        view = img[60:, : int(0.7 * img.shape[1])].astype(int)
+        orange = int((np.abs(view - np.asarray(TRAJECTORY_RGB)).max(axis=-1) <= 30).sum())
+        saturated = int((view.max(-1) - view.min(-1) > 40).sum())
+        found = {"trajectory": orange, "mesh": saturated - orange, "pixels": view.shape[0] * view.shape[1]}
+        if 20 < orange < 0.05 * found["pixels"] and found["mesh"] > 0.01 * found["pixels"]:
+            break
+    return found

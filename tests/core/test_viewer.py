@@ -17,15 +17,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import pytest
 import yaml
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 sys.path.insert(0, str(HERE.parent))
 
-from headless_browser import HeadlessBrowser, chromium_path  # noqa: E402
+from headless_browser import HeadlessBrowser, chromium_path, rerun_view_drawn  # noqa: E402
 
 TINY = {
     "seed": 0, "threads": 1,
@@ -35,16 +33,7 @@ TINY = {
     "tracking": {"iterations": 8, "rays": 256},
     "render": {"n_uniform": 16, "n_surface": 8},
 }
-TRAJECTORY_RGB = np.array([255, 140, 0])
-
-
-def count_near(img: np.ndarray, rgb, tol: int = 12) -> int:
-    return int((np.abs(img[..., :3].astype(int) - np.asarray(rgb)).max(axis=-1) <= tol).sum())
-
-
 def test_run_viewer_draws_the_mesh_and_trajectory(tmp_path):
-    import cv2
-
     from nis_slam_core.synthetic import generate_scene
 
     assert chromium_path() is not None, "chromium is not installed (apt-get install chromium)"
@@ -65,16 +54,7 @@ def test_run_viewer_draws_the_mesh_and_trajectory(tmp_path):
         shot = tmp_path / "viewer.png"
         with HeadlessBrowser(1280, 800) as browser:
             browser.open(url)
-            found = {}
-            for _ in range(30):  # until drawn (WASM start + software rendering), at most ~60 s
-                time.sleep(2)
-                img = cv2.cvtColor(cv2.imread(str(browser.screenshot(shot))), cv2.COLOR_BGR2RGB)
-                view = img[60:, : int(0.7 * img.shape[1])]  # the 3-D view: the left 3/4 of the layout
-                orange = count_near(view, TRAJECTORY_RGB, 30)
-                saturated = int((view.astype(int).max(-1) - view.astype(int).min(-1) > 40).sum())
-                found = {"trajectory": orange, "mesh": saturated - orange, "pixels": view.shape[0] * view.shape[1]}
-                if 20 < orange < 0.05 * found["pixels"] and found["mesh"] > 0.01 * found["pixels"]:
-                    break
+            found = rerun_view_drawn(browser, shot)
             title = browser.evaluate("document.title")
     finally:
         run.terminate()

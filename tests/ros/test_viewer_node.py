@@ -26,9 +26,6 @@ for path in (REPO, HERE, HERE.parent):  # the publisher script runs outside pyte
 
 import test_nodes as helpers  # noqa: E402
 
-TRAJECTORY_RGB = np.array([255, 140, 0])
-
-
 def _scene():
     """Poses [N,4,4] on an arc looking at a labelled 2 m box at the origin (z up)."""
     import trimesh
@@ -91,14 +88,8 @@ def _publish(seconds: float) -> int:
     return 0
 
 
-def count_near(img: np.ndarray, rgb, tol: int) -> int:
-    return int((np.abs(img[..., :3].astype(int) - np.asarray(rgb)).max(axis=-1) <= tol).sum())
-
-
 def test_viewer_node_draws_what_the_nodes_publish(tmp_path):
-    import cv2
-
-    from headless_browser import HeadlessBrowser, chromium_path
+    from headless_browser import HeadlessBrowser, chromium_path, rerun_view_drawn
 
     assert chromium_path() is not None, "chromium is not installed (apt-get install chromium)"
     port = 20000 + (os.getpid() * 13) % 20000
@@ -113,16 +104,7 @@ def test_viewer_node_draws_what_the_nodes_publish(tmp_path):
         shot = tmp_path / "viewer_node.png"
         with HeadlessBrowser(1280, 800) as browser:
             browser.open(url)
-            found = {}
-            for _ in range(40):  # until drawn (WASM start + software rendering)
-                time.sleep(2)
-                img = cv2.cvtColor(cv2.imread(str(browser.screenshot(shot))), cv2.COLOR_BGR2RGB)
-                view = img[60:, : int(0.7 * img.shape[1])]  # the 3-D view
-                orange = count_near(view, TRAJECTORY_RGB, 30)
-                saturated = int((view.astype(int).max(-1) - view.astype(int).min(-1) > 40).sum())
-                found = {"trajectory": orange, "mesh": saturated - orange, "pixels": view.shape[0] * view.shape[1]}
-                if 20 < orange < 0.05 * found["pixels"] and found["mesh"] > 0.01 * found["pixels"]:
-                    break
+            found = rerun_view_drawn(browser, shot, tries=40)
             title = browser.evaluate("document.title")
         assert viewer.poll() is None, kids.logs()  # still serving
         assert kids.stop("viewer") == 0, kids.logs()
