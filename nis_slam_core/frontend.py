@@ -201,13 +201,16 @@ class TrackingFrontEnd:
     camera: the (undistorted) pinhole camera of every frame; start_pose: [4,4] of the first
     frame (identity by default); map_wait_timeout: seconds an "exact" frame waits for the map
     of the last keyframe before tracking goes on against the map it has; max_keyframes_ahead:
-    keyframes the map tracked against may lack before an "exact" frame waits (-1: no limit)."""
+    keyframes the map tracked against may lack before an "exact" frame waits (-1: no limit);
+    join_pose: [4,4] where the first frame starts from when this front end joins a running map
+    (restarted mid-run: its predecessor's last pose), instead of the map's newest keyframe."""
 
     odometry_reference_motion = 0.05  # metres; see _new_odometry_reference
     max_velocity_gap = 30.0  # frame gaps beyond this: the velocity prior is not extrapolated
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
-                 map_wait_timeout: float = math.inf, max_keyframes_ahead: int = 0):
+                 map_wait_timeout: float = math.inf, max_keyframes_ahead: int = 0,
+                 join_pose: np.ndarray | None = None):
         self.cfg = cfg
         self.camera = camera
         self.n_classes = n_classes
@@ -215,6 +218,7 @@ class TrackingFrontEnd:
         self.map_wait_timeout = map_wait_timeout
         self.max_keyframes_ahead = max_keyframes_ahead
         self.start_pose = np.eye(4) if start_pose is None else np.asarray(start_pose, np.float64)
+        self.join_pose = None if join_pose is None else np.asarray(join_pose, np.float64)
         self.map_floor = -1  # map versions <= this are ignored (after a reset)
         self._new_map()
 
@@ -347,11 +351,11 @@ class TrackingFrontEnd:
         (seconds, the keyframe policy's clock), semantics at any resolution (confidence
         guides point sampling), gt_pose [4,4] to take instead of tracking, index (default:
         the next). FrameDrop for a frame that cannot be used."""
+        if not self.keyframe_sent and self.have_map and self.known_keyframes:
+            self._join()
         if index is None:
             index = self.next_index
         self.next_index = max(self.next_index, index + 1)
-        if not self.keyframe_sent and self.have_map and self.known_keyframes:
-            self._join()
         first = not self.keyframe_sent
         conf = None if semantics is None else semantics.confidence
         residual = 0.0
@@ -523,10 +527,12 @@ class TrackingFrontEnd:
         return res.pose, TrackingState.LOST, res.residual
 
     def _join(self) -> None:
-        """Start from the mapper's newest keyframe (this front end restarted mid-run)."""
+        """Attach to the mapper's newest keyframe (this front end restarted mid-run); the
+        first frame is tracked from ``join_pose`` (used once) or else from that keyframe."""
         last = max(self.known_keyframes)
         pose = self.known_keyframes[last]
-        self.tracker.set_pose(pose)
+        self.tracker.set_pose(pose if self.join_pose is None else self.join_pose)
+        self.join_pose = None
         self.path.set_keyframe(last, pose)
         self.policy.added(pose, -math.inf)
         self.last_kf = last

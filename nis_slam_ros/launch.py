@@ -81,6 +81,7 @@ log = logging.getLogger("nis_slam_launch")
 REPO = Path(__file__).resolve().parents[1]
 SIGINT_GRACE_S = SHUTDOWN_DEADLINE_S + 5.0  # a node bounds its own shutdown by SHUTDOWN_DEADLINE_S
 SIGTERM_GRACE_S = 5.0
+JOIN_POSE = "join_pose:="  # the tracking node parameter a restart sets (ROS argument -p)
 LOST_FRACTION_UNHEALTHY = 0.05  # tracking is unhealthy when more of its frames were lost
 POSED_FRACTION_HEALTHY = 0.5  # ... or when fewer of the camera frames got a pose
 EXIT_RECOVERED = 3
@@ -332,11 +333,28 @@ class Launcher:
                         self.restarts[child.name], self.args.max_restarts,
                         "; it resumes from its checkpoint" if child.name == "mapping_node" else "")
             self.mapping_restarted |= child.name == "mapping_node"
-            if child.name == "tracking_node" and self.player is not None:
-                self._stop_player()  # the new node gets the replay alone, never two streams
-                self.replay_pending = True
-            self.spawn(child.name, child.cmd, append=True)
+            cmd = child.cmd
+            if child.name == "tracking_node":
+                cmd = self._join_at_last_pose(cmd)
+                if self.player is not None:
+                    self._stop_player()  # the new node gets the replay alone, never two streams
+                    self.replay_pending = True
+            self.spawn(child.name, cmd, append=True)
         return True
+
+    def _join_at_last_pose(self, cmd: list[str]) -> list[str]:
+        """A restarted tracking node's command: its first frame (the one after the last pose
+        published, which the replay starts with) is tracked from that pose."""
+        from nis_slam_core.geometry import pose_to_tum
+
+        if cmd[-1].startswith(JOIN_POSE):  # restarted before: the pose then was appended last
+            cmd = cmd[:-2]
+        with self.poses_lock:
+            last = max(self.published_poses, default=None)
+            pose = None if last is None else self.published_poses[last]
+        if pose is None:
+            return cmd
+        return [*cmd, "-p", JOIN_POSE + " ".join(f"{v:.9g}" for v in pose_to_tum(pose))]
 
     def _stop_player(self) -> None:
         proc = self.player.proc

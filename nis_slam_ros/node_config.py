@@ -142,6 +142,10 @@ class TrackingNodeConfig(NodeCommon):
 
     use_segmentation: bool = True  # wait for /nis_slam/segmentation of every frame
     initial_pose: str = ""  # first frame's camera-to-world pose "tx ty tz qx qy qz qw" (m); "" = identity
+    # A node that joins a running map (restarted): the pose the tracker starts its first frame
+    # from, "tx ty tz qx qy qz qw" (m), the last pose its predecessor published (nis-slam-launch
+    # sets it on a restart); "" = the map's newest keyframe.
+    join_pose: str = ""
     sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
     sync_queue_size: int = 10  # messages per input topic waiting for their partners
     frame_queue_size: int = 30  # synchronised frames waiting for tracking (or for the map)
@@ -276,6 +280,7 @@ def _validate(cfg: NodeCommon) -> None:
             raise ConfigError(f"{name} must be > 0 s, got {getattr(cfg, name)}")
     if isinstance(cfg, TrackingNodeConfig):
         initial_pose(cfg)
+        join_pose(cfg)
         base_to_camera(cfg)
     if isinstance(cfg, MappingNodeConfig) and not cfg.robot_max_height > cfg.robot_min_height:
         raise ConfigError(f"robot_max_height ({cfg.robot_max_height}) must exceed robot_min_height "
@@ -341,29 +346,35 @@ def parse_floats(text: str, n: int, name: str) -> tuple[float, ...] | None:
     return values
 
 
-def initial_pose(cfg: TrackingNodeConfig) -> np.ndarray:
-    """[4,4] camera-to-world start pose of ``cfg.initial_pose`` (identity when empty)."""
+def _pose_parameter(text: str, name: str) -> np.ndarray | None:
+    """[4,4] camera-to-world pose of a "tx ty tz qx qy qz qw" parameter (m); None when empty."""
     from nis_slam_core.geometry import tum_to_pose
 
-    values = parse_floats(cfg.initial_pose, 7, "initial_pose")
+    values = parse_floats(text, 7, name)
     if values is None:
-        return np.eye(4)
+        return None
     if np.linalg.norm(values[3:]) < 1e-9:
-        raise ConfigError(f"initial_pose: the quaternion (qx qy qz qw) is zero: {cfg.initial_pose!r}")
+        raise ConfigError(f"{name}: the quaternion (qx qy qz qw) is zero: {text!r}")
     return tum_to_pose(np.array(values))
+
+
+def initial_pose(cfg: TrackingNodeConfig) -> np.ndarray:
+    """[4,4] camera-to-world start pose of ``cfg.initial_pose`` (identity when empty)."""
+    pose = _pose_parameter(cfg.initial_pose, "initial_pose")
+    return np.eye(4) if pose is None else pose
+
+
+def join_pose(cfg: TrackingNodeConfig) -> np.ndarray | None:
+    """[4,4] camera-to-world pose of ``cfg.join_pose`` (None when empty: join at the map's
+    newest keyframe)."""
+    return _pose_parameter(cfg.join_pose, "join_pose")
 
 
 def base_to_camera(cfg: TrackingNodeConfig) -> np.ndarray:
     """[4,4] pose of the camera in ``cfg.base_frame`` of ``cfg.base_to_camera`` (identity
     when empty)."""
-    from nis_slam_core.geometry import tum_to_pose
-
-    values = parse_floats(cfg.base_to_camera, 7, "base_to_camera")
-    if values is None:
-        return np.eye(4)
-    if np.linalg.norm(values[3:]) < 1e-9:
-        raise ConfigError(f"base_to_camera: the quaternion (qx qy qz qw) is zero: {cfg.base_to_camera!r}")
-    return tum_to_pose(np.array(values))
+    pose = _pose_parameter(cfg.base_to_camera, "base_to_camera")
+    return np.eye(4) if pose is None else pose
 
 
 def map_bounds(cfg: MappingNodeConfig) -> np.ndarray | None:

@@ -33,8 +33,11 @@ frame), /nis_slam/path (nav_msgs/Path with the refined poses, every ``path_perio
 status JSON on ``topics.status``; service ``services.save_trajectory`` (nis_slam_msgs/SaveMap:
 writes ``trajectory.txt``, TUM format, into the requested directory).
 
-A tracking node started while a mapping node is running joins its map: it starts from the
-newest keyframe pose (transient-local map and keyframe poses) instead of a new map.
+A tracking node started while a mapping node is running joins its map (transient-local map
+and keyframe poses, kept until the first frame tells the camera) instead of starting a new
+one: its keyframes follow the newest mapped one, and its first frame is tracked from
+``join_pose`` (set by nis-slam-launch on a restart: the last pose published before) or else
+from that keyframe's pose.
 """
 
 from __future__ import annotations
@@ -60,7 +63,8 @@ from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
 from . import conversions as cv
-from .node_config import TrackingNodeConfig, declare_node_config, initial_pose, node_options, qos_profile
+from .node_config import (TrackingNodeConfig, declare_node_config, initial_pose, join_pose, node_options,
+                          qos_profile)
 from .node_runtime import DropCounter, Latency, StatusReporter, Worker, lower_priority, run_node, set_threads
 from .odometry import PoseOutputs  # TF, odometry, tracking state
 from .sync import ApproximateTimeSync, SyncedFrame
@@ -99,12 +103,14 @@ class TrackingNode(Node):
         self.live_frames: FrameQueue[SyncedFrame] = FrameQueue(self.slam_cfg.live.max_frame_age)
         self.pending_map: MapUpdate | None = None
         self.pending_poses: deque[KeyframePoses] = deque(maxlen=16)  # small messages: all, in order
+        self.early_poses: KeyframePoses | None = None  # the newest that came before the camera was known
         self.busy = False
         self.state = threading.Lock()  # the SLAM state below: worker vs services
         self.camera: Intrinsics | None = None
         self.n_classes: int | None = None
         self.front: TrackingFrontEnd | None = None
         self.start_pose = initial_pose(cfg)
+        self.join_pose = join_pose(cfg)
         self.map_floor = -1  # before the camera is known: resets seen (the front end keeps it after)
         self.last_state: TrackingState | None = None
         self.last_keyframe_index = -1
@@ -317,7 +323,11 @@ class TrackingNode(Node):
         self.waiting_since = None
 
     def _apply_poses(self, msg: KeyframePoses) -> None:
+        """Refined keyframe poses; kept (the newest) until the front end exists, so that a
+        node restarted mid-run joins the running map instead of starting a new one."""
         if self.front is None:
+            if self.early_poses is None or msg.map_version > self.early_poses.map_version:
+                self.early_poses = msg
             return
         try:
             poses = {int(i): cv.pose_to_matrix(p) for i, p in zip(msg.frame_indices, msg.poses, strict=True)}
@@ -392,7 +402,7 @@ class TrackingNode(Node):
     def _set_camera(self, camera: Intrinsics, n_classes: int) -> None:
         self.camera, self.n_classes = camera, n_classes
         self.front = TrackingFrontEnd(self.slam_cfg, camera, n_classes, self.start_pose, self.cfg.map_wait_timeout,
-                                      self.cfg.max_keyframes_ahead)
+                                      self.cfg.max_keyframes_ahead, self.join_pose)
         self.front.reset(self.map_floor)
         self.get_logger().info(f"camera {camera.width}x{camera.height} fx {camera.fx:.2f} fy {camera.fy:.2f} "
                                f"cx {camera.cx:.2f} cy {camera.cy:.2f}; {n_classes} classes")
@@ -407,6 +417,9 @@ class TrackingNode(Node):
                 update, self.pending_map = self.pending_map, None
             if update is not None:
                 self._apply_map(update)
+            early, self.early_poses = self.early_poses, None
+            if early is not None:
+                self._apply_poses(early)
         elif camera != self.camera:
             raise FrameDrop("camera_changed", f"frame @ {frame.stamp_ns} ns: intrinsics {camera} differ from the "
                             f"first frame's {self.camera}")
@@ -417,7 +430,10 @@ class TrackingNode(Node):
         joining = not front.keyframe_sent and front.have_map and bool(front.known_keyframes)
         tracked = front.process(color, depth, frame.stamp_ns, time.monotonic(), sem)
         if joining:
-            self.get_logger().info(f"joining the running map (v{front.map_version}) at keyframe {front.last_kf}")
+            self.get_logger().info(f"joining the running map (v{front.map_version}) after keyframe "
+                                   f"{max(front.known_keyframes)}: frame {tracked.index} "
+                                   f"({tracked.state.value}) tracked from "
+                                   f"{'the last pose published before' if self.join_pose is not None else 'it'}")
         self._count_state(tracked, front)
         if tracked.keyframe:
             self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, True))

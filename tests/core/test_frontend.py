@@ -149,3 +149,25 @@ def test_live_tracks_frame_to_frame_before_the_first_map_and_never_waits():
     assert states[1:] == [TrackingState.ODOMETRY] * 3
     _, _, poses = front.trajectory()
     assert abs(poses[-1][0, 3] - 0.03) < 3e-3  # frame-to-frame odometry followed the camera
+
+
+@pytest.mark.parametrize("schedule", ["exact", "live"])
+def test_a_front_end_started_mid_run_joins_the_running_map(schedule):
+    """A restarted tracking node: its first frame is not a new map at start_pose but a frame
+    of the running map, tracked from join_pose, its keyframes numbered after the newest mapped
+    one (the mapper refuses older numbers)."""
+    c = config_from_dict({**TINY, "schedule": schedule, "mapping": {**TINY["mapping"], "rays": 256,
+                                                                     "first_frame_iterations": 40}})
+    color, depth, kf_pose = frame()
+    mapper = snapshot_with(c, 6, kf_pose)  # the running map's newest keyframe is frame 6
+    here = look(0.004, 0.0, 0.0, 0.05, 0.03)
+    front = TrackingFrontEnd(c, CAM, 2, start_pose=look(1.0), join_pose=here)
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {6: kf_pose})
+    out = front.process(*render(here), 100, 0.0)
+    assert out.index == 8 and 6 in front.path.keyframes and front.last_kf == (8 if out.keyframe else 6)
+    assert out.keyframe == (schedule == "live")  # live: by need (the first frame after the join); exact: every k
+    assert out.state is not TrackingState.LOST and np.abs(out.pose[:3, 3] - here[:3, 3]).max() < 0.03  # start_pose: 1 m
+    assert front.join_pose is None  # used once
+    later = [front.process(*render(here), 100 + i, float(i)) for i in range(1, 5)]
+    assert all(f.index > 6 for f in later)

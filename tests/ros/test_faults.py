@@ -185,6 +185,9 @@ def test_launcher_restarts_killed_nodes_and_saves_the_whole_run(tmp_path, long_b
     assert {round(s / 1e3) for s in posed} <= set(np.round(traj.timestamps * 1e6).astype(int))
     assert summary["trajectory_sources"]["published_earlier"] > 0 and summary["trajectory_sources"]["tracking_node"] > 0
     assert np.allclose(traj.timestamps, np.array(stamps) / 1e9, atol=1e-6)  # every frame once, in order
+    # the restarted node joined the running map (its poses continue the run's), no new map at initial_pose
+    assert helpers.ate_cm(dict(zip(stamps, traj.poses)), seq) < helpers.ATE_BOUND_CM
+    assert "joining the running map" in (out / "logs" / "tracking_node.log").read_text()
     model, meta = load_checkpoint(out / "map.npz")
     assert len(meta["extra"]["frame_indices"]) >= 3 and (out / "mesh.ply").is_file()
 
