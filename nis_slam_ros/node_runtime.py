@@ -20,6 +20,7 @@ import time
 import traceback
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -202,11 +203,20 @@ def stop_by_deadline(seconds: float, logger) -> None:
     threading.Thread(target=watch, name="shutdown-deadline", daemon=True).start()
 
 
+AUTOGROUP = Path("/proc/self/autogroup")
+
+
 def lower_priority(nice: int, logger) -> None:
     """Raise the nice value of the calling thread, and so of every thread it starts later
     (Linux keeps it per thread), by ``nice`` (0..19): background work (mapping,
     segmentation) then leaves the CPU to tracking whenever the cores are short. Call first
-    in the node's constructor, before its worker, executor and inference threads exist."""
+    in the node's constructor, before its worker, executor and inference threads exist.
+
+    A thread's nice value only weighs against threads of its own scheduling autogroup (one
+    per session where the kernel groups them, ``kernel.sched_autogroup_enabled``): a node
+    that leads its own session (nis-slam-launch starts each in one) competes with the other
+    nodes as a group, so it also sets its group's nice value. Nodes sharing a session (one
+    ``ros2 launch``) keep the group as it is: the thread nice values order them within it."""
     if nice <= 0:
         return
     try:
@@ -214,7 +224,14 @@ def lower_priority(nice: int, logger) -> None:
     except OSError as exc:
         logger.warning(f"could not lower this node's priority by {nice}: {exc}")
         return
-    logger.info(f"nice {now}: this node yields the CPU to higher-priority processes")
+    group = ""
+    if os.getsid(0) == os.getpid() and AUTOGROUP.is_file():
+        try:
+            AUTOGROUP.write_text(str(now))
+            group = " (and its session's scheduling group)"
+        except OSError as exc:
+            logger.warning(f"could not lower the priority of this node's scheduling group to nice {now}: {exc}")
+    logger.info(f"nice {now}{group}: this node yields the CPU to higher-priority processes")
 
 
 def set_threads(n: int) -> None:

@@ -1,9 +1,13 @@
-"""node_runtime: the shutdown deadline that keeps a hung node from holding its launcher."""
+"""node_runtime: the shutdown deadline that keeps a hung node from holding its launcher; the
+nice value of background nodes."""
 
+import os
 import subprocess
 import sys
 import textwrap
 import time
+
+import pytest
 
 from nis_slam_ros.node_runtime import EXIT_STOPPED_LATE
 
@@ -50,3 +54,23 @@ def test_lower_priority_applies_to_the_threads_a_node_starts_afterwards():
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
     before, main, worker = map(int, run.stdout.split())
     assert main == worker == min(19, before + 3), run.stderr
+
+
+@pytest.mark.skipif(not os.path.isfile("/proc/self/autogroup"), reason="kernel without scheduling autogroups")
+def test_a_node_leading_its_own_session_lowers_its_scheduling_group_too():
+    """As nis-slam-launch starts them (one session each), a thread's nice value does not weigh
+    against another session's threads: the group's must change; a node in a shared session
+    leaves the group alone."""
+    probe = textwrap.dedent("""
+        import logging, os
+        from nis_slam_ros.node_runtime import lower_priority
+        lower_priority(4, logging.getLogger("probe"))
+        print(os.getpriority(os.PRIO_PROCESS, 0), open("/proc/self/autogroup").read().split()[-1])
+    """)
+    own = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30,
+                         start_new_session=True)
+    shared = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
+    thread_nice, group_nice = map(int, own.stdout.split())
+    assert group_nice == thread_nice >= 4, own.stderr
+    parent_group = int(open("/proc/self/autogroup").read().split()[-1])
+    assert int(shared.stdout.split()[1]) == parent_group, shared.stderr
