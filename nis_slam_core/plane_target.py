@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import torch
+
+from .encoding._kernels import BUILD_HINT, load_extension
 from .geometry import Intrinsics, backproject_pixels
 
 
@@ -32,15 +35,27 @@ class PlaneTarget:
     """A depth frame [H,W] (metres, 0 = invalid) at camera-to-world ``pose`` [4,4] as a set of
     tangent planes. Normals come from central differences of the back-projected neighbours
     (+-1 pixel); pixels next to invalid depth or a jump of more than ``edge_jump`` (a fraction
-    of the depth: occlusion edges) have none."""
+    of the depth: occlusion edges) have none.
+
+    ``compiled``: match with the C++ kernel (one call instead of some forty numpy operations
+    per call: what frame-to-frame odometry's per-frame cost is made of); None = when the
+    kernels are built, False = the numpy reference below, which the kernel follows."""
 
     edge_jump = 0.05
 
-    def __init__(self, depth: np.ndarray, pose: np.ndarray, camera: Intrinsics):
-        self.depth = np.asarray(depth, np.float64)
-        self.pose = np.asarray(pose, np.float64)
+    def __init__(self, depth: np.ndarray, pose: np.ndarray, camera: Intrinsics, compiled: bool | None = None):
+        self.depth = np.ascontiguousarray(depth, np.float64)
+        self.pose = np.ascontiguousarray(pose, np.float64)
         self.w2c = np.linalg.inv(self.pose)
         self.camera = camera
+        ext = None if compiled is False else load_extension()
+        if compiled and ext is None:
+            raise RuntimeError(f"compiled plane matching needs the built kernels: {BUILD_HINT}")
+        self._kernel = None if ext is None else ext.plane_match
+        if self._kernel is not None:
+            self._kernel_args = (torch.from_numpy(self.depth), torch.from_numpy(self.pose),
+                                 torch.from_numpy(self.w2c),
+                                 torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float64))
 
     def _backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
         return backproject_pixels(self.camera, u, v, d)
@@ -49,6 +64,10 @@ class PlaneTarget:
         """Associate world points q [N,3] (metres): projection into the reference camera,
         nearest pixel, its tangent plane. Pairs farther apart than ``max_distance`` metres (in
         3-D) are not matched."""
+        if self._kernel is not None:
+            ok, r, n = self._kernel(*self._kernel_args, torch.from_numpy(np.ascontiguousarray(q, np.float64)),
+                                    float(max_distance), float(self.edge_jump))
+            return PlaneMatch(ok.numpy(), r.numpy(), n.numpy())
         c = self.camera
         h, w = self.depth.shape
         p = q @ self.w2c[:3, :3].T + self.w2c[:3, 3]

@@ -3,6 +3,7 @@
 
 #include "common.h"
 #include "mapping_step.h"
+#include "plane_match.h"
 #include "sdf_head.h"
 
 #ifndef NIS_ENC_BUILD_ID
@@ -330,6 +331,9 @@ constexpr const char* kBackwardDoc =
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "CPU kernels of the permutohedral-lattice and cube hash encodings";
   m.def("build_id", []() { return std::string(kBuildId); });
+  m.def("plane_match", &nis_enc::plane_match, pybind11::call_guard<pybind11::gil_scoped_release>(),
+        "depth [H,W], c2w [4,4], w2c [4,4], intr (fx, fy, cx, cy), q [N,3] (float64), max_distance, "
+        "edge_jump -> [ok [N] bool, r [M], n [M,3]]");
   m.def("permutohedral_forward", &forward_py<nis_enc::permutohedral_forward>, kForwardDoc);
   m.def("permutohedral_backward", &backward_py<nis_enc::permutohedral_backward>, kBackwardDoc);
   m.def("hashgrid_forward", &forward_py<nis_enc::hashgrid_forward>, kForwardDoc);
