@@ -62,6 +62,7 @@ tracking_node:
     queue_overflow: thin       # full queue: drop every other frame (thin) or the oldest (oldest)
     max_keyframes_ahead: 0     # exact schedule: keyframes the map tracked against may lack; -1 = no limit
     map_wait_timeout: 10.0     # exact schedule: s a frame waits for that map before tracking goes on without it
+    join_pose: ""              # "tx ty tz qx qy qz qw": where the first frame in a running or loaded map is tracked from; "" = its newest keyframe
     path_period: 1.0           # s between /nis_slam/path messages
     path_max_length: 10000
     output_root: ""            # save_trajectory writes only inside this folder; "" = $ROS_HOME/nis_slam (~/.ros/nis_slam)
@@ -73,6 +74,7 @@ mapping_node:
     checkpoint_dir: ""         # "" = no checkpoints (nis-slam-launch sets OUT/checkpoints)
     checkpoint_every: 5        # keyframes
     resume: true
+    load_map: ""               # a folder save_map wrote: start from its map (localisation in a known map); "" = new map
     mesh_period: 5.0           # s; meshes only while /nis_slam/semantic_mesh(_marker) has subscribers
     mesh_voxel_size: 0.0       # m; 0 = slam.mapping.mesh_voxel_size
     mesh_max_faces: 300000     # published meshes stay within what RViz draws smoothly (coarser grid beyond; saved meshes are full)

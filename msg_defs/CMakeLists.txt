@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Segmentation.msg"
   "msg/SemanticMesh.msg"
   "srv/RenderView.srv"
+  "srv/LoadMap.srv"
   "srv/Reset.srv"
   "srv/SaveMap.srv"
   DEPENDENCIES geometry_msgs sensor_msgs std_msgs

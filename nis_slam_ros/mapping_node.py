@@ -16,7 +16,9 @@ so services and timers are answered while the worker optimises.
   (visualization_msgs/Marker TRIANGLE_LIST), reliable + transient local, every
   ``mesh_period`` s when the map changed, and only while either has a subscriber.
 * Services: ``services.save_map`` (nis_slam_msgs/SaveMap: ``map.npz`` checkpoint,
-  ``mesh.ply``, ``semantic_mesh.ply``, ``keyframes.txt`` TUM into the requested directory),
+  ``mapper_state.npz``, ``mesh.ply``, ``semantic_mesh.ply``, ``keyframes.txt`` TUM into the
+  requested directory), ``services.load_map`` (nis_slam_msgs/LoadMap: drop the map and go on
+  from a folder save_map wrote; the parameter ``load_map`` does so at start-up),
   ``services.reset`` (nis_slam_msgs/Reset: drop the map; an empty KeyframePoses tells the
   tracking node to start a new one from its next frame), ``services.checkpoint``
   (std_srvs/Trigger: write a checkpoint now), ``services.render_view`` (nis_slam_msgs/RenderView,
@@ -55,6 +57,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from nis_slam_core.backend import Keyframe, MappingBackEnd, MappingDrop, StepReport, View
+from nis_slam_core.config import ConfigError
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.mapper_state import atomic_write, load_mapper_state, save_mapper_state
@@ -66,7 +69,7 @@ from nis_slam_core.semantics2d import Semantics2D
 from nis_slam_core.slam import map_mesh
 from nis_slam_core.view_render import ViewRenderOptions, render_view
 from nis_slam_msgs.msg import KeyframePoses
-from nis_slam_msgs.srv import RenderView, Reset, SaveMap
+from nis_slam_msgs.srv import LoadMap, RenderView, Reset, SaveMap
 
 from . import conversions as cv
 from .map_outputs import MapOutputs
@@ -131,6 +134,8 @@ class MappingNode(Node):
         self.backend = MappingBackEnd(self.slam_cfg, self.bounds, self.version_floor)
         if self.checkpoint_dir is not None and cfg.resume and (self.checkpoint_dir / STATE_FILE).is_file():
             self._resume()
+        if cfg.load_map and self.mapper is None:  # a bad folder: ConfigError, the node exits
+            self.get_logger().info(self._adopt(*self._read_map(Path(cfg.load_map)), Path(cfg.load_map)))
         self.live = self.slam_cfg.schedule == "live"
         self.seg_queue: deque = deque(maxlen=64)  # live: segmentations of queued keyframes and views
 
@@ -150,6 +155,7 @@ class MappingNode(Node):
                 callback_group=MutuallyExclusiveCallbackGroup())
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(SaveMap, cfg.services.save_map, self._save_map, callback_group=services)
+        self.create_service(LoadMap, cfg.services.load_map, self._load_map, callback_group=services)
         self.create_service(Reset, cfg.services.reset, self._reset, callback_group=services)
         self.create_service(Trigger, cfg.services.checkpoint, self._checkpoint_now, callback_group=services)
         self.create_service(RenderView, cfg.services.render_view, self._render_view,
@@ -410,7 +416,7 @@ class MappingNode(Node):
 
         from .node_config import OutputRefused, output_root, refuse_overwrite, resolve_output_dir
 
-        names = ("map.npz", "keyframes.txt", "mesh.ply", "semantic_mesh.ply")
+        names = ("map.npz", STATE_FILE, "keyframes.txt", "mesh.ply", "semantic_mesh.ply")
         try:
             with self.lock:
                 if self.mapper is None or self.mapper.model is None:
@@ -429,6 +435,7 @@ class MappingNode(Node):
                     "classes": self.class_names or [], "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
                                                                       cam.height],
                     "frame_indices": [int(i) for i in m.frame_indices]})
+                save_mapper_state(out / STATE_FILE, m, self.backend.stamps)  # what load_map goes on from
                 mesh = self._mesh()
                 stamps = np.array([self.backend.stamps.get(i, 0) for i in m.frame_indices], np.float64) / 1e9
                 with atomic_path(out / "keyframes.txt") as tmp:
@@ -449,6 +456,16 @@ class MappingNode(Node):
         return response
 
     def _reset(self, request, response):
+        self._drop_map()
+        response.success = True
+        response.message = (f"map dropped (versions up to v{self.version_floor - 1}); the next keyframe starts a "
+                            "new one")
+        self.get_logger().info(response.message)
+        return response
+
+    def _drop_map(self) -> None:
+        """Forget the map and the queued keyframes; the empty KeyframePoses that tells the
+        tracking node (versions up to the one it names are the old map's)."""
         with self.cond:
             dropped = len(self.queue)
             self.queue.clear()
@@ -468,8 +485,47 @@ class MappingNode(Node):
         if dropped:
             self.counter.drop("reset", f"{dropped} queued keyframes of the old map", dropped)
         self.counter.count("resets")
-        response.success = True
-        response.message = f"map dropped (versions up to v{last + 1}); the next keyframe starts a new one"
+
+    def _read_map(self, folder: Path) -> tuple[Mapper, dict[int, int]]:
+        """(mapper, frame index -> stamp ns) of the map save_map wrote into ``folder`` (its
+        mapper state: the map, the keyframes' rays and poses, the optimiser); ConfigError
+        when there is none or it does not fit this node's slam.* config."""
+        path = folder / STATE_FILE
+        if not path.is_file():
+            raise ConfigError(f"{folder}: no {STATE_FILE} (a folder save_map wrote)")
+        try:
+            return load_mapper_state(path, self.slam_cfg)
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise ConfigError(f"cannot load {path}: {exc}") from None
+
+    def _adopt(self, mapper: Mapper, stamps: dict[int, int], source: Path) -> str:
+        """Map from now on with a loaded ``mapper`` (numbered after every version published);
+        published when the node runs (the service publishes at once)."""
+        with self.lock:
+            self.backend.restore(mapper, stamps)
+            self.mesh_version = -1
+            if self.checkpoint_dir is not None:
+                self._write_checkpoint()
+        return (f"map loaded from {source}: {len(mapper.frame_indices)} keyframes (last frame "
+                f"{self.backend.last_index}), publishing as v{mapper.version}")
+
+    def _load_map(self, request, response):
+        """The load_map service: the current map is dropped (the tracking node re-joins the
+        loaded one) and mapping goes on from the folder's (inside the output root)."""
+        from .node_config import OutputRefused, output_root, resolve_output_dir
+
+        try:
+            folder = resolve_output_dir(output_root(self.cfg), request.path, create=False)
+            mapper, stamps = self._read_map(folder)  # before anything is dropped
+            self._drop_map()
+            response.message = self._adopt(mapper, stamps, folder)
+            with self.lock:
+                self._publish_map()
+            response.success = True
+        except OutputRefused as exc:
+            response.success, response.message = False, f"load_map refused: {exc}"
+        except (ConfigError, OSError) as exc:
+            response.success, response.message = False, f"could not load the map: {exc}"
         self.get_logger().info(response.message)
         return response
 

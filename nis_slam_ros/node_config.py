@@ -98,10 +98,12 @@ class Topics:
 
 @dataclass
 class Services:
-    """Service names (mapping node: save_map, reset, checkpoint, render_view; tracking node:
-    save_trajectory; every node: ``<status topic>/<node name>`` is its status)."""
+    """Service names (mapping node: save_map, load_map, reset, checkpoint, render_view;
+    tracking node: save_trajectory; every node: ``<status topic>/<node name>`` is its status)."""
 
-    save_map: str = "/nis_slam/save_map"  # nis_slam_msgs/SaveMap: map.npz, mesh.ply, semantic_mesh.ply, keyframes.txt
+    # nis_slam_msgs/SaveMap: map.npz, mapper_state.npz, mesh.ply, semantic_mesh.ply, keyframes.txt
+    save_map: str = "/nis_slam/save_map"
+    load_map: str = "/nis_slam/load_map"  # nis_slam_msgs/LoadMap: go on from a folder save_map wrote
     save_trajectory: str = "/nis_slam/save_trajectory"  # nis_slam_msgs/SaveMap: trajectory.txt (TUM)
     reset: str = "/nis_slam/reset"  # nis_slam_msgs/Reset
     checkpoint: str = "/nis_slam/checkpoint"  # std_srvs/Trigger: write a checkpoint now
@@ -142,9 +144,9 @@ class TrackingNodeConfig(NodeCommon):
 
     use_segmentation: bool = True  # wait for /nis_slam/segmentation of every frame
     initial_pose: str = ""  # first frame's camera-to-world pose "tx ty tz qx qy qz qw" (m); "" = identity
-    # A node that joins a running map (restarted): the pose the tracker starts its first frame
-    # from, "tx ty tz qx qy qz qw" (m), the last pose its predecessor published (nis-slam-launch
-    # sets it on a restart); "" = the map's newest keyframe.
+    # A node that joins a running map (restarted, or the mapping node loaded one): the pose
+    # its first frame is tracked from, "tx ty tz qx qy qz qw" (m; nis-slam-launch sets the
+    # last pose published before on a restart); "" = the map's newest keyframe.
     join_pose: str = ""
     sync_slop: float = 0.02  # seconds: largest stamp difference within one frame set
     sync_queue_size: int = 10  # messages per input topic waiting for their partners
@@ -185,6 +187,9 @@ class MappingNodeConfig(NodeCommon):
     checkpoint_dir: str = ""  # "" = no checkpoints (and no resume)
     checkpoint_every: int = 5  # keyframes between checkpoints
     resume: bool = True  # start from checkpoint_dir's checkpoint when there is one
+    # a folder save_map wrote: start from its map (localisation in a known map, mapping goes
+    # on); a checkpoint to resume from comes first; "" = a new map
+    load_map: str = ""
     mesh_period: float = 5.0  # seconds between semantic meshes (only while someone subscribes)
     mesh_voxel_size: float = 0.0  # metres; 0 = slam.mapping.mesh_voxel_size
     mesh_max_faces: int = 300_000  # published meshes: more faces -> extracted again on a coarser grid (RViz budget)
@@ -303,12 +308,13 @@ def output_root(cfg: NodeCommon) -> Path:
     return (Path(ros_home).expanduser() if ros_home else Path.home() / ".ros").resolve() / "nis_slam"
 
 
-def resolve_output_dir(root: Path, requested: str) -> Path:
-    """The folder a save request names, inside ``root``: a relative ``requested`` is taken
-    from ``root`` ("" = ``root`` itself), an absolute one must lie inside it; symbolic links
-    are resolved first, so neither ``..`` nor a link leads out. The root is created if
-    missing, the requested folder too but only where its parent exists (no chains of new
-    folders from a typo). Raises :class:`OutputRefused` with the reason."""
+def resolve_output_dir(root: Path, requested: str, create: bool = True) -> Path:
+    """The folder a save (or load) request names, inside ``root``: a relative ``requested``
+    is taken from ``root`` ("" = ``root`` itself), an absolute one must lie inside it;
+    symbolic links are resolved first, so neither ``..`` nor a link leads out. The root is
+    created if missing, the requested folder too (``create``) but only where its parent
+    exists (no chains of new folders from a typo). Raises :class:`OutputRefused` with the
+    reason."""
     root.mkdir(parents=True, exist_ok=True)
     root = root.resolve()
     if "\0" in requested:
@@ -320,6 +326,8 @@ def resolve_output_dir(root: Path, requested: str) -> Path:
     if target.exists() and not target.is_dir():
         raise OutputRefused(f"{target} is a file, not a folder")
     if not target.exists():
+        if not create:
+            raise OutputRefused(f"{target} does not exist")
         if not target.parent.is_dir():
             raise OutputRefused(f"{target.parent} does not exist (only the last folder of a path is created)")
         target.mkdir()

@@ -215,11 +215,11 @@ mv "$PTH.tmp" "$PTH"
 env -i PATH=/usr/bin:/bin HOME="${HOME:-/root}" "$PY" -c '
 import rclpy
 from nis_slam_msgs.msg import Keyframe, KeyframePoses, MapUpdate, Segmentation, SemanticMesh
-from nis_slam_msgs.srv import RenderView, Reset, SaveMap
+from nis_slam_msgs.srv import LoadMap, RenderView, Reset, SaveMap
 from tf2_msgs.msg import TFMessage
 from rclpy.type_support import check_for_type_support
 for t in (Keyframe, KeyframePoses, MapUpdate, Segmentation, SemanticMesh,
-          RenderView, Reset, SaveMap, TFMessage):
+          LoadMap, RenderView, Reset, SaveMap, TFMessage):
     check_for_type_support(t)
 ' || { echo "build_msgs.sh: nis_slam_msgs does not import from $PY" >&2; exit 1; }
 

@@ -5,7 +5,7 @@
 
 echo:   subscribes to <P>/<sample>/ping for every sample of msg_samples, checks each received
         message field by field against its own copy of the samples, publishes it back on
-        <P>/<sample>/pong, serves the three nis_slam_msgs services, and exits when a message
+        <P>/<sample>/pong, serves the nis_slam_msgs services, and exits when a message
         arrives on <P>/done, printing a JSON report.
 driver: publishes every sample, waits for its echo and compares it with what it sent (the
         map update `repeats` times, for its round-trip time), calls the services, sends

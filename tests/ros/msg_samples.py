@@ -16,7 +16,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from nis_slam_msgs.msg import Keyframe, KeyframePoses, MapUpdate, Segmentation, SemanticMesh
-from nis_slam_msgs.srv import RenderView, Reset, SaveMap
+from nis_slam_msgs.srv import LoadMap, RenderView, Reset, SaveMap
 
 #: Colour/depth resolution of the keyframe samples, pixels.
 WIDTH, HEIGHT = 640, 480
@@ -201,6 +201,7 @@ def service_requests(seed: int) -> dict:
                                 width=64, height=48)
     return {
         "save_map": (SaveMap, SaveMap.Request(path="maps/run 1")),  # a payload only: the test server writes nothing
+        "load_map": (LoadMap, LoadMap.Request(path="maps/run 1")),
         "reset": (Reset, Reset.Request()),
         "render_view": (RenderView, render),
     }
@@ -210,6 +211,8 @@ def service_response(name: str, request):
     """The response the test server gives to `request`: a pure function of the request."""
     if name == "save_map":
         return SaveMap.Response(success=True, message=f"saved to {request.path}")
+    if name == "load_map":
+        return LoadMap.Response(success=True, message=f"loaded from {request.path}")
     if name == "reset":
         return Reset.Response(success=True, message="reset")
     if name == "render_view":

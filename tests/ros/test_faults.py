@@ -94,13 +94,13 @@ def test_save_services_write_only_inside_the_output_root(tmp_path, long_bag):
     assert not (root / "empty").exists()
     ok = [r["success"] for r in results]
     assert ok == [True, True, False, True, False, False, False, False, True, False], results
-    assert "map.npz, keyframes.txt, mesh.ply, semantic_mesh.ply exist(s)" in results[2]["message"]
+    assert "map.npz, mapper_state.npz, keyframes.txt, mesh.ply, semantic_mesh.ply exist(s)" in results[2]["message"]
     for r in results[4:7]:
         assert "outside the output root" in r["message"], r
     assert "does not exist (only the last folder" in results[7]["message"]
     assert "trajectory.txt exist(s)" in results[9]["message"]
     assert sorted(p.name for p in (root / "run1").iterdir()) == [
-        "keyframes.txt", "map.npz", "mesh.ply", "semantic_mesh.ply", "trajectory.txt"]
+        "keyframes.txt", "map.npz", "mapper_state.npz", "mesh.ply", "semantic_mesh.ply", "trajectory.txt"]
     assert (root / "absolute_inside" / "trajectory.txt").is_file()
     assert (root / "keep" / "trajectory.txt").read_text() == "a good trajectory\n"
     assert not list(outside.iterdir()) and not (tmp_path / "escape").exists() and not (root / "new").exists()
@@ -190,6 +190,61 @@ def test_launcher_restarts_killed_nodes_and_saves_the_whole_run(tmp_path, long_b
     assert "joining the running map" in (out / "logs" / "tracking_node.log").read_text()
     model, meta = load_checkpoint(out / "map.npz")
     assert len(meta["extra"]["frame_indices"]) >= 3 and (out / "mesh.ply").is_file()
+
+
+def _launch(tmp_path: Path, name: str, bag_dir: Path, params: Path, domain: int) -> Path:
+    """``nis-slam-launch`` on the bag at 1x into ``tmp_path / name`` (exit 0 or the test fails)."""
+    out = tmp_path / name
+    run = subprocess.run([sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(bag_dir), "--out", str(out),
+                          "--params", str(params), "--rate", "1.0", "--domain-id", str(domain), "--drain-timeout",
+                          "120", "--startup-timeout", "90"], cwd=helpers.REPO, env=helpers.env_for(domain),
+                         capture_output=True, text=True, timeout=400)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:] + "".join(
+        p.read_text()[-2000:] for p in (out / "logs").glob("*.log"))
+    return out
+
+
+def test_a_saved_map_is_loaded_and_tracking_localises_in_it(tmp_path, long_bag):
+    """Run 1 saves its map (mapper_state.npz beside map.npz); run 2 starts from it (mapping
+    parameter load_map) with the camera where run 1 began (join_pose): tracking joins the
+    loaded map instead of starting one, its poses are as good, mapping goes on from the loaded
+    keyframes. The load_map service: refused outside the output root or where nothing was
+    saved; a good folder replaces the map (what save_map writes next holds its keyframes)."""
+    from nis_slam_core.eval.ate import read_tum_trajectory
+    from nis_slam_core.model import load_checkpoint
+
+    seq, bag_dir, stamps = long_bag
+    prefix = f"/nis_test_{os.getpid()}_load"
+    first = _launch(tmp_path, "first", bag_dir, helpers.write_params(
+        tmp_path / "first.yaml", prefix, segmentation=None, queue=N_FRAMES + 4), helpers.domain_id(32))
+    assert (first / "mapper_state.npz").is_file()
+    saved = load_checkpoint(first / "map.npz")[1]["extra"]["frame_indices"]
+    second = _launch(tmp_path, "second", bag_dir, helpers.write_params(
+        tmp_path / "second.yaml", prefix, segmentation=None, queue=N_FRAMES + 4, mapping={"load_map": str(first)},
+        tracking={"join_pose": "0 0 0 0 0 0 1"}), helpers.domain_id(33))
+    assert "map loaded from" in (second / "logs" / "mapping_node.log").read_text()
+    assert "joining the running map" in (second / "logs" / "tracking_node.log").read_text()
+    traj = read_tum_trajectory(second / "trajectory.txt")
+    assert len(traj.timestamps) == N_FRAMES
+    assert helpers.ate_cm(dict(zip(stamps, traj.poses)), seq) < helpers.ATE_BOUND_CM
+    grown = load_checkpoint(second / "map.npz")[1]["extra"]["frame_indices"]
+    assert grown[:len(saved)] == saved and len(grown) > len(saved) and grown[len(saved)] > saved[-1]
+
+    params = helpers.write_params(tmp_path / "service.yaml", prefix, segmentation=None, queue=4,
+                                  mapping={"output_root": str(tmp_path)})
+    (tmp_path / "logs_only").mkdir()
+    with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(34))) as kids:
+        kids.start("mapping", helpers.node_cmd("mapping_node", params))
+        results = _calls(kids, "driver", prefix, [
+            {"service": "load_map", "path": "../.."},
+            {"service": "load_map", "path": "nothing_here"},
+            {"service": "load_map", "path": "logs_only"},
+            {"service": "load_map", "path": "first"},
+            {"service": "save_map", "path": "copy"}])
+    assert [r["success"] for r in results] == [False, False, False, True, True], results
+    assert "outside the output root" in results[0]["message"] and "does not exist" in results[1]["message"]
+    assert "no mapper_state.npz" in results[2]["message"] and "map loaded from" in results[3]["message"]
+    assert load_checkpoint(tmp_path / "copy" / "map.npz")[1]["extra"]["frame_indices"] == saved
 
 
 def test_sigint_saves_what_the_nodes_hold_on_a_private_domain(tmp_path, long_bag):
@@ -308,7 +363,7 @@ def test_private_domains_are_exclusive(tmp_path):
 
 
 def _call(argv: list[str]) -> int:
-    """Call the save services named in --calls in order; one JSON line per answer."""
+    """Call the save / load services named in --calls in order; one JSON line per answer."""
     parser = argparse.ArgumentParser()
     parser.add_argument("--prefix", required=True)
     parser.add_argument("--calls", required=True)
@@ -317,19 +372,21 @@ def _call(argv: list[str]) -> int:
 
     dds.apply_dds_environment()
     import rclpy
-    from nis_slam_msgs.srv import SaveMap
+    from nis_slam_msgs.srv import LoadMap, SaveMap
 
     rclpy.init()
     node = rclpy.create_node("nis_test_service_driver")
     try:
         for call in json.loads(args.calls):
-            client = node.create_client(SaveMap, f"{args.prefix}/{call['service']}")
+            loads = call["service"] == "load_map"
+            client = node.create_client(LoadMap if loads else SaveMap, f"{args.prefix}/{call['service']}")
             if not client.wait_for_service(timeout_sec=60):
                 print(json.dumps({"success": False, "message": "service not available"}), flush=True)
                 return 1
             deadline = time.monotonic() + call.get("retry_s", 0)
             while True:
-                future = client.call_async(SaveMap.Request(path=call["path"], overwrite=call.get("overwrite", False)))
+                future = client.call_async(LoadMap.Request(path=call["path"]) if loads else SaveMap.Request(
+                    path=call["path"], overwrite=call.get("overwrite", False)))
                 rclpy.spin_until_future_complete(node, future, timeout_sec=60)
                 result = future.result()
                 if result is None or result.success or time.monotonic() > deadline:

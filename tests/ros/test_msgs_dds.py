@@ -30,7 +30,7 @@ PEER = HERE / "dds_peer.py"
 
 #: Every message type msg_defs/msg defines; the DDS test must exchange each of them.
 EXPECTED_TYPES = {"Keyframe", "KeyframePoses", "MapUpdate", "Segmentation", "SemanticMesh"}
-SERVICES = {"save_map", "reset", "render_view"}
+SERVICES = {"save_map", "load_map", "reset", "render_view"}
 
 DRIVER_TIMEOUT_S = 40.0
 MIB = 1 << 20
@@ -230,7 +230,7 @@ def test_messages_import_with_an_empty_environment():
             "for name in ('Keyframe', 'KeyframePoses', 'MapUpdate', 'Segmentation',"
             " 'SemanticMesh'):\n"
             "    check_for_type_support(getattr(nis_slam_msgs.msg, name))\n"
-            "for name in ('RenderView', 'Reset', 'SaveMap'):\n"
+            "for name in ('LoadMap', 'RenderView', 'Reset', 'SaveMap'):\n"
             "    check_for_type_support(getattr(nis_slam_msgs.srv, name))\n"
             "print(nis_slam_msgs.msg.__file__)\n")
     result = subprocess.run([sys.executable, "-c", code], cwd="/", env={},

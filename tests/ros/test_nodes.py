@@ -108,7 +108,8 @@ def write_params(path: Path, prefix: str, *, segmentation: tuple[Path, Path] | N
         "semantic_mesh_marker", "status")}
     for name in ("color", "depth", "camera_info"):
         topics[name] = {"reliability": "reliable", "depth": 50}
-    services = {name: f"{prefix}/{name}" for name in ("save_map", "save_trajectory", "reset", "checkpoint")}
+    services = {name: f"{prefix}/{name}" for name in ("save_map", "load_map", "save_trajectory", "reset",
+                                                      "checkpoint")}
     slam_cfg = tiny_slam()
     for section, values in (slam or {}).items():
         slam_cfg[section] = slam_cfg.get(section, {}) | values if isinstance(values, dict) else values
