@@ -2,7 +2,7 @@
 
     nis-slam-launch --bag BAG --out DIR [--params FILE] [--rate R]
                     [--domain-id N | --shared-domain] [--max-restarts K]
-                    [--resume] [--timeout S] [--drain-timeout S]
+                    [--resume] [--timeout S] [--drain-timeout S] [--viewer [--viewer-port P]]
 
 Starts segmentation_node (when the tracking node's ``use_segmentation`` is on),
 tracking_node and mapping_node as separate processes (``python -m nis_slam_ros.<node>``,
@@ -13,7 +13,8 @@ subscribers), waits for the nodes to work off their queues, then calls the save 
 ``semantic_mesh.ply`` and ``map.npz``, and stops every process (SIGINT, then SIGTERM and
 SIGKILL after deadlines). Prints one JSON summary line on stdout (also ``DIR/summary.json``).
 Should the launcher itself be killed (even SIGKILL), its children get SIGTERM from the kernel
-(:func:`nis_slam_ros.node_runtime.exit_with_parent`) and stop too.
+(:func:`nis_slam_ros.node_runtime.exit_with_parent`) and stop too. ``--viewer`` also runs
+``nis-slam-view`` (:mod:`nis_slam_ros.viewer`) for the run; its URL is logged and in the summary.
 
 Faults. The launcher supervises the nodes: one that dies after start-up is started again (at
 most ``--max-restarts`` times each): the mapping node resumes from its last checkpoint, the
@@ -306,6 +307,21 @@ class Launcher:
             self.spawn(name, [sys.executable, "-m", f"nis_slam_ros.{name}", *ros_args])
         return names
 
+    def start_viewer(self) -> str | None:
+        """``nis-slam-view`` on the run's topics (a helper, not a node: never restarted, its
+        exit is no fault); its URL once it printed it (None when it did not within 30 s)."""
+        viewer = self.spawn("viewer", [sys.executable, "-m", "nis_slam_ros.viewer", "--params", str(self.args.params),
+                                       "--port", str(self.args.viewer_port)], expected_exit=True)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and viewer.proc.poll() is None:
+            url = (_last_json(viewer.log_path) or {}).get("viewer")
+            if url:
+                log.info("viewer at %s", url)
+                return url
+            time.sleep(0.2)
+        log.warning("the viewer did not start (see %s): the run goes on without it", viewer.log_path)
+        return None
+
     # ------------------------------------------------------------------ waiting
     def failed_nodes(self) -> list[str]:
         return [f"{c.name} (exit {c.proc.returncode})" for c in self.children
@@ -558,6 +574,8 @@ class Launcher:
             params = self.prepare()
             self.start_ros()
             names = self.start_nodes(params)
+            if self.args.viewer:
+                summary["viewer"] = self.start_viewer()
             if not self.wait_until("start-up", lambda: all((self.monitor.latest(n) or {}).get("connected")
                                                            for n in names), self.args.startup_timeout):
                 return self._finish(summary, False)
@@ -661,6 +679,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drain-timeout", type=float, default=600.0,
                    help="seconds for the nodes to work off their queues after the bag ended")
     p.add_argument("--save-timeout", type=float, default=300.0, help="seconds for each save service")
+    p.add_argument("--viewer", action="store_true",
+                   help="also run nis-slam-view: the camera, trajectory, mesh and status in a web viewer")
+    p.add_argument("--viewer-port", type=int, default=9090, help="its web port (PORT + 1: its data stream)")
     return p
 
 
@@ -677,6 +698,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.max_restarts < 0:
         log.error("--max-restarts must be >= 0")
+        return 2
+    if not 1 <= args.viewer_port <= 65534:
+        log.error("--viewer-port must be in 1..65534")
         return 2
     out = Path(args.out)
     if out.exists() and not out.is_dir():

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import conversions as cv
 from .node_config import TrackingNodeConfig, config_from_params_file, qos_profile
+from .node_runtime import exit_with_parent
 
 NODE_NAME = "nis_slam_viewer"
 HELD_IMAGES = 60  # colour images waiting for their pose (about 2 s at 30 Hz)
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=[sys.argv[0], *ros_args])
+    exit_with_parent()  # started by nis-slam-launch --viewer: never outlives it
     viewer = LiveViewer(web_port=args.port, grpc_port=args.port + 1)
     print(json.dumps({"viewer": viewer.url}), flush=True)
     node = rclpy.create_node(NODE_NAME)

@@ -115,3 +115,36 @@ def test_viewer_node_draws_what_the_nodes_publish(tmp_path):
 
 if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "publish":
     sys.exit(_publish(float(sys.argv[2])))
+
+
+def test_launcher_viewer_serves_the_run(tmp_path):
+    """nis-slam-launch --viewer: the viewer starts with the nodes on the run's domain, serves
+    Rerun's page while the bag plays, is in the summary and stops cleanly with the run."""
+    import urllib.request
+
+    from nis_slam_ros import bag
+    from nis_slam_core.synthetic import generate_scene
+
+    generate_scene(tmp_path / "scene", seed=helpers.SCENE_SEED, n_frames=30, width=helpers.WIDTH,
+                   height=helpers.HEIGHT, texture_size=64)
+    bag.convert_sequence(tmp_path / "scene", tmp_path / "bag", progress=False)
+    prefix = f"/nis_test_{os.getpid()}_view"
+    params = helpers.write_params(tmp_path / "params.yaml", prefix, segmentation=None, queue=34)
+    port = 20000 + (os.getpid() * 17) % 20000
+    out = tmp_path / "run"
+    domain = helpers.domain_id(35)
+    with helpers.Children(tmp_path, helpers.env_for(domain)) as kids:
+        launcher = kids.start("launcher", [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(tmp_path / "bag"),
+                                           "--out", str(out), "--params", str(params), "--rate", "0.2",
+                                           "--domain-id", str(domain), "--viewer", "--viewer-port", str(port)])
+        viewer_log = out / "logs" / "viewer.log"
+        url = helpers.wait_for("viewer URL", lambda: viewer_log.is_file() and next(
+            (json.loads(line)["viewer"] for line in viewer_log.read_text().splitlines()
+             if line.startswith('{"viewer"')), None), 90, kids)
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30) as page:
+            served = page.status, page.read().decode("utf-8", "replace")
+        assert launcher.wait(timeout=240) == 0, kids.logs() + viewer_log.read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert served[0] == 200 and "rerun" in served[1].lower()
+    assert summary["viewer"] == url and summary["exit_codes"]["viewer"] == 0, summary
+    assert summary["ok"] is True and len((out / "trajectory.txt").read_text().splitlines()) >= 30
