@@ -15,6 +15,9 @@ position) and the fixed-axis rotation by ``phi``, so ``cov = A H^-1 A^T`` with
 Unconstrained directions get ``max_variance`` instead of an infinite (or numerically huge)
 variance: eigenvalues of ``H`` below ``1 / max_variance`` are raised to it, so the
 covariance stays finite and positive definite and grows exactly in the degenerate directions.
+Directions the tracker reports weak (:mod:`~nis_slam_core.degeneracy`: too little information
+per depth point, which a noise-free residual's tiny variance factor would otherwise turn into
+a confident few micrometres) get ``max_variance`` added along them.
 """
 
 from __future__ import annotations
@@ -42,14 +45,19 @@ def twist_covariance(information: np.ndarray, max_variance: float = DEFAULT_MAX_
 
 
 def pose_covariance(information: np.ndarray | None, position: np.ndarray,
-                    max_variance: float = DEFAULT_MAX_VARIANCE) -> np.ndarray:
+                    max_variance: float = DEFAULT_MAX_VARIANCE, weak_twists: np.ndarray | None = None) -> np.ndarray:
     """[6,6] covariance of ``(x, y, z, rot X, rot Y, rot Z)`` (metres, radians, parent frame
     fixed axes) of a frame at ``position`` [3] (metres, parent frame) whose pose was tracked
     with twist information ``information`` [6,6]; ``max_variance`` times the identity when
-    the information is unknown (None)."""
+    the information is unknown (None). ``weak_twists`` [K,6]: directions reported weak, as
+    twists (:func:`~nis_slam_core.degeneracy.twist_directions`), each given ``max_variance``
+    more (along the unit camera-centred direction it came from)."""
     if information is None:
         return np.eye(6) * max_variance
     cov = twist_covariance(information, max_variance)
+    if weak_twists is not None and len(weak_twists):
+        u = np.asarray(weak_twists, dtype=np.float64).reshape(-1, 6)
+        cov = cov + max_variance * u.T @ u
     p = np.asarray(position, dtype=np.float64).reshape(3)
     a = np.eye(6)
     a[:3, 3:] = -np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])

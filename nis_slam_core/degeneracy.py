@@ -56,6 +56,15 @@ class Constraint:
         return len(self.weak) > 0
 
 
+def twist_directions(weak: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Camera-centred directions weak [K,6] (dp, dphi) at camera-to-world pose [4,4] as the
+    tracker's twists [K,6] (rho, phi): rho = dp + p x dphi (the inverse of
+    :func:`camera_centred`'s change of coordinates)."""
+    w = np.asarray(weak, np.float64).reshape(-1, 6)
+    p = np.asarray(pose, np.float64)[:3, 3]
+    return np.concatenate([w[:, :3] + np.cross(p, w[:, 3:]), w[:, 3:]], axis=1)
+
+
 def _marginal(h: np.ndarray, keep: slice, drop: slice) -> np.ndarray:
     """Schur complement h[keep,keep] - h[keep,drop] h[drop,drop]^+ h[drop,keep]."""
     return h[keep, keep] - h[keep, drop] @ np.linalg.pinv(h[drop, drop], hermitian=True) @ h[drop, keep]

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
@@ -80,7 +80,9 @@ class TrackedFrame:
     (metres; 0 for the first frame); keyframe: it is to be mapped; fusion_view: its
     semantics are wanted for multi-view fusion; information: the map tracker's 6x6 twist
     information (see :class:`~nis_slam_core.tracking.TrackResult`; None when the pose came
-    otherwise); degenerate: the map's geometry left some direction unconstrained."""
+    otherwise); degenerate: the map's geometry left some direction unconstrained;
+    weak_directions [K,6]: those directions (camera-centred, see
+    :class:`~nis_slam_core.degeneracy.Constraint`; empty when none or unknown)."""
 
     index: int
     stamp_ns: int
@@ -91,6 +93,7 @@ class TrackedFrame:
     fusion_view: bool
     information: np.ndarray | None = None
     degenerate: bool = False
+    weak_directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
     @property
     def tracked(self) -> bool:
@@ -404,7 +407,8 @@ class TrackingFrontEnd:
             self.odometry.set_reference(sanitize_depth(depth, self.cfg.render.far), pose)
         return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view,
                             None if result is None else result.information,
-                            bool(result is not None and result.degenerate))
+                            bool(result is not None and result.degenerate),
+                            np.zeros((0, 6)) if result is None else result.weak_directions)
 
     def flush_deferred(self) -> list[DeferredKeyframe]:
         """The deferred keyframes, oldest first, now to be mapped (the input ended); forgotten."""

@@ -9,7 +9,8 @@ the TF (:class:`~nis_slam_ros.tf_publisher.TfPublisher`) and ``nav_msgs/Odometry
 * pose covariance (x, y, z, rot X, rot Y, rot Z; m^2, rad^2, map axes) from the tracker's
   information matrix of the frame (:func:`nis_slam_core.covariance.pose_covariance`):
   grows in the directions the depth does not constrain (a single plane: the in-plane
-  translations and the rotation about its normal), capped at ``odometry_max_variance``; a
+  translations and the rotation about its normal), capped at ``odometry_max_variance``, and
+  gets ``odometry_max_variance`` more along the directions the tracker reports weak; a
   frame whose tracker reports no information matrix gets ``odometry_max_variance``
   everywhere;
 * twist: the velocity from the previous pose (child frame axes, m/s and rad/s; zero after a
@@ -32,6 +33,7 @@ from geometry_msgs.msg import PoseWithCovariance
 from nav_msgs.msg import Odometry
 
 from nis_slam_core.covariance import pose_covariance
+from nis_slam_core.degeneracy import twist_directions
 from nis_slam_core.geometry import body_twist
 
 from . import conversions as cv
@@ -69,15 +71,17 @@ class PoseOutputs:
         self.prev: _Previous | None = None
 
     def publish(self, T_map_camera: np.ndarray, stamp_ns: int, image_frame_id: str, state: str,
-                information: np.ndarray | None = None) -> None:
+                information: np.ndarray | None = None, weak: np.ndarray | None = None) -> None:
         """One tracked pose ([4,4] camera-to-map, metres) at the image stamp, its tracking
-        state and the tracker's twist information matrix [6,6] (None: unknown)."""
+        state, the tracker's twist information matrix [6,6] (None: unknown) and the directions
+        it reported weak ([K,6] camera-centred, see nis_slam_core.degeneracy)."""
         self.state = state
         self.states[state] += 1
         self.tf.publish(T_map_camera, stamp_ns, image_frame_id)
         pose = self.tf.child_pose(T_map_camera)
         max_var = self.cfg.odometry_max_variance
-        cov = pose_covariance(information, pose[:3, 3], max_var)
+        weak_twists = None if weak is None or not len(weak) else twist_directions(weak, T_map_camera)
+        cov = pose_covariance(information, pose[:3, 3], max_var, weak_twists)
         twist = None
         if self.prev is not None and stamp_ns > self.prev.stamp_ns:
             twist = body_twist(self.prev.pose, pose, (stamp_ns - self.prev.stamp_ns) / 1e9)

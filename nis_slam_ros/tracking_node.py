@@ -445,7 +445,7 @@ class TrackingNode(Node):
         self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
         self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # TF + odometry
                                   frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value,
-                                  tracked.information)
+                                  tracked.information, tracked.weak_directions)
         self.counter.count("poses")
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True

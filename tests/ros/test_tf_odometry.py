@@ -9,6 +9,9 @@ extrinsic from /tf_static) gives the published camera pose; the odometry has the
 frames and a finite symmetric covariance. The mapping node's /nis_slam/occupancy and
 /nis_slam/semantic_cloud (transient local) reach the probe too, in the configured map frame.
 
+``test_odometry_covariance_grows_in_front_of_a_single_wall``: the same on the generator's
+wall scene: two directions stay at the variance cap, the frames are counted as degenerate.
+
 Plus the pure parts: the covariance from the normal equations (a single plane leaves its
 in-plane translations unconstrained), the external odometry look-up of ``map_odom`` mode.
 """
@@ -123,10 +126,56 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
                       "tracking_states": status["tracking_states"], "occupancy": grid, "cloud_points": cloud["points"]}))
 
 
+def test_odometry_covariance_grows_in_front_of_a_single_wall(tmp_path):
+    """The generator's wall scene (the camera sees one textured wall) through the real nodes:
+    the frames tracked against the map publish a covariance that leaves two directions at the
+    cap (sliding along the wall) and constrains the others, and the tracking node counts
+    them as degenerate geometry."""
+    from nis_slam_core.synthetic import generate_scene
+    from nis_slam_ros import bag
+
+    n = 16
+    generate_scene(tmp_path / "wall", seed=2, n_frames=n, width=helpers.WIDTH, height=helpers.HEIGHT,
+                   texture_size=64, stress="wall")
+    bag.convert_sequence(tmp_path / "wall", tmp_path / "bag", progress=False)
+    from nis_slam_core.datasets import open_sequence
+    from nis_slam_core.geometry import pose_to_tum
+
+    start = " ".join(f"{v:.9f}" for v in pose_to_tum(np.asarray(open_sequence(tmp_path / "wall").poses_gt[0])[None])[0])
+    prefix = f"/nis_test_{os.getpid()}_wall"
+    params = helpers.write_params(
+        tmp_path / "params.yaml", prefix, segmentation=None, queue=n + 4,
+        tracking={"map_wait_timeout": 60.0, "odometry_max_variance": MAX_VARIANCE, "initial_pose": start,
+                  "topics": {"odometry": {"name": f"{prefix}/odometry"}}})
+    events = tmp_path / "events.jsonl"
+    with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(36))) as kids:
+        kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
+                             str(events), "--timeout", "170"])
+        helpers.wait_for("probe ready", lambda: any(e["type"] == "ready" for e in helpers.read_events(events)), 60,
+                         kids)
+        kids.start("tracking", helpers.node_cmd("tracking_node", params))
+        kids.start("mapping", helpers.node_cmd("mapping_node", params))
+        kids.start("player", helpers.player_cmd(tmp_path / "bag", 1.0))
+        helpers.wait_for("every odometry", lambda: sum(e["type"] == "odometry" for e in helpers.read_events(events))
+                         == n, 150, kids)
+        time.sleep(1.0)  # a status after the last frame
+        status = helpers.latest_status(helpers.read_events(events), "tracking_node")
+        assert kids.stop("tracking") == 0 and kids.stop("mapping") == 0, kids.logs()
+        assert kids.stop("probe") == 0, kids.log("probe")
+    odometry = sorted((e for e in helpers.read_events(events) if e["type"] == "odometry"), key=lambda e: e["stamp"])
+    spectra = [np.linalg.eigvalsh(np.array(e["covariance"]).reshape(6, 6)) for e in odometry[1:]]  # [0]: no fit
+    sliding = [int((ev > 0.5 * MAX_VARIANCE).sum()) for ev in spectra]
+    constrained = [int((ev < 1e-3 * MAX_VARIANCE).sum()) for ev in spectra]
+    assert sum(k >= 2 for k in sliding) >= 0.8 * len(spectra), sliding
+    assert all(k >= 3 for k in constrained), constrained  # depth, and the two tilts of the wall
+    assert status["events"].get("degenerate_geometry", 0) >= 0.8 * len(spectra), status["events"]
+
+
 def test_covariance_grows_where_the_depth_is_degenerate():
     """A single plane (the floor) constrains z, roll and pitch only: the covariance of x, y
     and yaw is the cap; three walls constrain everything."""
     from nis_slam_core.covariance import point_to_plane_information, pose_covariance
+    from nis_slam_core.degeneracy import twist_directions
 
     rng = np.random.default_rng(0)
     floor = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)]
@@ -136,13 +185,22 @@ def test_covariance_grows_where_the_depth_is_degenerate():
     normals = [np.tile([1.0, 0, 0], (300, 1)), np.tile([0, 1.0, 0], (300, 1))]
     position = np.array([0.3, -0.2, 1.2])
     plane = pose_covariance(point_to_plane_information(floor, up, 0.01), position, max_variance=1.0)
-    room = pose_covariance(point_to_plane_information(np.concatenate([floor, *walls]),
-                                                      np.concatenate([up, *normals]), 0.01), position, 1.0)
+    information = point_to_plane_information(np.concatenate([floor, *walls]), np.concatenate([up, *normals]), 0.01)
+    room = pose_covariance(information, position, 1.0)
+    pose = np.eye(4)
+    pose[:3, 3] = position
     d_plane, d_room = np.diag(plane), np.diag(room)
     assert d_plane[[0, 1, 5]].min() > 0.5 and d_plane[[2, 3, 4]].max() < 1e-3, d_plane
     assert d_room.max() < 1e-3, d_room
     assert np.all(d_plane >= d_room - 1e-12)
     assert np.allclose(pose_covariance(None, position, 2.0), 2.0 * np.eye(6))
+    # a direction the tracker reports weak (a slide along x, a turn about z at the camera)
+    # gets the cap there, whatever the information says; the others keep theirs
+    weak = np.array([[1.0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1.0]])
+    flagged = pose_covariance(information, position, 1.0, twist_directions(weak, pose))
+    for w in weak:
+        assert w @ flagged @ w >= 1.0
+    np.testing.assert_allclose(flagged[[1, 2]][:, [1, 2]], room[[1, 2]][:, [1, 2]], atol=1e-12)
     with pytest.raises(ValueError):
         pose_covariance(np.full((6, 6), np.nan), position)
 
