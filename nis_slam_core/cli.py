@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -724,6 +725,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--prepass", type=int, default=4, help="free-space-skipping pre-pass resolution divisor (1 = off)")
     v.add_argument("--device", default="cpu")
     v.set_defaults(func=cmd_render)
+    sub.add_parser("view", add_help=False, help="web viewer of running ROS nodes (nis-slam-view; "
+                   "'nis-slam view --help' for its options)")
     a = sub.add_parser("ar", help="composite virtual meshes into a frame, occluded by the map's rendered depth")
     a.add_argument("checkpoint", help="map.npz written by nis-slam run")
     a.add_argument("--frame", type=int, required=True, help="frame index in the sequence (or trajectory row)")
@@ -742,8 +745,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _view(argv: list[str]) -> int:
+    """``nis-slam view ARGS``: the web viewer of running nodes, ``nis-slam-view ARGS`` (the ROS
+    package's, started as its own program: this package never imports ROS)."""
+    import importlib.util
+
+    if importlib.util.find_spec("nis_slam_ros") is None:
+        log.error("nis-slam view watches the ROS nodes and needs the nis_slam_ros package (not installed)")
+        return 2
+    os.execv(sys.executable, [sys.executable, "-m", "nis_slam_ros.viewer", *argv])
+    return 1  # not reached: execv replaces this process or raises OSError
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["view"]:  # every further argument is the viewer's
+        return _view(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

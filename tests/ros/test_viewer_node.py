@@ -148,3 +148,16 @@ def test_launcher_viewer_serves_the_run(tmp_path):
     assert served[0] == 200 and "rerun" in served[1].lower()
     assert summary["viewer"] == url and summary["exit_codes"]["viewer"] == 0, summary
     assert summary["ok"] is True and len((out / "trajectory.txt").read_text().splitlines()) >= 30
+
+
+def test_nis_slam_view_is_the_viewer():
+    """``nis-slam view ARGS`` runs nis-slam-view with ARGS (the core CLI starts it as a program,
+    it never imports ROS)."""
+    import subprocess
+
+    run = subprocess.run([sys.executable, "-c", "import sys; from nis_slam_core.cli import main; "
+                          "sys.exit(main(['view', '--help']))"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and run.stdout.startswith("usage: nis-slam-view"), run.stderr
+    bad = subprocess.run([sys.executable, "-c", "import sys; from nis_slam_core.cli import main; "
+                          "sys.exit(main(['view', '--port', '0']))"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--port must be in 1..65534" in bad.stderr
