@@ -42,8 +42,8 @@ from .datasets.base import RGBDSequence, read_label_image
 from .eval.ate import Trajectory, evaluate_ate, read_tum_trajectory, write_tum_trajectory
 from .fileio import atomic_path, atomic_write_text
 from .geometry import Intrinsics
-from .mesh import default_palette, read_ply, semantic_colored, write_ply
-from .model import save_checkpoint
+from .map_folder import write_map_files, write_mesh_files
+from .mesh import default_palette, read_ply
 from .segmentation import LabelMap, OnnxSegmenter, SegmentationError, SegmenterConfig
 from .segmentation import label_map_from_names, load_label_map
 from .segmentation.noisy import NoiseConfig, NoisySegmenter
@@ -423,13 +423,11 @@ def _write_results(args, out: Path, seq, cfg: SlamConfig, slam: Slam | LiveSlam,
     est = Trajectory(np.asarray(stamps), poses)
     with atomic_path(out / "trajectory.txt") as tmp:
         write_tum_trajectory(tmp, est)
-    save_checkpoint(out / "map.npz", slam.mapper.model, slam.mapper.version,
-                    extra={"classes": classes, "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height]})
+    # the map folder (nis_slam_core/map_folder.py): the mapping node's load_map goes on from it
+    keyframe_stamps = {int(i): round(float(seq.timestamps[i]) * 1e9) for i in slam.mapper.frame_indices}
+    write_map_files(out, slam.mapper, keyframe_stamps, classes)
     mesh = slam.mesh(class_names=classes or None)
-    with atomic_path(out / "mesh.ply") as tmp:
-        write_ply(tmp, mesh)
-    with atomic_path(out / "semantic_mesh.ply") as tmp:
-        write_ply(tmp, semantic_colored(mesh))
+    write_mesh_files(out, mesh)
     metrics: dict = {"schedule": cfg.schedule, "frames": len(stamps), "dropped": slam.dropped, "lost": slam.lost,
                      "unreadable": len(unreadable), "unreadable_frames": unreadable[:100], "wall_s": wall,
                      "map_bytes": slam.mapper.model.size_bytes(), "interrupted": interrupted}

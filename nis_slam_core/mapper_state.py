@@ -19,6 +19,7 @@ from .mapping import KeyframeInput, Mapper
 from .model import MapSnapshot
 
 STATE_FORMAT = "nis-slam-mapper-state/1"
+STATE_FILE = "mapper_state.npz"  # its name in a map folder and a checkpoint folder
 
 
 def atomic_write(path: Path, data: bytes) -> None:

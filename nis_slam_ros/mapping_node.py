@@ -58,12 +58,11 @@ from visualization_msgs.msg import Marker
 
 from nis_slam_core.backend import Keyframe, MappingBackEnd, MappingDrop, StepReport, View
 from nis_slam_core.config import ConfigError
-from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.geometry import Intrinsics
-from nis_slam_core.mapper_state import atomic_write, load_mapper_state, save_mapper_state
+from nis_slam_core.map_folder import MAP_FILES, MESH_FILES, write_map_files, write_mesh_files
+from nis_slam_core.mapper_state import STATE_FILE, atomic_write, load_mapper_state, save_mapper_state
 from nis_slam_core.mapping import Mapper
-from nis_slam_core.mesh import semantic_colored, write_ply
-from nis_slam_core.model import ImplicitMap, MapSnapshot, save_checkpoint
+from nis_slam_core.model import ImplicitMap, MapSnapshot
 from nis_slam_core.segmentation import load_label_map
 from nis_slam_core.semantics2d import Semantics2D
 from nis_slam_core.slam import map_mesh
@@ -84,7 +83,6 @@ from .node_config import (
 from .node_runtime import DropCounter, Latency, StatusReporter, Worker, lower_priority, run_node, set_threads
 
 NODE_NAME = "mapping_node"
-STATE_FILE = "mapper_state.npz"
 VERSION_FILE = "published_version.json"
 #: Largest deviation of a render request's quaternion norm from 1.
 QUATERNION_NORM_TOL = 1e-3
@@ -409,14 +407,12 @@ class MappingNode(Node):
 
     # ------------------------------------------------------------------ services
     def _save_map(self, request, response):
-        """map.npz, keyframes.txt, mesh.ply, semantic_mesh.ply into ``request.path`` inside the
-        output root (:func:`~nis_slam_ros.node_config.resolve_output_dir`), each atomically;
+        """The map folder (nis_slam_core.map_folder: map.npz, mapper_state.npz, keyframes.txt,
+        mesh.ply, semantic_mesh.ply) into ``request.path`` inside the output root (:func:`~nis_slam_ros.node_config.resolve_output_dir`), each atomically;
         existing files only with ``request.overwrite``; nothing at all before the first map."""
-        from nis_slam_core.fileio import atomic_path
-
         from .node_config import OutputRefused, output_root, refuse_overwrite, resolve_output_dir
 
-        names = ("map.npz", STATE_FILE, "keyframes.txt", "mesh.ply", "semantic_mesh.ply")
+        names = MAP_FILES + MESH_FILES
         try:
             with self.lock:
                 if self.mapper is None or self.mapper.model is None:
@@ -430,21 +426,10 @@ class MappingNode(Node):
                 if self.live:  # the map as complete as the input allows: pending keyframes, then finishing BA
                     t0 = time.monotonic()
                     self._after(self.backend.finish(), time.monotonic() - t0)
-                cam = m.camera
-                save_checkpoint(out / "map.npz", m.model, m.version, extra={
-                    "classes": self.class_names or [], "intrinsics": [cam.fx, cam.fy, cam.cx, cam.cy, cam.width,
-                                                                      cam.height],
-                    "frame_indices": [int(i) for i in m.frame_indices]})
-                save_mapper_state(out / STATE_FILE, m, self.backend.stamps)  # what load_map goes on from
+                write_map_files(out, m, self.backend.stamps, self.class_names or [])
                 mesh = self._mesh()
-                stamps = np.array([self.backend.stamps.get(i, 0) for i in m.frame_indices], np.float64) / 1e9
-                with atomic_path(out / "keyframes.txt") as tmp:
-                    write_tum_trajectory(tmp, Trajectory(stamps, m.keyframe_poses()))
                 version, n = m.version, len(m.frame_indices)
-            with atomic_path(out / "mesh.ply") as tmp:
-                write_ply(tmp, mesh)
-            with atomic_path(out / "semantic_mesh.ply") as tmp:
-                write_ply(tmp, semantic_colored(mesh))
+            write_mesh_files(out, mesh)
             response.success = True
             response.message = (f"map v{version} ({n} keyframes) and a mesh of {mesh.num_vertices} vertices, "
                                 f"{mesh.num_faces} faces written to {out}")

@@ -41,8 +41,18 @@ def test_run_writes_every_output(scene, tmp_path, gt_poses):
     assert len(traj) == 9 and np.allclose(traj.timestamps, np.arange(9) / 30.0, atol=1e-3)
     gt = read_tum_trajectory(room / "poses.txt")
     assert np.allclose(traj.poses[0], gt.poses[0], atol=1e-6)  # anchored to the first GT pose
-    for name in ("mesh.ply", "semantic_mesh.ply", "map.npz", "trajectory.png", "config.yaml"):
+    for name in ("mesh.ply", "semantic_mesh.ply", "map.npz", "mapper_state.npz", "keyframes.txt", "trajectory.png",
+                 "config.yaml"):
         assert (out / name).is_file(), name
+    # a map folder the mapping node's load_map goes on from: the mapper, its keyframes and their poses
+    from nis_slam_core.config import load_config
+    from nis_slam_core.mapper_state import load_mapper_state
+
+    mapper, stamps = load_mapper_state(out / "mapper_state.npz", load_config(out / "config.yaml"))
+    keyframes = read_tum_trajectory(out / "keyframes.txt")
+    assert len(mapper.frame_indices) == len(keyframes) >= 2
+    assert np.allclose(keyframes.timestamps, np.asarray(mapper.frame_indices) / 30.0, atol=1e-3)
+    assert sorted(stamps) == list(mapper.frame_indices)
     mesh = read_ply(out / "semantic_mesh.ply")
     assert mesh.num_faces > 0 and mesh.labels.max() >= 0
     metrics = json.loads((out / "metrics.json").read_text())
