@@ -182,6 +182,8 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"rotation must have shape (..., 3, 3), got {R.shape}")
+    if R.shape == (3, 3):  # one rotation (every published pose): the same arithmetic on floats
+        return _rotmat_to_quat_one(R)
     m = R.reshape(-1, 3, 3)
     m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
     trace = m00 + m11 + m22
@@ -222,6 +224,20 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
     return q.reshape(R.shape[:-2] + (4,))
+
+
+def _rotmat_to_quat_one(R: np.ndarray) -> np.ndarray:
+    """:func:`rotmat_to_quat` of one [3,3] rotation with Python floats (no array temporaries)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    trace = m00 + m11 + m22
+    cands = ((m21 - m12, m02 - m20, m10 - m01, 1 + trace),
+             (1 + m00 - m11 - m22, m01 + m10, m02 + m20, m21 - m12),
+             (m01 + m10, 1 - m00 + m11 - m22, m12 + m21, m02 - m20),
+             (m02 + m20, m12 + m21, 1 - m00 - m11 + m22, m10 - m01))
+    pivots = (trace, m00, m11, m22)
+    q = np.array(cands[pivots.index(max(pivots))])  # argmax: the first of equal maxima
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
 
 
 def _skew(w: Array) -> Array:
@@ -364,10 +380,13 @@ def is_rigid_transform(T: np.ndarray, atol: float = 1e-4) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
+    eye = np.eye(4)
+    # np.allclose's test (|a - b| <= atol + 1e-5 |b|) without its per-call overhead: every
+    # published pose passes through here
     return bool(
-        np.allclose(R @ R.T, np.eye(3), atol=atol)
+        (np.abs(R @ R.T - eye[:3, :3]) <= atol + 1e-5 * eye[:3, :3]).all()
         and abs(np.linalg.det(R) - 1.0) < atol
-        and np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=atol)
+        and (np.abs(T[3] - eye[3]) <= atol + 1e-5 * eye[3]).all()
     )
 
 

@@ -156,3 +156,17 @@ def test_backproject_pixels_inverts_project_points_in_numpy_and_torch():
     np.testing.assert_allclose(t.numpy(), pts)
     grid = g.backproject_pixels(K, *g.pixel_grid(4, 3), np.full((3, 4), 2.0))  # image-shaped input
     assert grid.shape == (3, 4, 3) and np.allclose(grid[..., 2], 2.0)
+
+
+def test_one_rotation_to_quaternion_is_the_batched_result():
+    """The float path for a single [3,3] (every published pose) and the array path agree,
+    180-degree turns and the identity included."""
+    from scipy.spatial.transform import Rotation
+
+    from nis_slam_core.geometry import rotmat_to_quat
+
+    rs = np.concatenate([Rotation.random(500, random_state=4).as_matrix(),
+                         np.stack([np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)])])
+    batched = rotmat_to_quat(rs)
+    np.testing.assert_array_equal(np.stack([rotmat_to_quat(r) for r in rs]), batched)
+    assert np.all(batched[:, 3] >= 0) and np.allclose(np.linalg.norm(batched, axis=1), 1.0)
