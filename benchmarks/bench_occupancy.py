@@ -1,6 +1,6 @@
-"""Occupancy grid of a synthetic room against its ground-truth floor plan, as a picture.
+"""Occupancy grid of a synthetic room against its ground-truth floor plan, with a picture.
 
-    .venv/bin/python scripts/occupancy_picture.py --out docs/occupancy.png [--frames 48 --size 80x60]
+    .venv/bin/python benchmarks/bench_occupancy.py [--out docs/occupancy.png] [--frames 48 --size 80x60]
 
 Renders a synthetic room (``nis_slam_core.synthetic``), maps every ``--keyframe-every``-th
 frame with the real Mapper at ground-truth poses, takes the grid of the map
@@ -8,7 +8,9 @@ frame with the real Mapper at ground-truth poses, takes the grid of the map
 within the robot's height band; free = inside the room and not occupied), and writes a PNG
 with three panels (ground truth, grid, differences) plus, as the last line on stdout, one
 JSON line with the IoU of the free and occupied cells where the grid observed and its
-coverage. The test tests/core/test_occupancy.py checks the same pipeline.
+coverage, also appended to ``results/occupancy.jsonl`` (a lab record at the default 80x60
+frames: the grid's cells are 10 cm, far coarser than a pixel's footprint). The test
+tests/core/test_occupancy.py checks the same pipeline.
 """
 
 from __future__ import annotations
@@ -23,8 +25,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _path in (ROOT, ROOT / "benchmarks"):
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
+
+from results_file import record_result, small_image  # noqa: E402
 
 from nis_slam_core.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyParams  # noqa: E402
 
@@ -110,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     from nis_slam_core.occupancy import mapper_occupancy, score_floor_plan
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, required=True, help="PNG to write")
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "occupancy.png", help="PNG to write")
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("--frames", type=int, default=48)
     p.add_argument("--size", default="80x60", help="WxH pixels")
@@ -137,9 +142,11 @@ def main(argv: list[str] | None = None) -> int:
             f"synthetic room seed {args.seed}, {len(mapper.frame_indices)} keyframes: free IoU {score.free_iou:.3f}, "
             f"occupied IoU {score.occupied_iou:.3f}, coverage {score.coverage:.2f} "
             f"({args.resolution} m cells, band {args.min_height}-{args.max_height} m)")
-    print(json.dumps({"free_iou": round(score.free_iou, 4), "occupied_iou": round(score.occupied_iou, 4),
-                      "coverage": round(score.coverage, 4), "cells": grid.counts(), "keyframes": len(mapper.frame_indices),
-                      "grid_s": round(grid_s, 2), "mapping_s": round(t1 - t0, 1), "picture": str(args.out)}))
+    figures = {"free_iou": round(score.free_iou, 4), "occupied_iou": round(score.occupied_iou, 4),
+               "coverage": round(score.coverage, 4), "cells": grid.counts(), "keyframes": len(mapper.frame_indices),
+               "grid_s": round(grid_s, 2), "mapping_s": round(t1 - t0, 1), "picture": str(args.out)}
+    record_result("occupancy", figures, p, args, lab=small_image(width, height))
+    print(json.dumps(figures))
     return 0
 
 
