@@ -450,6 +450,15 @@ VIEWS: dict[str, View] = {
                  c("ratio", "ate_ratio"), c("tracking step ms", "tracking_step_ms_mean", 1),
                  c("mapping step ms", "mapping_step_ms_mean", 0), c("segmentation ms", "segmentation_ms_mean", 1),
                  ("seeds", lambda f: ",".join(str(s.get("seed")) for s in f.get("seeds", [])))]),
+    "occupancy": View(
+        "bench_occupancy.py",
+        "The mapping node's occupancy grid (the SDF in the robot's height band, 2-D) of a synthetic room mapped at "
+        "ground-truth poses, against the room's floor plan: IoU of the free and the occupied cells where the grid "
+        "observed; picture: docs/occupancy.png.",
+        lambda f: (f"free / occupied cells IoU {fmt(f.get('free_iou'))} / {fmt(f.get('occupied_iou'))} against the "
+                   f"floor plan, {pct(f.get('coverage'), 0)} % of it observed, {fmt(f.get('keyframes'))} keyframes"),
+        columns=[c("free IoU", "free_iou", 3), c("occupied IoU", "occupied_iou", 3), c("coverage", "coverage"),
+                 c("keyframes", "keyframes", 0), c("grid s", "grid_s"), c("mapping s", "mapping_s", 1)]),
 }
 
 
