@@ -8,7 +8,7 @@ the mapper's stage clock (batch, sample, smoothness, forward, backward, step) an
 CPU time per iteration (all threads; less distorted than wall time on a shared machine). ``--ops`` adds a
 torch.profiler count of the operators one iteration of each path runs. Also reports how many of
 the samples per ray carry weight (> 1e-4, the decoders' cut; and > 1e-2). Last line: one JSON
-object.
+object, also appended to ``results/mapping_step.jsonl`` (``benchmarks/results_file.py``).
 
     .venv/bin/python benchmarks/bench_mapping_step.py                 # 640x480, 2048 rays, 2 threads
     .venv/bin/python benchmarks/bench_mapping_step.py --ops --iterations 10
@@ -35,6 +35,7 @@ from nis_slam_core.mapping import KeyframeInput, Mapper, StageClock  # noqa: E40
 from nis_slam_core.render import pixel_rays, render_rays, sample_depths  # noqa: E402
 from nis_slam_core.slam import Semantics2D  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
+from results_file import record_result, small_image  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = ("reference", "fused")
@@ -175,6 +176,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--work", default=str(ROOT / "out" / "bench_mapping_step"))
     args = p.parse_args()
+    size = tuple(int(v) for v in args.size.lower().split("x"))
     if args.keep_heap:
         keep_heap()
     cfg = apply_overrides(SlamConfig(), args.set)
@@ -187,6 +189,7 @@ def main() -> None:
                   "kernels": cfg.mapping.kernels, **first_map(args, cfg),
                   "load_avg": [round(x, 2) for x in os.getloadavg()]}
         print(json.dumps(result))
+        record_result("mapping_step", result, p, args, lab=small_image(*size))
         return
     t0 = time.perf_counter()
     mapper, _ = build_mapper(args, cfg)
@@ -244,6 +247,7 @@ def main() -> None:
             mapper.cfg.mapping.kernels = k
             result[f"ops_{k}"] = op_counts(mapper)
     print(json.dumps(result))
+    record_result("mapping_step", result, p, args, lab=small_image(*size))
 
 
 if __name__ == "__main__":

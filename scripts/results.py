@@ -340,6 +340,35 @@ def live_detail(f: dict) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+MAPPING_STAGES = ("batch", "sample", "smoothness", "forward", "backward", "step")
+
+
+def mapping_step_detail(f: dict) -> tuple[list[str], list[list[str]]]:
+    """A mapping_step record: one row per path (ms per iteration, by stage), or for a
+    ``--first-map`` run one row per step of the first keyframe's iterations."""
+    if "steps" in f:
+        header = ["iterations", "s", "residual mm", "pose error cm", "tracked", "usable"]
+        return header, [[fmt(s.get("iterations")), fmt(s.get("seconds")), fmt(s.get("residual_mm")),
+                         fmt(s.get("pose_error_cm"), 3), fmt(s.get("ok")), fmt(s.get("usable"))]
+                        for s in f.get("steps", [])]
+    header = ["path", "ms per iteration", "CPU ms per iteration"] + [f"{s} ms" for s in MAPPING_STAGES]
+    rows = [[path, fmt(total, 1), fmt(get(f, f"cpu_ms_per_iteration.{path}"), 1)]
+            + [fmt(get(f, f"stages_ms.{path}.{s}"), 1) for s in MAPPING_STAGES]
+            for path, total in (f.get("ms_per_iteration") or {}).items()]
+    return header, rows
+
+
+def mapping_step_headline(f: dict) -> str:
+    if "steps" in f:
+        return (f"first usable map after {fmt(f.get('usable_after_s'))} s ({fmt(f.get('usable_after_iterations'))} "
+                f"iterations), {fmt(f.get('threads'))} threads")
+    return (f"fused {fmt(get(f, 'ms_per_iteration.fused'), 1)} ms vs reference "
+            f"{fmt(get(f, 'ms_per_iteration.reference'), 1)} ms per iteration (CPU "
+            f"{fmt(get(f, 'cpu_ms_per_iteration.fused'), 1)} / {fmt(get(f, 'cpu_ms_per_iteration.reference'), 1)} ms), "
+            f"{fmt(f.get('rays'))} rays at {fmt(f.get('size'))}, {fmt(f.get('samples_per_ray'))} samples per ray, "
+            f"{fmt(f.get('threads'))} threads")
+
+
 VIEWS: dict[str, View] = {
     "live": View(
         "bench_live.py",
@@ -363,6 +392,13 @@ VIEWS: dict[str, View] = {
                  c("hash grid compiled ms", "hashgrid_compiled_ms", 1),
                  c("hash grid reference ms", "hashgrid_reference_ms", 0), c("hash grid speedup", "hashgrid_speedup", 1),
                  c("room map MB", "map_bytes_room", 2, 1e-6), c("room map MB, uniform tables", "map_bytes_room_uniform", 2, 1e-6)]),
+    "mapping_step": View(
+        "bench_mapping_step.py",
+        "One mapping (bundle-adjustment) iteration of a map over four keyframes of a synthetic room at the shipped "
+        "config: wall ms per iteration by stage and process CPU ms (all threads), the torch reference path, the "
+        "fused CPU kernels and the reference at the former 43 samples per ray, timed in interleaved blocks in one "
+        "run. `--first-map`: seconds of first-keyframe iterations until the next frame tracks to within 1 cm.",
+        mapping_step_headline, detail=mapping_step_detail),
     "tracking": View(
         "bench_tracking.py",
         "Full SLAM per tracking mode vs Open3D's RGB-D odometry on the same frames: ATE RMSE (cm, after "
