@@ -29,10 +29,11 @@ from .render import Rays
 
 
 def fused_applies(model: ImplicitMap) -> bool:
-    """Whether the fused kernels can run this map: built, compiled encoding backend, CPU float32."""
-    grid = model.grid
-    return (load_extension() is not None and grid.backend == "compiled"
-            and kernel_applies(grid.table, grid.table) and model.geo[0].weight.dtype == torch.float32)
+    """Whether the fused kernels can run this map: built, compiled encoding backend, CPU float32,
+    a geometry MLP no wider than the kernels take (``max_mlp_hidden``)."""
+    grid, ext = model.grid, load_extension()
+    return (ext is not None and grid.backend == "compiled" and kernel_applies(grid.table, grid.table)
+            and model.geo[0].weight.dtype == torch.float32 and model.geo[0].out_features <= ext.max_mlp_hidden)
 
 
 class _Geometry(torch.autograd.Function):
@@ -48,13 +49,13 @@ class _Geometry(torch.autograd.Function):
         grid, pe = model.grid, model.pe
         lo = model.bounds[0].contiguous()
         extent = (model.bounds[1] - model.bounds[0]).contiguous()
-        geo, feats, pe_t, hr = getattr(ext, f"{grid.kernel}_geometry_forward")(
+        sdf, feats, pe_t, hr = getattr(ext, f"{grid.kernel}_geometry_forward")(
             points, table, grid.offsets, grid.level_scale, grid.shift, lo, extent, pe.powers, pe.phase,
             w1, b1, w2, b2)
-        sdf = geo[:, 0].reshape(z.shape).contiguous()
+        sdf = sdf.reshape(z.shape)
         w, used, ray_start = ext.bell_weights(sdf, z, model.cfg.model.truncation, delta, min_weight)
         feats_u = feats.index_select(0, used)
-        latent_u = geo.index_select(0, used)[:, 1:].contiguous()
+        latent_u = torch.addmm(b2[1:], hr.index_select(0, used)[:, :w1.shape[0]], w2[1:].t())
         pe_u = pe_t.index_select(0, used)
         ctx.save_for_backward(points, table, w1, w2, pe_t, feats, hr, extent, used)
         ctx.model = model

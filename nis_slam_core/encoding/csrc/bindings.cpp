@@ -2,6 +2,7 @@
 #include <torch/extension.h>
 
 #include "common.h"
+#include "geometry_mlp.h"
 #include "mapping_step.h"
 #include "sdf_head.h"
 
@@ -164,6 +165,8 @@ void check_mlp(const nis_enc::Problem& p, const at::Tensor& powers, const at::Te
   const int64_t D = 3 * powers.size(0) + (int64_t)p.n_levels * p.n_features;
   TORCH_CHECK(w1.dim() == 2 && w1.size(1) == D, "w1 must be [H, 3 * 2n + L*F]");
   TORCH_CHECK(w2.dim() == 2 && w2.size(1) == w1.size(0), "w2 must be [O, H]");
+  TORCH_CHECK(w1.size(0) <= nis_enc::kMaxMlpHidden, "the hidden layer must be at most ",
+              nis_enc::kMaxMlpHidden, " wide");
 }
 
 template <ForwardFn fn>
@@ -223,7 +226,8 @@ std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_sdf, const at::
   check_f32_cpu(hr, "hr");
   TORCH_CHECK(pe.dim() == 2 && pe.size(0) == N && pe.size(1) == 3 * powers.size(0), "pe must be [N,6n]");
   TORCH_CHECK(feats.dim() == 2 && feats.size(0) == N && feats.size(1) == LF, "feats must be [N,L*F]");
-  TORCH_CHECK(hr.dim() == 2 && hr.size(0) == N && hr.size(1) == w1.size(0), "hr must be [N,H]");
+  TORCH_CHECK(hr.dim() == 2 && hr.size(0) == N && hr.size(1) == nis_enc::mlp_padded_hidden(w1.size(0)),
+              "hr must be [N,H rounded up to 8]");
   pybind11::gil_scoped_release no_gil;
   return nis_enc::geometry_backward(p, fn, g_sdf, used, g_latent, g_feats, extent, powers, w1, w2, pe,
                                     feats, hr, need_x);
@@ -328,6 +332,7 @@ constexpr const char* kBackwardDoc =
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.attr("max_mlp_hidden") = nis_enc::kMaxMlpHidden;  // widest geometry MLP of the fused path
   m.doc() = "CPU kernels of the permutohedral-lattice and cube hash encodings";
   m.def("build_id", []() { return std::string(kBuildId); });
   m.def("permutohedral_forward", &forward_py<nis_enc::permutohedral_forward>, kForwardDoc);
@@ -340,7 +345,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         kSdfHeadDoc);
   m.def("permutohedral_geometry_forward", &geometry_forward_py<nis_enc::permutohedral_forward>,
         "x, table, offsets, scale, shift, lo, extent, powers, phase, w1, b1, w2, b2 -> "
-        "[geo [N,O], feats [N,L*F], pe [N,6n], relu(h) [N,H]]");
+        "[sdf [N], feats [N,L*F], pe [N,6n], relu(h) [N,H rounded up to 8]]");
   m.def("hashgrid_geometry_forward", &geometry_forward_py<nis_enc::hashgrid_forward>,
         "as permutohedral_geometry_forward");
   m.def("permutohedral_geometry_backward", &geometry_backward_py<nis_enc::permutohedral_backward>,

@@ -8,6 +8,8 @@
 // run in another order and the reductions accumulate in double.
 #include "mapping_step.h"
 
+#include "geometry_mlp.h"
+
 #include <omp.h>
 
 #include <cmath>
@@ -57,11 +59,8 @@ std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, co
   pe.sin_();
   at::Tensor feats = at::empty({N, LF}, x.options());
   forward(p, feats.data_ptr<float>());
-  at::Tensor h = at::addmm(b1, pe, w1.narrow(1, 0, P).t());
-  h.addmm_(feats, w1.narrow(1, P, LF).t());
-  h.relu_();
-  at::Tensor geo = at::addmm(b2, h, w2.t());
-  return {geo, feats, pe, h};
+  std::vector<at::Tensor> mlp = mlp_forward(pe, feats, w1, b1, w2, b2, p.n_threads);
+  return {mlp[0], feats, pe, mlp[1]};
 }
 
 std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
@@ -72,53 +71,33 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
                                           const at::Tensor& w1, const at::Tensor& w2,
                                           const at::Tensor& pe, const at::Tensor& feats,
                                           const at::Tensor& hr, bool need_x) {
-  const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
-  const int64_t C = powers.size(0), P = 3 * C, H = w1.size(0), O = w2.size(0);
-  const int64_t U = used.size(0);
-  const int64_t* up = used.data_ptr<int64_t>();
-  // g_geo [N,O]: the SDF column everywhere, the latent columns at the used rows.
-  at::Tensor g_geo = at::zeros({N, O}, g_sdf.options());
-  {
-    float* gg = g_geo.data_ptr<float>();
-    const float* gs = g_sdf.data_ptr<float>();
-    for (int64_t n = 0; n < N; ++n) gg[n * O] = gs[n];
-    if (g_latent_used.defined()) {
-      const float* gl = g_latent_used.data_ptr<float>();
-      for (int64_t k = 0; k < U; ++k) {
-        for (int64_t j = 1; j < O; ++j) gg[up[k] * O + j] = gl[k * (O - 1) + j - 1];
-      }
-    }
+  const int64_t N = p.n_points, C = powers.size(0), P = 3 * C;
+  const int64_t H = w1.size(0), O = w2.size(0);
+  // The latent outputs live at the used rows only: their backward as dense products there.
+  at::Tensor g_h_used, hr_used;
+  if (g_latent_used.defined()) {
+    g_h_used = at::mm(g_latent_used, w2.narrow(0, 1, O - 1));
+    hr_used = hr.index_select(0, used).narrow(1, 0, H);
   }
-  at::Tensor g_w2 = at::mm(g_geo.t(), hr);
-  at::Tensor g_b2 = g_geo.sum(0);
-  at::Tensor g_h = at::mm(g_geo, w2);  // [N,H], then through the ReLU
-  {
-    float* gh = g_h.data_ptr<float>();
-    const float* hp = hr.data_ptr<float>();
-#pragma omp parallel for schedule(static) num_threads(p.n_threads)
-    for (int64_t n = 0; n < N; ++n) {
-      for (int64_t j = 0; j < H; ++j) gh[n * H + j] *= (float)(hp[n * H + j] > 0.0f);
-    }
+  const std::vector<at::Tensor> m =
+      mlp_backward(g_sdf, used, g_h_used, g_feats_used, pe, feats, hr, w1, w2, need_x, p.n_threads);
+  at::Tensor g_w2 = at::zeros({O, H}, g_sdf.options());
+  at::Tensor g_b2 = at::zeros({O}, g_sdf.options());
+  g_w2.select(0, 0).copy_(m[2]);
+  g_b2.narrow(0, 0, 1).copy_(m[3]);
+  if (g_latent_used.defined()) {
+    g_w2.narrow(0, 1, O - 1).copy_(at::mm(g_latent_used.t(), hr_used));
+    g_b2.narrow(0, 1, O - 1).copy_(g_latent_used.sum(0));
   }
-  const at::Tensor g_ht = g_h.t();
-  at::Tensor g_w1 = at::cat({at::mm(g_ht, pe), at::mm(g_ht, feats)}, 1);
-  at::Tensor g_b1 = g_h.sum(0);
-  at::Tensor g_in = at::mm(g_h, w1.narrow(1, P, LF));  // [N,LF]: d loss / d features
-  if (g_feats_used.defined()) {
-    float* gi = g_in.data_ptr<float>();
-    const float* gf = g_feats_used.data_ptr<float>();
-    for (int64_t k = 0; k < U; ++k) {
-      for (int64_t j = 0; j < LF; ++j) gi[up[k] * LF + j] += gf[k * LF + j];
-    }
-  }
+  const at::Tensor& g_feats = m[4];
   at::Tensor g_table = at::zeros({(int64_t)p.offsets[p.n_levels], p.n_features}, g_sdf.options());
   at::Tensor g_x = need_x ? at::empty({N, 3}, g_sdf.options()) : at::Tensor();
-  backward(p, g_in.data_ptr<float>(), LF, g_table.data_ptr<float>(),
+  backward(p, g_feats.data_ptr<float>(), g_feats.size(1), g_table.data_ptr<float>(),
            need_x ? g_x.data_ptr<float>() : nullptr);
   if (need_x) {
-    const at::Tensor g_pe = at::mm(g_h, w1.narrow(1, 0, P));
+    const int64_t gs = m[5].size(1);
     const float pi = (float)M_PI;
-    const float* gi = g_pe.data_ptr<float>();
+    const float* gi = m[5].data_ptr<float>();
     const float* pp = pe.data_ptr<float>();
     const float* pw = powers.data_ptr<float>();
     const float* ext = extent.data_ptr<float>();
@@ -126,7 +105,7 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
 #pragma omp parallel for schedule(static) num_threads(p.n_threads)
     for (int64_t n = 0; n < N; ++n) {
       for (int ax = 0; ax < 3; ++ax) {
-        const float* g = gi + n * P + ax * C;
+        const float* g = gi + n * gs + ax * C;
         const float* v = pp + n * P + ax * C;
         float s = 0.0f;  // channels (sin a, cos a) per power: d/da = (cos a, -sin a)
         for (int64_t c = 0; c < C; c += 2) s += (g[c] * v[c + 1] - g[c + 1] * v[c]) * pi * pw[c];
@@ -134,7 +113,7 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
       }
     }
   }
-  return {g_x, g_table, g_w1, g_b1, g_w2, g_b2};
+  return {g_x, g_table, m[0], m[1], g_w2, g_b2};
 }
 
 std::vector<at::Tensor> bell_weights(const at::Tensor& sdf, const at::Tensor& z, double truncation,

@@ -1,0 +1,317 @@
+// The geometry MLP over every sample point of a mapping iteration, forward and backward, as
+// OpenMP loops over point ranges with the hidden layer in 8-float vectors (GCC vector
+// extensions; an AVX2 clone is picked at load time where the CPU has it, the same arithmetic
+// in the same order either way). The shapes are skinny (tens of thousands of rows, a hidden
+// layer of 32): the weights stay in L1 and every row is read once per pass, where BLAS would
+// pack and transpose the [N, ...] operands for each product. Sums run in another order than
+// the torch reference's products: values agree to float rounding.
+#include "geometry_mlp.h"
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cstring>
+
+namespace nis_enc {
+namespace {
+
+typedef float V8 __attribute__((vector_size(8 * sizeof(float))));
+
+inline V8 load8(const float* p) {
+  V8 v;
+  std::memcpy(&v, p, sizeof(V8));
+  return v;
+}
+inline void store8(float* p, const V8& v) { std::memcpy(p, &v, sizeof(V8)); }
+
+// Columns c0 .. c0+n of w [H][D] as [H][stride], zero beyond n.
+std::vector<float> weight_columns(const float* w, int64_t H, int64_t D, int64_t c0, int64_t n,
+                                  int64_t stride) {
+  std::vector<float> out((size_t)H * stride, 0.0f);
+  for (int64_t j = 0; j < H; ++j) std::memcpy(&out[j * stride], w + j * D + c0, n * sizeof(float));
+  return out;
+}
+
+// v [n] zero-padded to np.
+std::vector<float> padded(const float* v, int64_t n, int64_t np) {
+  std::vector<float> out(np, 0.0f);
+  std::memcpy(out.data(), v, n * sizeof(float));
+  return out;
+}
+
+// Thread t's share [n0, n1) of N rows split evenly among nt threads.
+void thread_rows(int64_t N, int t, int nt, int64_t& n0, int64_t& n1) {
+  n0 = N * t / nt;
+  n1 = N * (t + 1) / nt;
+}
+
+struct ForwardArgs {
+  const float *pe, *feats, *w1t, *b1, *w2s;  // w1t [D][Hp], b1 / w2s (w2 row 0) [Hp]
+  float b2s;
+  float *hr, *sdf;
+  int64_t P, LF;
+};
+
+template <int HV>
+inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, int64_t n0,
+                                                        int64_t n1) {
+  constexpr int64_t Hp = 8 * HV;
+  const V8 zero = {};
+  for (int64_t n = n0; n < n1; ++n) {
+    V8 acc[HV];
+    for (int q = 0; q < HV; ++q) acc[q] = load8(a.b1 + 8 * q);
+    const float* w = a.w1t;
+    const float* x = a.pe + n * a.P;
+    for (int64_t k = 0; k < a.P; ++k, w += Hp) {
+      for (int q = 0; q < HV; ++q) acc[q] += load8(w + 8 * q) * x[k];
+    }
+    x = a.feats + n * a.LF;
+    for (int64_t k = 0; k < a.LF; ++k, w += Hp) {
+      for (int q = 0; q < HV; ++q) acc[q] += load8(w + 8 * q) * x[k];
+    }
+    V8 dot = zero;
+    float* h = a.hr + n * Hp;
+    for (int q = 0; q < HV; ++q) {
+      const V8 r = acc[q] > zero ? acc[q] : zero;
+      store8(h + 8 * q, r);
+      dot += r * load8(a.w2s + 8 * q);
+    }
+    float s = 0.0f;
+    for (int i = 0; i < 8; ++i) s += dot[i];
+    a.sdf[n] = s + a.b2s;
+  }
+}
+
+__attribute__((target_clones("avx2", "default"))) void forward_range(const ForwardArgs& a,
+                                                                    int64_t n0, int64_t n1,
+                                                                    int hv) {
+  switch (hv) {
+    case 1: forward_rows<1>(a, n0, n1); break;
+    case 2: forward_rows<2>(a, n0, n1); break;
+    case 3: forward_rows<3>(a, n0, n1); break;
+    case 4: forward_rows<4>(a, n0, n1); break;
+    case 5: forward_rows<5>(a, n0, n1); break;
+    case 6: forward_rows<6>(a, n0, n1); break;
+    case 7: forward_rows<7>(a, n0, n1); break;
+    default: forward_rows<8>(a, n0, n1); break;
+  }
+}
+
+// Points per block of the backward: their d loss / d h rows are reused for the input
+// gradients and the weight gradient while in registers / L1.
+constexpr int kPointBlock = 2;
+
+struct BackwardArgs {
+  const float* g_sdf;
+  const int64_t* used;
+  int64_t U;
+  const float *g_h_used, *g_feats_used;  // [U,H], [U,LF] or null
+  const float *pe, *feats, *hr, *w2s;    // hr [N][Hp], w2s [Hp]
+  const float *w1f, *w1p;                // w1's feature / PE columns as [H][LF16] / [H][P16]
+  float *g_feats, *g_pe;                 // [N][LF16], [N][P16] or null
+  int64_t P, LF, H, LF16, P16;
+};
+
+// A thread's partial sums: g_w1 transposed [D][Hp], g_b1 and g_w2 row 0 [Hp], g_b2[0].
+struct Partial {
+  float *gw1t, *gb1, *gw2s;
+  double gb2s;
+};
+
+// out[p][c] = sum_j gh[p][j] w[j][c] for the block's np points, c < stride (a multiple of 16).
+inline __attribute__((always_inline)) void input_grads(const float (*gh)[kMaxMlpHidden], int np,
+                                                       int64_t H, const float* w,
+                                                       int64_t stride, float* out) {
+  for (int64_t c = 0; c < stride; c += 16) {
+    V8 acc[kPointBlock][2] = {};
+    for (int64_t j = 0; j < H; ++j) {
+      const V8 w0 = load8(w + j * stride + c), w1 = load8(w + j * stride + c + 8);
+      for (int p = 0; p < kPointBlock; ++p) {
+        acc[p][0] += w0 * gh[p][j];
+        acc[p][1] += w1 * gh[p][j];
+      }
+    }
+    for (int p = 0; p < np; ++p) {
+      store8(out + p * stride + c, acc[p][0]);
+      store8(out + p * stride + c + 8, acc[p][1]);
+    }
+  }
+}
+
+template <int HV>
+inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, int64_t n0,
+                                                         int64_t n1, Partial& out) {
+  constexpr int64_t Hp = 8 * HV;
+  constexpr int PB = kPointBlock;
+  const V8 zero = {};
+  V8 gb1[HV], gw2[HV];
+  for (int q = 0; q < HV; ++q) gb1[q] = gw2[q] = zero;
+  double gb2 = 0.0;
+  alignas(32) float gh[PB][kMaxMlpHidden];
+  int64_t slot[PB];  // the point's entry of used, or -1
+  int64_t k = std::lower_bound(a.used, a.used + a.U, n0) - a.used;
+  for (int64_t nb = n0; nb < n1; nb += PB) {
+    const int np = (int)std::min<int64_t>(PB, n1 - nb);
+    for (int p = 0; p < PB; ++p) {
+      float* g = gh[p];
+      if (p >= np) {  // a zero row adds nothing below
+        std::fill(g, g + Hp, 0.0f);
+        slot[p] = -1;
+        continue;
+      }
+      const int64_t n = nb + p;
+      const float gs = a.g_sdf[n];
+      slot[p] = k < a.U && a.used[k] == n ? k++ : -1;
+      for (int q = 0; q < HV; ++q) store8(g + 8 * q, load8(a.w2s + 8 * q) * gs);
+      if (slot[p] >= 0 && a.g_h_used != nullptr) {
+        const float* gl = a.g_h_used + slot[p] * a.H;
+        for (int64_t j = 0; j < a.H; ++j) g[j] += gl[j];
+      }
+      const float* h = a.hr + n * Hp;
+      for (int q = 0; q < HV; ++q) {
+        const V8 hv = load8(h + 8 * q);
+        const V8 gv = hv > zero ? load8(g + 8 * q) : zero;  // through the ReLU
+        store8(g + 8 * q, gv);
+        gb1[q] += gv;
+        gw2[q] += hv * gs;
+      }
+      gb2 += gs;
+    }
+    input_grads(gh, np, a.H, a.w1f, a.LF16, a.g_feats + nb * a.LF16);
+    if (a.g_pe != nullptr) input_grads(gh, np, a.H, a.w1p, a.P16, a.g_pe + nb * a.P16);
+    if (a.g_feats_used != nullptr) {
+      for (int p = 0; p < np; ++p) {
+        if (slot[p] < 0) continue;
+        float* o = a.g_feats + (nb + p) * a.LF16;
+        const float* gf = a.g_feats_used + slot[p] * a.LF;
+        for (int64_t c = 0; c < a.LF; ++c) o[c] += gf[c];
+      }
+    }
+    // g_w1^T [D][Hp] += x_p gh_p^T over the block (x = [pe, feats]; rows past np: gh zero).
+    float* gw = out.gw1t;
+    for (int part = 0; part < 2; ++part) {
+      const int64_t width = part == 0 ? a.P : a.LF;
+      const float* base = part == 0 ? a.pe : a.feats;
+      const float* x[PB];
+      for (int p = 0; p < PB; ++p) x[p] = base + (nb + std::min(p, np - 1)) * width;
+      for (int64_t c = 0; c < width; ++c, gw += Hp) {
+        for (int q = 0; q < HV; ++q) {
+          V8 s = load8(gw + 8 * q);
+          for (int p = 0; p < PB; ++p) s += load8(gh[p] + 8 * q) * x[p][c];
+          store8(gw + 8 * q, s);
+        }
+      }
+    }
+  }
+  for (int q = 0; q < HV; ++q) {
+    store8(out.gb1 + 8 * q, gb1[q]);
+    store8(out.gw2s + 8 * q, gw2[q]);
+  }
+  out.gb2s = gb2;
+}
+
+__attribute__((target_clones("avx2", "default"))) void backward_range(const BackwardArgs& a,
+                                                                     int64_t n0, int64_t n1,
+                                                                     Partial& out, int hv) {
+  switch (hv) {
+    case 1: backward_rows<1>(a, n0, n1, out); break;
+    case 2: backward_rows<2>(a, n0, n1, out); break;
+    case 3: backward_rows<3>(a, n0, n1, out); break;
+    case 4: backward_rows<4>(a, n0, n1, out); break;
+    case 5: backward_rows<5>(a, n0, n1, out); break;
+    case 6: backward_rows<6>(a, n0, n1, out); break;
+    case 7: backward_rows<7>(a, n0, n1, out); break;
+    default: backward_rows<8>(a, n0, n1, out); break;
+  }
+}
+
+}  // namespace
+
+std::vector<at::Tensor> mlp_forward(const at::Tensor& pe, const at::Tensor& feats,
+                                    const at::Tensor& w1, const at::Tensor& b1,
+                                    const at::Tensor& w2, const at::Tensor& b2, int n_threads) {
+  const int64_t N = pe.size(0), P = pe.size(1), LF = feats.size(1), D = P + LF;
+  const int64_t H = w1.size(0), Hp = mlp_padded_hidden(H);
+  const float* w1p = w1.data_ptr<float>();
+  std::vector<float> w1t((size_t)D * Hp, 0.0f);
+  for (int64_t j = 0; j < H; ++j) {
+    for (int64_t k = 0; k < D; ++k) w1t[k * Hp + j] = w1p[j * D + k];
+  }
+  const std::vector<float> b1p = padded(b1.data_ptr<float>(), H, Hp);
+  const std::vector<float> w2s = padded(w2.data_ptr<float>(), H, Hp);
+  at::Tensor hr = at::empty({N, Hp}, pe.options());
+  at::Tensor sdf = at::empty({N}, pe.options());
+  const ForwardArgs a{pe.data_ptr<float>(), feats.data_ptr<float>(), w1t.data(), b1p.data(),
+                      w2s.data(), b2.data_ptr<float>()[0], hr.data_ptr<float>(),
+                      sdf.data_ptr<float>(), P, LF};
+#pragma omp parallel num_threads(std::max(1, n_threads))
+  {
+    int64_t n0, n1;
+    thread_rows(N, omp_get_thread_num(), omp_get_num_threads(), n0, n1);
+    forward_range(a, n0, n1, (int)(Hp / 8));
+  }
+  return {sdf, hr};
+}
+
+std::vector<at::Tensor> mlp_backward(const at::Tensor& g_sdf, const at::Tensor& used,
+                                     const at::Tensor& g_h_used, const at::Tensor& g_feats_used,
+                                     const at::Tensor& pe, const at::Tensor& feats,
+                                     const at::Tensor& hr, const at::Tensor& w1,
+                                     const at::Tensor& w2, bool need_pe, int n_threads) {
+  const int64_t N = pe.size(0), P = pe.size(1), LF = feats.size(1), D = P + LF;
+  const int64_t H = w1.size(0), Hp = mlp_padded_hidden(H);
+  const int64_t LF16 = mlp_grad_stride(LF), P16 = mlp_grad_stride(P);
+  const float* w1d = w1.data_ptr<float>();
+  const std::vector<float> w1f = weight_columns(w1d, H, D, P, LF, LF16);
+  const std::vector<float> w1p = weight_columns(w1d, H, D, 0, P, P16);
+  const std::vector<float> w2s = padded(w2.data_ptr<float>(), H, Hp);
+  at::Tensor g_feats = at::empty({N, LF16}, pe.options());
+  at::Tensor g_pe = need_pe ? at::empty({N, P16}, pe.options()) : at::Tensor();
+  const BackwardArgs a{g_sdf.data_ptr<float>(), used.data_ptr<int64_t>(), used.size(0),
+                       g_h_used.defined() ? g_h_used.data_ptr<float>() : nullptr,
+                       g_feats_used.defined() ? g_feats_used.data_ptr<float>() : nullptr,
+                       pe.data_ptr<float>(), feats.data_ptr<float>(), hr.data_ptr<float>(),
+                       w2s.data(), w1f.data(), w1p.data(), g_feats.data_ptr<float>(),
+                       need_pe ? g_pe.data_ptr<float>() : nullptr, P, LF, H, LF16, P16};
+  const int nt = std::max(1, n_threads);
+  std::vector<float> gw1t((size_t)nt * D * Hp, 0.0f), gb1((size_t)nt * Hp), gw2s((size_t)nt * Hp);
+  std::vector<double> gb2s(nt, 0.0);
+  int used_threads = 1;
+#pragma omp parallel num_threads(nt)
+  {
+    const int t = omp_get_thread_num();
+#pragma omp single
+    used_threads = omp_get_num_threads();
+    int64_t n0, n1;
+    thread_rows(N, t, omp_get_num_threads(), n0, n1);
+    Partial part{&gw1t[(size_t)t * D * Hp], &gb1[(size_t)t * Hp], &gw2s[(size_t)t * Hp], 0.0};
+    backward_range(a, n0, n1, part, (int)(Hp / 8));
+    gb2s[t] = part.gb2s;
+  }
+  // The threads' partial sums, reduced in thread order: deterministic for a thread count.
+  at::Tensor g_w1 = at::empty({H, D}, pe.options());
+  at::Tensor g_b1 = at::empty({H}, pe.options());
+  at::Tensor g_w2s = at::empty({H}, pe.options());
+  at::Tensor g_b2s = at::empty({1}, pe.options());
+  float* gw = g_w1.data_ptr<float>();
+  for (int64_t j = 0; j < H; ++j) {
+    for (int64_t k = 0; k < D; ++k) {
+      float s = 0.0f;
+      for (int t = 0; t < used_threads; ++t) s += gw1t[((size_t)t * D + k) * Hp + j];
+      gw[j * D + k] = s;
+    }
+    float b = 0.0f, w = 0.0f;
+    for (int t = 0; t < used_threads; ++t) {
+      b += gb1[(size_t)t * Hp + j];
+      w += gw2s[(size_t)t * Hp + j];
+    }
+    g_b1.data_ptr<float>()[j] = b;
+    g_w2s.data_ptr<float>()[j] = w;
+  }
+  double b2 = 0.0;
+  for (int t = 0; t < used_threads; ++t) b2 += gb2s[t];
+  g_b2s.data_ptr<float>()[0] = (float)b2;
+  return {g_w1, g_b1, g_w2s, g_b2s, g_feats, g_pe};
+}
+
+}  // namespace nis_enc
