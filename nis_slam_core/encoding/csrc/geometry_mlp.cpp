@@ -1,16 +1,22 @@
 // The geometry MLP over every sample point of a mapping iteration, forward and backward, as
 // OpenMP loops over point ranges with the hidden layer in 8-float vectors (GCC vector
-// extensions; an AVX2 clone is picked at load time where the CPU has it, the same arithmetic
-// in the same order either way). The shapes are skinny (tens of thousands of rows, a hidden
-// layer of 32): the weights stay in L1 and every row is read once per pass, where BLAS would
-// pack and transpose the [N, ...] operands for each product. Sums run in another order than
-// the torch reference's products: values agree to float rounding.
+// extensions; an x86-64-v3 clone, AVX2 with fused multiply-adds, is picked at load time where
+// the CPU has it). The shapes are skinny (tens of thousands of rows, a hidden layer of 32):
+// the weights stay in L1 and every row is read once per pass, where BLAS would pack and
+// transpose the [N, ...] operands for each product. Sums run in another order than the torch
+// reference's products (and fuse multiply-adds): values agree to float rounding.
 #include "geometry_mlp.h"
 
 #include <omp.h>
 
 #include <algorithm>
 #include <cstring>
+
+// This file only: a * b + c may round once (the clone with FMA), unlike the encoding kernels,
+// which mirror the reference's rounding exactly. The vector helpers below are inlined, so the
+// AVX argument-passing note does not apply.
+#pragma GCC optimize("fp-contract=fast")
+#pragma GCC diagnostic ignored "-Wpsabi"
 
 namespace nis_enc {
 namespace {
@@ -52,37 +58,57 @@ struct ForwardArgs {
   int64_t P, LF;
 };
 
+// Points per block of the forward: independent accumulator chains for the pipelines.
+constexpr int kForwardBlock = 3;
+
 template <int HV>
 inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, int64_t n0,
                                                         int64_t n1) {
   constexpr int64_t Hp = 8 * HV;
+  constexpr int PB = kForwardBlock;
   const V8 zero = {};
-  for (int64_t n = n0; n < n1; ++n) {
-    V8 acc[HV];
-    for (int q = 0; q < HV; ++q) acc[q] = load8(a.b1 + 8 * q);
-    const float* w = a.w1t;
-    const float* x = a.pe + n * a.P;
-    for (int64_t k = 0; k < a.P; ++k, w += Hp) {
-      for (int q = 0; q < HV; ++q) acc[q] += load8(w + 8 * q) * x[k];
+  for (int64_t nb = n0; nb < n1; nb += PB) {
+    const int np = (int)std::min<int64_t>(PB, n1 - nb);
+    const float *pe[PB], *ft[PB];  // rows past np repeat the last one (computed, not stored)
+    for (int p = 0; p < PB; ++p) {
+      const int64_t n = nb + std::min(p, np - 1);
+      pe[p] = a.pe + n * a.P;
+      ft[p] = a.feats + n * a.LF;
     }
-    x = a.feats + n * a.LF;
-    for (int64_t k = 0; k < a.LF; ++k, w += Hp) {
-      for (int q = 0; q < HV; ++q) acc[q] += load8(w + 8 * q) * x[k];
-    }
-    V8 dot = zero;
-    float* h = a.hr + n * Hp;
+    V8 acc[PB][HV];
     for (int q = 0; q < HV; ++q) {
-      const V8 r = acc[q] > zero ? acc[q] : zero;
-      store8(h + 8 * q, r);
-      dot += r * load8(a.w2s + 8 * q);
+      const V8 b = load8(a.b1 + 8 * q);
+      for (int p = 0; p < PB; ++p) acc[p][q] = b;
     }
-    float s = 0.0f;
-    for (int i = 0; i < 8; ++i) s += dot[i];
-    a.sdf[n] = s + a.b2s;
+    const float* w = a.w1t;
+    for (int64_t k = 0; k < a.P; ++k, w += Hp) {
+      for (int q = 0; q < HV; ++q) {
+        const V8 wq = load8(w + 8 * q);
+        for (int p = 0; p < PB; ++p) acc[p][q] += wq * pe[p][k];
+      }
+    }
+    for (int64_t k = 0; k < a.LF; ++k, w += Hp) {
+      for (int q = 0; q < HV; ++q) {
+        const V8 wq = load8(w + 8 * q);
+        for (int p = 0; p < PB; ++p) acc[p][q] += wq * ft[p][k];
+      }
+    }
+    for (int p = 0; p < np; ++p) {
+      V8 dot = zero;
+      float* h = a.hr + (nb + p) * Hp;
+      for (int q = 0; q < HV; ++q) {
+        const V8 r = acc[p][q] > zero ? acc[p][q] : zero;
+        store8(h + 8 * q, r);
+        dot += r * load8(a.w2s + 8 * q);
+      }
+      float s = 0.0f;
+      for (int i = 0; i < 8; ++i) s += dot[i];
+      a.sdf[nb + p] = s + a.b2s;
+    }
   }
 }
 
-__attribute__((target_clones("avx2", "default"))) void forward_range(const ForwardArgs& a,
+__attribute__((target_clones("arch=x86-64-v3", "default"))) void forward_range(const ForwardArgs& a,
                                                                     int64_t n0, int64_t n1,
                                                                     int hv) {
   switch (hv) {
@@ -99,7 +125,7 @@ __attribute__((target_clones("avx2", "default"))) void forward_range(const Forwa
 
 // Points per block of the backward: their d loss / d h rows are reused for the input
 // gradients and the weight gradient while in registers / L1.
-constexpr int kPointBlock = 2;
+constexpr int kPointBlock = 4;
 
 struct BackwardArgs {
   const float* g_sdf;
@@ -134,6 +160,36 @@ inline __attribute__((always_inline)) void input_grads(const float (*gh)[kMaxMlp
     for (int p = 0; p < np; ++p) {
       store8(out + p * stride + c, acc[p][0]);
       store8(out + p * stride + c + 8, acc[p][1]);
+    }
+  }
+}
+
+// gw [width][Hp] += sum_p x[p][c] gh[p] for the block's points, two vectors of the hidden
+// layer at a time (their gh rows held in registers across the columns).
+template <int HV>
+inline __attribute__((always_inline)) void weight_grads(const float (*gh)[kMaxMlpHidden],
+                                                        const float* const* x, int64_t width,
+                                                        float* gw) {
+  constexpr int64_t Hp = 8 * HV;
+  constexpr int PB = kPointBlock;
+  const V8 zero = {};
+  for (int q0 = 0; q0 < HV; q0 += 2) {
+    const bool two = q0 + 1 < HV;
+    V8 g0[PB], g1[PB];
+    for (int p = 0; p < PB; ++p) {
+      g0[p] = load8(gh[p] + 8 * q0);
+      g1[p] = two ? load8(gh[p] + 8 * q0 + 8) : zero;
+    }
+    float* o = gw + 8 * q0;
+    for (int64_t c = 0; c < width; ++c, o += Hp) {
+      V8 s0 = load8(o);
+      V8 s1 = two ? load8(o + 8) : zero;
+      for (int p = 0; p < PB; ++p) {
+        s0 += g0[p] * x[p][c];
+        s1 += g1[p] * x[p][c];
+      }
+      store8(o, s0);
+      if (two) store8(o + 8, s1);
     }
   }
 }
@@ -188,20 +244,14 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
       }
     }
     // g_w1^T [D][Hp] += x_p gh_p^T over the block (x = [pe, feats]; rows past np: gh zero).
-    float* gw = out.gw1t;
-    for (int part = 0; part < 2; ++part) {
-      const int64_t width = part == 0 ? a.P : a.LF;
-      const float* base = part == 0 ? a.pe : a.feats;
-      const float* x[PB];
-      for (int p = 0; p < PB; ++p) x[p] = base + (nb + std::min(p, np - 1)) * width;
-      for (int64_t c = 0; c < width; ++c, gw += Hp) {
-        for (int q = 0; q < HV; ++q) {
-          V8 s = load8(gw + 8 * q);
-          for (int p = 0; p < PB; ++p) s += load8(gh[p] + 8 * q) * x[p][c];
-          store8(gw + 8 * q, s);
-        }
-      }
+    const float *pe[PB], *ft[PB];
+    for (int p = 0; p < PB; ++p) {
+      const int64_t n = nb + std::min(p, np - 1);
+      pe[p] = a.pe + n * a.P;
+      ft[p] = a.feats + n * a.LF;
     }
+    weight_grads<HV>(gh, pe, a.P, out.gw1t);
+    weight_grads<HV>(gh, ft, a.LF, out.gw1t + a.P * Hp);
   }
   for (int q = 0; q < HV; ++q) {
     store8(out.gb1 + 8 * q, gb1[q]);
@@ -210,7 +260,7 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
   out.gb2s = gb2;
 }
 
-__attribute__((target_clones("avx2", "default"))) void backward_range(const BackwardArgs& a,
+__attribute__((target_clones("arch=x86-64-v3", "default"))) void backward_range(const BackwardArgs& a,
                                                                      int64_t n0, int64_t n1,
                                                                      Partial& out, int hv) {
   switch (hv) {
