@@ -155,3 +155,45 @@ def test_fused_loss_without_weighing_samples_matches_the_reference():
         assert got_terms.as_floats()[name] == pytest.approx(a, rel=2e-4, abs=1e-7), name
     for name, g in ref.items():
         assert float((got[name] - g).abs().max()) <= 2e-3 * float(g.abs().max()) + 1e-9, name
+
+
+@pytest.mark.parametrize("hidden,n_frequencies,threads", [(32, 8, 2), (20, 5, 1), (64, 3, 2)])
+def test_geometry_kernels_match_the_reference_mlp(hidden, n_frequencies, threads):
+    """The geometry head's forward and backward kernels against autograd through
+    ImplicitMap.geometry, at widths that exercise the kernels' padding (hidden layer to a
+    multiple of 8, input gradients to 16 columns) and on one and two threads."""
+    torch.set_num_threads(threads)
+    cfg = SlamConfig()
+    cfg.encoding.n_levels, cfg.encoding.log2_hashmap_size, cfg.encoding.backend = 6, 12, "compiled"
+    cfg.encoding.n_frequencies, cfg.model.hidden_dim = n_frequencies, hidden
+    model = ImplicitMap(cfg, np.array([[-2.0, -2.0, -1.0], [2.0, 2.0, 3.0]]), N_CLASSES)
+    g = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        model.grid.table.copy_(torch.randn(model.grid.table.shape, generator=g) * 0.3)
+    n = 203  # not a multiple of the kernels' point blocks
+    x = (torch.rand(n, 3, generator=g) * 3.0 - torch.tensor([1.5, 1.5, 0.5])).contiguous()
+    used = torch.sort(torch.randperm(n, generator=g)[:61]).values
+    g_sdf, g_lat = torch.randn(n, generator=g), torch.randn(61, cfg.model.latent_dim, generator=g)
+    g_feats = torch.randn(61, model.grid.out_dim, generator=g)
+
+    params = [x.clone().requires_grad_(True), *(p for p in model.geo.parameters())]
+    model.zero_grad(set_to_none=True)
+    sdf, latent, feats, pe = model.geometry(params[0])
+    ((sdf * g_sdf).sum() + (latent[used] * g_lat).sum() + (feats[used] * g_feats).sum()).backward()
+    ref = [params[0].grad, model.grid.table.grad] + [p.grad for p in model.geo.parameters()]
+
+    ext, grid = load_extension(), model.grid
+    lo, extent = model.bounds[0].contiguous(), (model.bounds[1] - model.bounds[0]).contiguous()
+    lin1, lin2 = model.geo[0], model.geo[2]
+    w1, b1, w2, b2 = (t.detach().contiguous() for t in (lin1.weight, lin1.bias, lin2.weight, lin2.bias))
+    got_sdf, got_feats, got_pe, hr = ext.permutohedral_geometry_forward(
+        x, grid.table.detach(), grid.offsets, grid.level_scale, grid.shift, lo, extent, model.pe.powers,
+        model.pe.phase, w1, b1, w2, b2)
+    assert hr.shape == (n, (hidden + 7) // 8 * 8)
+    assert torch.allclose(got_sdf, sdf.detach(), rtol=1e-5, atol=1e-5)
+    assert torch.allclose(got_feats, feats.detach()) and torch.allclose(got_pe, pe.detach())
+    got = ext.permutohedral_geometry_backward(
+        g_sdf, used, g_lat, g_feats, x, grid.table.detach(), grid.offsets, grid.level_scale, grid.shift, extent,
+        model.pe.powers, w1, w2, got_pe, got_feats, hr, True)
+    for name, a, b in zip(("x", "table", "w1", "b1", "w2", "b2"), ref, got):
+        assert float((b - a).abs().max()) <= 1e-4 * float(a.abs().max()), name
