@@ -12,9 +12,9 @@ dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp`
 - :class:`_RenderLoss`: composited colour and depth, the colour / depth / SDF / free-space
   terms, and their gradients w.r.t. the SDF and the decoded colours.
 
-The colour and semantic decoders stay torch modules, run on the weighing samples only (as the
-reference does). Values and gradients agree with the reference to float rounding
-(tests/core/test_fused_mapping.py).
+The colour and semantic decoders run on the weighing samples only (as the reference does), their
+hidden layers through the same MLP kernels (:class:`_Decoder`). Values and gradients agree with
+the reference to float rounding (tests/core/test_mapping_fused.py).
 """
 
 from __future__ import annotations
@@ -75,6 +75,33 @@ class _Geometry(torch.autograd.Function):
         return g_x, g_table, g_w1, g_b1, g_w2, g_b2, None, None, None, None
 
 
+class _Decoder(torch.autograd.Function):
+    """A decoder MLP (linear -> ReLU -> linear, model.py's ``_mlp``) on the input [a [U,A], b [U,B]]
+    -> [U,O]: the hidden layer and its backward through the MLP kernels (one pass over the
+    rows instead of BLAS products on skinny operands), the small output layer in torch."""
+
+    @staticmethod
+    def forward(ctx, a, b, w1, b1, w2, b2):
+        hr = load_extension().mlp_hidden(a, b, w1, b1)  # [U, H rounded up to 8]
+        ctx.save_for_backward(a, b, w1, w2, hr)
+        return torch.addmm(b2, hr[:, :w1.shape[0]], w2.t())
+
+    @staticmethod
+    def backward(ctx, g_out):
+        a, b, w1, w2, hr = ctx.saved_tensors
+        h = hr[:, :w1.shape[0]]
+        g_w1, g_b1, g_a, g_b = load_extension().mlp_hidden_backward(
+            (g_out @ w2).contiguous(), a, b, hr, w1, ctx.needs_input_grad[0], ctx.needs_input_grad[1])
+        return (None if g_a is None else g_a[:, :a.shape[1]], None if g_b is None else g_b[:, :b.shape[1]],
+                g_w1, g_b1, g_out.t() @ h, g_out.sum(0))
+
+
+def _decode(mlp: torch.nn.Sequential, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``mlp(torch.cat([a, b], -1))`` through :class:`_Decoder`."""
+    lin1, lin2 = mlp[0], mlp[2]
+    return _Decoder.apply(a.contiguous(), b.contiguous(), lin1.weight, lin1.bias, lin2.weight, lin2.bias)
+
+
 class _RenderLoss(torch.autograd.Function):
     """(sdf [R,M], rgb_used [U,3]) -> (terms [4] = L_color, L_depth, L_sdf, L_fs; rgb [R,3];
     depth [R] metres); rgb and depth are returned without gradient."""
@@ -127,7 +154,7 @@ def fused_mapping_loss(
     lin1, lin2 = model.geo[0], model.geo[2]
     sdf, w, used, ray_start, feats_u, latent_u, pe_u = _Geometry.apply(
         points, model.grid.table, lin1.weight, lin1.bias, lin2.weight, lin2.bias, model, z, delta, min_weight)
-    rgb_used = model.decode_color(feats_u, latent_u).contiguous()
+    rgb_used = torch.sigmoid(_decode(model.color, feats_u, latent_u))  # model.decode_color
     scale = None if sdf_scale is None else sdf_scale.contiguous()
     terms, _, _ = _RenderLoss.apply(sdf, rgb_used, z, w, used, ray_start, color.contiguous(), depth.contiguous(),
                                     scale, trunc, delta)
@@ -135,7 +162,7 @@ def fused_mapping_loss(
     zero = depth.new_zeros(())
     l_sem = zero
     if cfg.semantic > 0 and sem_target is not None:
-        probs = torch.softmax(model.decode_semantics(pe_u, latent_u), dim=-1)
+        probs = torch.softmax(_decode(model.semantic, pe_u, latent_u.detach()), dim=-1)  # decode_semantics
         ray_of = torch.div(used, m, rounding_mode="floor")
         sem = probs.new_zeros(r, probs.shape[1]).index_add_(0, ray_of, w.reshape(-1)[used, None] * probs)
         l_sem = semantic_loss(sem, sem_target, sem_fused, cfg.fusion_alpha, sem_valid)

@@ -233,6 +233,41 @@ std::vector<at::Tensor> geometry_backward_py(const at::Tensor& g_sdf, const at::
                                     feats, hr, need_x);
 }
 
+void check_decoder(const at::Tensor& a, const at::Tensor& b, const at::Tensor& w1) {
+  check_f32_cpu(a, "a");
+  check_f32_cpu(b, "b");
+  check_f32_cpu(w1, "w1");
+  TORCH_CHECK(a.dim() == 2 && b.dim() == 2 && a.size(0) == b.size(0), "a and b must be [N,A] and [N,B]");
+  TORCH_CHECK(w1.dim() == 2 && w1.size(1) == a.size(1) + b.size(1), "w1 must be [H, A+B]");
+  TORCH_CHECK(w1.size(0) <= nis_enc::kMaxMlpHidden, "the hidden layer must be at most ",
+              nis_enc::kMaxMlpHidden, " wide");
+}
+
+at::Tensor mlp_hidden_py(const at::Tensor& a, const at::Tensor& b, const at::Tensor& w1,
+                         const at::Tensor& b1) {
+  check_decoder(a, b, w1);
+  check_f32_cpu(b1, "b1");
+  TORCH_CHECK(b1.dim() == 1 && b1.size(0) == w1.size(0), "b1 must be [H]");
+  pybind11::gil_scoped_release no_gil;
+  return nis_enc::mlp_forward(a, b, w1, b1, at::Tensor(), at::Tensor(), at::get_num_threads())[1];
+}
+
+std::vector<at::Tensor> mlp_hidden_backward_py(const at::Tensor& g_h, const at::Tensor& a,
+                                               const at::Tensor& b, const at::Tensor& hr,
+                                               const at::Tensor& w1, bool need_a, bool need_b) {
+  check_decoder(a, b, w1);
+  check_f32_cpu(g_h, "g_h");
+  check_f32_cpu(hr, "hr");
+  TORCH_CHECK(g_h.dim() == 2 && g_h.size(0) == a.size(0) && g_h.size(1) == w1.size(0), "g_h must be [N,H]");
+  TORCH_CHECK(hr.dim() == 2 && hr.size(0) == a.size(0) && hr.size(1) == nis_enc::mlp_padded_hidden(w1.size(0)),
+              "hr must be [N,H rounded up to 8]");
+  pybind11::gil_scoped_release no_gil;
+  const std::vector<at::Tensor> m = nis_enc::mlp_backward(
+      at::Tensor(), at::Tensor(), g_h, at::Tensor(), a, b, hr, w1, at::Tensor(), need_a, need_b,
+      at::get_num_threads());
+  return {m[0], m[1], m[4], m[5]};
+}
+
 void check_rays(const at::Tensor& sdf, const at::Tensor& z) {
   check_f32_cpu(sdf, "sdf");
   check_f32_cpu(z, "z");
@@ -354,6 +389,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "[g_x or None, g_table, g_w1, g_b1, g_w2, g_b2]");
   m.def("hashgrid_geometry_backward", &geometry_backward_py<nis_enc::hashgrid_backward>,
         "as permutohedral_geometry_backward");
+  m.def("mlp_hidden", &mlp_hidden_py,
+        "a [N,A], b [N,B], w1 [H,A+B], b1 [H] -> relu(w1 [a, b] + b1) [N,H rounded up to 8] "
+        "(zero pad columns)");
+  m.def("mlp_hidden_backward", &mlp_hidden_backward_py,
+        "g_h [N,H] (d loss / d relu output), a, b, relu output, w1, need_a, need_b -> "
+        "[g_w1, g_b1, g_a [N,A rounded up to 16] or None, g_b [N,B rounded up to 16] or None]");
   m.def("bell_weights", &bell_weights_py,
         "sdf [R,M], z [R,M], truncation, delta, min_weight -> [w [R,M], used [U], ray_start [R+1]]");
   m.def("render_loss_forward", &render_loss_forward_py,

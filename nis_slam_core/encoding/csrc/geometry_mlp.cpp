@@ -51,11 +51,12 @@ void thread_rows(int64_t N, int t, int nt, int64_t& n0, int64_t& n1) {
   n1 = N * (t + 1) / nt;
 }
 
+// The MLP input is two row blocks side by side, [a [N,A], b [N,B]] (e.g. [PE, features]).
 struct ForwardArgs {
-  const float *pe, *feats, *w1t, *b1, *w2s;  // w1t [D][Hp], b1 / w2s (w2 row 0) [Hp]
+  const float *a, *b, *w1t, *b1, *w2s;  // w1t [A+B][Hp], b1 / w2s (w2 row 0, or null) [Hp]
   float b2s;
-  float *hr, *sdf;
-  int64_t P, LF;
+  float *hr, *out;  // out [N]: w2s . hr + b2s (when w2s is given)
+  int64_t A, B;
 };
 
 // Points per block of the forward: independent accumulator chains for the pipelines.
@@ -69,11 +70,11 @@ inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, in
   const V8 zero = {};
   for (int64_t nb = n0; nb < n1; nb += PB) {
     const int np = (int)std::min<int64_t>(PB, n1 - nb);
-    const float *pe[PB], *ft[PB];  // rows past np repeat the last one (computed, not stored)
+    const float *xa[PB], *xb[PB];  // rows past np repeat the last one (computed, not stored)
     for (int p = 0; p < PB; ++p) {
       const int64_t n = nb + std::min(p, np - 1);
-      pe[p] = a.pe + n * a.P;
-      ft[p] = a.feats + n * a.LF;
+      xa[p] = a.a + n * a.A;
+      xb[p] = a.b + n * a.B;
     }
     V8 acc[PB][HV];
     for (int q = 0; q < HV; ++q) {
@@ -81,16 +82,16 @@ inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, in
       for (int p = 0; p < PB; ++p) acc[p][q] = b;
     }
     const float* w = a.w1t;
-    for (int64_t k = 0; k < a.P; ++k, w += Hp) {
+    for (int64_t k = 0; k < a.A; ++k, w += Hp) {
       for (int q = 0; q < HV; ++q) {
         const V8 wq = load8(w + 8 * q);
-        for (int p = 0; p < PB; ++p) acc[p][q] += wq * pe[p][k];
+        for (int p = 0; p < PB; ++p) acc[p][q] += wq * xa[p][k];
       }
     }
-    for (int64_t k = 0; k < a.LF; ++k, w += Hp) {
+    for (int64_t k = 0; k < a.B; ++k, w += Hp) {
       for (int q = 0; q < HV; ++q) {
         const V8 wq = load8(w + 8 * q);
-        for (int p = 0; p < PB; ++p) acc[p][q] += wq * ft[p][k];
+        for (int p = 0; p < PB; ++p) acc[p][q] += wq * xb[p][k];
       }
     }
     for (int p = 0; p < np; ++p) {
@@ -99,11 +100,12 @@ inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, in
       for (int q = 0; q < HV; ++q) {
         const V8 r = acc[p][q] > zero ? acc[p][q] : zero;
         store8(h + 8 * q, r);
-        dot += r * load8(a.w2s + 8 * q);
+        if (a.w2s != nullptr) dot += r * load8(a.w2s + 8 * q);
       }
+      if (a.w2s == nullptr) continue;
       float s = 0.0f;
       for (int i = 0; i < 8; ++i) s += dot[i];
-      a.sdf[nb + p] = s + a.b2s;
+      a.out[nb + p] = s + a.b2s;
     }
   }
 }
@@ -127,18 +129,20 @@ __attribute__((target_clones("arch=x86-64-v3", "default"))) void forward_range(c
 // gradients and the weight gradient while in registers / L1.
 constexpr int kPointBlock = 4;
 
+// d loss / d h of a row: g_out[n] w2s (the output of forward_rows, when given) plus, at the
+// rows in used (every row when used is null), that row's entry of g_h_used.
 struct BackwardArgs {
-  const float* g_sdf;
+  const float* g_out;  // [N] or null
   const int64_t* used;
   int64_t U;
-  const float *g_h_used, *g_feats_used;  // [U,H], [U,LF] or null
-  const float *pe, *feats, *hr, *w2s;    // hr [N][Hp], w2s [Hp]
-  const float *w1f, *w1p;                // w1's feature / PE columns as [H][LF16] / [H][P16]
-  float *g_feats, *g_pe;                 // [N][LF16], [N][P16] or null
-  int64_t P, LF, H, LF16, P16;
+  const float *g_h_used, *g_b_used;  // [U,H], [U,B] (added to the b-block gradient) or null
+  const float *a, *b, *hr, *w2s;     // hr [N][Hp], w2s [Hp] (with g_out)
+  const float *w1a, *w1b;            // w1's a / b columns as [H][A16] / [H][B16]
+  float *g_a, *g_b;                  // [N][A16], [N][B16] or null
+  int64_t A, B, H, A16, B16;
 };
 
-// A thread's partial sums: g_w1 transposed [D][Hp], g_b1 and g_w2 row 0 [Hp], g_b2[0].
+// A thread's partial sums: g_w1 transposed [A+B][Hp], g_b1 and g_w2 row 0 [Hp], g_b2[0].
 struct Partial {
   float *gw1t, *gb1, *gw2s;
   double gb2s;
@@ -205,7 +209,7 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
   double gb2 = 0.0;
   alignas(32) float gh[PB][kMaxMlpHidden];
   int64_t slot[PB];  // the point's entry of used, or -1
-  int64_t k = std::lower_bound(a.used, a.used + a.U, n0) - a.used;
+  int64_t k = a.used == nullptr ? 0 : std::lower_bound(a.used, a.used + a.U, n0) - a.used;
   for (int64_t nb = n0; nb < n1; nb += PB) {
     const int np = (int)std::min<int64_t>(PB, n1 - nb);
     for (int p = 0; p < PB; ++p) {
@@ -216,9 +220,13 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
         continue;
       }
       const int64_t n = nb + p;
-      const float gs = a.g_sdf[n];
-      slot[p] = k < a.U && a.used[k] == n ? k++ : -1;
-      for (int q = 0; q < HV; ++q) store8(g + 8 * q, load8(a.w2s + 8 * q) * gs);
+      const float gs = a.g_out != nullptr ? a.g_out[n] : 0.0f;
+      if (a.used == nullptr) {
+        slot[p] = n;
+      } else {
+        slot[p] = k < a.U && a.used[k] == n ? k++ : -1;
+      }
+      for (int q = 0; q < HV; ++q) store8(g + 8 * q, a.g_out != nullptr ? load8(a.w2s + 8 * q) * gs : zero);
       if (slot[p] >= 0 && a.g_h_used != nullptr) {
         const float* gl = a.g_h_used + slot[p] * a.H;
         for (int64_t j = 0; j < a.H; ++j) g[j] += gl[j];
@@ -233,25 +241,25 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
       }
       gb2 += gs;
     }
-    input_grads(gh, np, a.H, a.w1f, a.LF16, a.g_feats + nb * a.LF16);
-    if (a.g_pe != nullptr) input_grads(gh, np, a.H, a.w1p, a.P16, a.g_pe + nb * a.P16);
-    if (a.g_feats_used != nullptr) {
-      for (int p = 0; p < np; ++p) {
+    if (a.g_a != nullptr) input_grads(gh, np, a.H, a.w1a, a.A16, a.g_a + nb * a.A16);
+    if (a.g_b != nullptr) {
+      input_grads(gh, np, a.H, a.w1b, a.B16, a.g_b + nb * a.B16);
+      for (int p = 0; p < np && a.g_b_used != nullptr; ++p) {
         if (slot[p] < 0) continue;
-        float* o = a.g_feats + (nb + p) * a.LF16;
-        const float* gf = a.g_feats_used + slot[p] * a.LF;
-        for (int64_t c = 0; c < a.LF; ++c) o[c] += gf[c];
+        float* o = a.g_b + (nb + p) * a.B16;
+        const float* gf = a.g_b_used + slot[p] * a.B;
+        for (int64_t c = 0; c < a.B; ++c) o[c] += gf[c];
       }
     }
-    // g_w1^T [D][Hp] += x_p gh_p^T over the block (x = [pe, feats]; rows past np: gh zero).
-    const float *pe[PB], *ft[PB];
+    // g_w1^T [A+B][Hp] += x_p gh_p^T over the block (x = [a, b]; rows past np: gh zero).
+    const float *xa[PB], *xb[PB];
     for (int p = 0; p < PB; ++p) {
       const int64_t n = nb + std::min(p, np - 1);
-      pe[p] = a.pe + n * a.P;
-      ft[p] = a.feats + n * a.LF;
+      xa[p] = a.a + n * a.A;
+      xb[p] = a.b + n * a.B;
     }
-    weight_grads<HV>(gh, pe, a.P, out.gw1t);
-    weight_grads<HV>(gh, ft, a.LF, out.gw1t + a.P * Hp);
+    weight_grads<HV>(gh, xa, a.A, out.gw1t);
+    weight_grads<HV>(gh, xb, a.B, out.gw1t + a.A * Hp);
   }
   for (int q = 0; q < HV; ++q) {
     store8(out.gb1 + 8 * q, gb1[q]);
@@ -277,52 +285,57 @@ __attribute__((target_clones("arch=x86-64-v3", "default"))) void backward_range(
 
 }  // namespace
 
-std::vector<at::Tensor> mlp_forward(const at::Tensor& pe, const at::Tensor& feats,
+std::vector<at::Tensor> mlp_forward(const at::Tensor& a, const at::Tensor& b,
                                     const at::Tensor& w1, const at::Tensor& b1,
                                     const at::Tensor& w2, const at::Tensor& b2, int n_threads) {
-  const int64_t N = pe.size(0), P = pe.size(1), LF = feats.size(1), D = P + LF;
+  const int64_t N = a.size(0), A = a.size(1), B = b.size(1), D = A + B;
   const int64_t H = w1.size(0), Hp = mlp_padded_hidden(H);
-  const float* w1p = w1.data_ptr<float>();
+  const bool dot = w2.defined();
+  const float* w1d = w1.data_ptr<float>();
   std::vector<float> w1t((size_t)D * Hp, 0.0f);
   for (int64_t j = 0; j < H; ++j) {
-    for (int64_t k = 0; k < D; ++k) w1t[k * Hp + j] = w1p[j * D + k];
+    for (int64_t k = 0; k < D; ++k) w1t[k * Hp + j] = w1d[j * D + k];
   }
   const std::vector<float> b1p = padded(b1.data_ptr<float>(), H, Hp);
-  const std::vector<float> w2s = padded(w2.data_ptr<float>(), H, Hp);
-  at::Tensor hr = at::empty({N, Hp}, pe.options());
-  at::Tensor sdf = at::empty({N}, pe.options());
-  const ForwardArgs a{pe.data_ptr<float>(), feats.data_ptr<float>(), w1t.data(), b1p.data(),
-                      w2s.data(), b2.data_ptr<float>()[0], hr.data_ptr<float>(),
-                      sdf.data_ptr<float>(), P, LF};
+  const std::vector<float> w2s = dot ? padded(w2.data_ptr<float>(), H, Hp) : std::vector<float>();
+  at::Tensor hr = at::empty({N, Hp}, a.options());
+  at::Tensor out = dot ? at::empty({N}, a.options()) : at::Tensor();
+  const ForwardArgs args{a.data_ptr<float>(), b.data_ptr<float>(), w1t.data(), b1p.data(),
+                         dot ? w2s.data() : nullptr, dot ? b2.data_ptr<float>()[0] : 0.0f,
+                         hr.data_ptr<float>(), dot ? out.data_ptr<float>() : nullptr, A, B};
 #pragma omp parallel num_threads(std::max(1, n_threads))
   {
     int64_t n0, n1;
     thread_rows(N, omp_get_thread_num(), omp_get_num_threads(), n0, n1);
-    forward_range(a, n0, n1, (int)(Hp / 8));
+    forward_range(args, n0, n1, (int)(Hp / 8));
   }
-  return {sdf, hr};
+  return {out, hr};
 }
 
-std::vector<at::Tensor> mlp_backward(const at::Tensor& g_sdf, const at::Tensor& used,
-                                     const at::Tensor& g_h_used, const at::Tensor& g_feats_used,
-                                     const at::Tensor& pe, const at::Tensor& feats,
+std::vector<at::Tensor> mlp_backward(const at::Tensor& g_out, const at::Tensor& used,
+                                     const at::Tensor& g_h_used, const at::Tensor& g_b_used,
+                                     const at::Tensor& a, const at::Tensor& b,
                                      const at::Tensor& hr, const at::Tensor& w1,
-                                     const at::Tensor& w2, bool need_pe, int n_threads) {
-  const int64_t N = pe.size(0), P = pe.size(1), LF = feats.size(1), D = P + LF;
+                                     const at::Tensor& w2, bool need_a, bool need_b,
+                                     int n_threads) {
+  const int64_t N = a.size(0), A = a.size(1), B = b.size(1), D = A + B;
   const int64_t H = w1.size(0), Hp = mlp_padded_hidden(H);
-  const int64_t LF16 = mlp_grad_stride(LF), P16 = mlp_grad_stride(P);
+  const int64_t A16 = mlp_grad_stride(A), B16 = mlp_grad_stride(B);
   const float* w1d = w1.data_ptr<float>();
-  const std::vector<float> w1f = weight_columns(w1d, H, D, P, LF, LF16);
-  const std::vector<float> w1p = weight_columns(w1d, H, D, 0, P, P16);
-  const std::vector<float> w2s = padded(w2.data_ptr<float>(), H, Hp);
-  at::Tensor g_feats = at::empty({N, LF16}, pe.options());
-  at::Tensor g_pe = need_pe ? at::empty({N, P16}, pe.options()) : at::Tensor();
-  const BackwardArgs a{g_sdf.data_ptr<float>(), used.data_ptr<int64_t>(), used.size(0),
-                       g_h_used.defined() ? g_h_used.data_ptr<float>() : nullptr,
-                       g_feats_used.defined() ? g_feats_used.data_ptr<float>() : nullptr,
-                       pe.data_ptr<float>(), feats.data_ptr<float>(), hr.data_ptr<float>(),
-                       w2s.data(), w1f.data(), w1p.data(), g_feats.data_ptr<float>(),
-                       need_pe ? g_pe.data_ptr<float>() : nullptr, P, LF, H, LF16, P16};
+  const std::vector<float> w1a = need_a ? weight_columns(w1d, H, D, 0, A, A16) : std::vector<float>();
+  const std::vector<float> w1b = need_b ? weight_columns(w1d, H, D, A, B, B16) : std::vector<float>();
+  const std::vector<float> w2s = g_out.defined() ? padded(w2.data_ptr<float>(), H, Hp) : std::vector<float>();
+  at::Tensor g_a = need_a ? at::empty({N, A16}, a.options()) : at::Tensor();
+  at::Tensor g_b = need_b ? at::empty({N, B16}, a.options()) : at::Tensor();
+  const BackwardArgs args{g_out.defined() ? g_out.data_ptr<float>() : nullptr,
+                          used.defined() ? used.data_ptr<int64_t>() : nullptr,
+                          used.defined() ? used.size(0) : N,
+                          g_h_used.defined() ? g_h_used.data_ptr<float>() : nullptr,
+                          g_b_used.defined() ? g_b_used.data_ptr<float>() : nullptr,
+                          a.data_ptr<float>(), b.data_ptr<float>(), hr.data_ptr<float>(),
+                          g_out.defined() ? w2s.data() : nullptr, w1a.data(), w1b.data(),
+                          need_a ? g_a.data_ptr<float>() : nullptr,
+                          need_b ? g_b.data_ptr<float>() : nullptr, A, B, H, A16, B16};
   const int nt = std::max(1, n_threads);
   std::vector<float> gw1t((size_t)nt * D * Hp, 0.0f), gb1((size_t)nt * Hp), gw2s((size_t)nt * Hp);
   std::vector<double> gb2s(nt, 0.0);
@@ -335,14 +348,14 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_sdf, const at::Tensor& 
     int64_t n0, n1;
     thread_rows(N, t, omp_get_num_threads(), n0, n1);
     Partial part{&gw1t[(size_t)t * D * Hp], &gb1[(size_t)t * Hp], &gw2s[(size_t)t * Hp], 0.0};
-    backward_range(a, n0, n1, part, (int)(Hp / 8));
+    backward_range(args, n0, n1, part, (int)(Hp / 8));
     gb2s[t] = part.gb2s;
   }
   // The threads' partial sums, reduced in thread order: deterministic for a thread count.
-  at::Tensor g_w1 = at::empty({H, D}, pe.options());
-  at::Tensor g_b1 = at::empty({H}, pe.options());
-  at::Tensor g_w2s = at::empty({H}, pe.options());
-  at::Tensor g_b2s = at::empty({1}, pe.options());
+  at::Tensor g_w1 = at::empty({H, D}, a.options());
+  at::Tensor g_b1 = at::empty({H}, a.options());
+  at::Tensor g_w2s = at::empty({H}, a.options());
+  at::Tensor g_b2s = at::empty({1}, a.options());
   float* gw = g_w1.data_ptr<float>();
   for (int64_t j = 0; j < H; ++j) {
     for (int64_t k = 0; k < D; ++k) {
@@ -361,7 +374,7 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_sdf, const at::Tensor& 
   double b2 = 0.0;
   for (int t = 0; t < used_threads; ++t) b2 += gb2s[t];
   g_b2s.data_ptr<float>()[0] = (float)b2;
-  return {g_w1, g_b1, g_w2s, g_b2s, g_feats, g_pe};
+  return {g_w1, g_b1, g_w2s, g_b2s, g_a, g_b};
 }
 
 }  // namespace nis_enc

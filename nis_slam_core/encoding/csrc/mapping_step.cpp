@@ -79,8 +79,8 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
     g_h_used = at::mm(g_latent_used, w2.narrow(0, 1, O - 1));
     hr_used = hr.index_select(0, used).narrow(1, 0, H);
   }
-  const std::vector<at::Tensor> m =
-      mlp_backward(g_sdf, used, g_h_used, g_feats_used, pe, feats, hr, w1, w2, need_x, p.n_threads);
+  const std::vector<at::Tensor> m = mlp_backward(g_sdf, used, g_h_used, g_feats_used, pe, feats, hr,
+                                                 w1, w2, need_x, true, p.n_threads);
   at::Tensor g_w2 = at::zeros({O, H}, g_sdf.options());
   at::Tensor g_b2 = at::zeros({O}, g_sdf.options());
   g_w2.select(0, 0).copy_(m[2]);
@@ -89,15 +89,15 @@ std::vector<at::Tensor> geometry_backward(const Problem& p, BackwardFn backward,
     g_w2.narrow(0, 1, O - 1).copy_(at::mm(g_latent_used.t(), hr_used));
     g_b2.narrow(0, 1, O - 1).copy_(g_latent_used.sum(0));
   }
-  const at::Tensor& g_feats = m[4];
+  const at::Tensor& g_feats = m[5];
   at::Tensor g_table = at::zeros({(int64_t)p.offsets[p.n_levels], p.n_features}, g_sdf.options());
   at::Tensor g_x = need_x ? at::empty({N, 3}, g_sdf.options()) : at::Tensor();
   backward(p, g_feats.data_ptr<float>(), g_feats.size(1), g_table.data_ptr<float>(),
            need_x ? g_x.data_ptr<float>() : nullptr);
   if (need_x) {
-    const int64_t gs = m[5].size(1);
+    const int64_t gs = m[4].size(1);
     const float pi = (float)M_PI;
-    const float* gi = m[5].data_ptr<float>();
+    const float* gi = m[4].data_ptr<float>();
     const float* pp = pe.data_ptr<float>();
     const float* pw = powers.data_ptr<float>();
     const float* ext = extent.data_ptr<float>();
