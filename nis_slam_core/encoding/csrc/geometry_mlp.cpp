@@ -152,8 +152,10 @@ struct Partial {
 inline __attribute__((always_inline)) void input_grads(const float (*gh)[kMaxMlpHidden], int np,
                                                        int64_t H, const float* w,
                                                        int64_t stride, float* out) {
+  const V8 zero = {};
   for (int64_t c = 0; c < stride; c += 16) {
-    V8 acc[kPointBlock][2] = {};
+    V8 acc[kPointBlock][2];
+    for (int p = 0; p < kPointBlock; ++p) acc[p][0] = acc[p][1] = zero;
     for (int64_t j = 0; j < H; ++j) {
       const V8 w0 = load8(w + j * stride + c), w1 = load8(w + j * stride + c + 8);
       for (int p = 0; p < kPointBlock; ++p) {
