@@ -1,5 +1,5 @@
 // The geometry MLP over every sample point of a mapping iteration, forward and backward, as
-// OpenMP loops over point ranges with the hidden layer in 8-float vectors (GCC vector
+// OpenMP loops over row chunks with the hidden layer in 8-float vectors (GCC vector
 // extensions; an x86-64-v3 clone, AVX2 with fused multiply-adds, is picked at load time where
 // the CPU has it). The shapes are skinny (tens of thousands of rows, a hidden layer of 32):
 // the weights stay in L1 and every row is read once per pass, where BLAS would pack and
@@ -7,7 +7,6 @@
 // reference's products (and fuse multiply-adds): values agree to float rounding.
 #include "geometry_mlp.h"
 
-#include <omp.h>
 
 #include <algorithm>
 #include <cstring>
@@ -45,11 +44,12 @@ std::vector<float> padded(const float* v, int64_t n, int64_t np) {
   return out;
 }
 
-// Thread t's share [n0, n1) of N rows split evenly among nt threads.
-void thread_rows(int64_t N, int t, int nt, int64_t& n0, int64_t& n1) {
-  n0 = N * t / nt;
-  n1 = N * (t + 1) / nt;
-}
+// Rows per task of the parallel loops (dynamic schedule: a thread slowed by other load on its
+// core takes fewer). The backward keeps one set of partial sums per task, reduced in task
+// order: the gradients do not depend on the thread count or the schedule.
+constexpr int64_t kRowChunk = 2048;
+
+int64_t row_chunks(int64_t N) { return (N + kRowChunk - 1) / kRowChunk; }
 
 // The MLP input is two row blocks side by side, [a [N,A], b [N,B]] (e.g. [PE, features]).
 struct ForwardArgs {
@@ -305,11 +305,9 @@ std::vector<at::Tensor> mlp_forward(const at::Tensor& a, const at::Tensor& b,
   const ForwardArgs args{a.data_ptr<float>(), b.data_ptr<float>(), w1t.data(), b1p.data(),
                          dot ? w2s.data() : nullptr, dot ? b2.data_ptr<float>()[0] : 0.0f,
                          hr.data_ptr<float>(), dot ? out.data_ptr<float>() : nullptr, A, B};
-#pragma omp parallel num_threads(std::max(1, n_threads))
-  {
-    int64_t n0, n1;
-    thread_rows(N, omp_get_thread_num(), omp_get_num_threads(), n0, n1);
-    forward_range(args, n0, n1, (int)(Hp / 8));
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max(1, n_threads))
+  for (int64_t c = 0; c < row_chunks(N); ++c) {
+    forward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), (int)(Hp / 8));
   }
   return {out, hr};
 }
@@ -338,22 +336,15 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_out, const at::Tensor& 
                           g_out.defined() ? w2s.data() : nullptr, w1a.data(), w1b.data(),
                           need_a ? g_a.data_ptr<float>() : nullptr,
                           need_b ? g_b.data_ptr<float>() : nullptr, A, B, H, A16, B16};
-  const int nt = std::max(1, n_threads);
-  std::vector<float> gw1t((size_t)nt * D * Hp, 0.0f), gb1((size_t)nt * Hp), gw2s((size_t)nt * Hp);
-  std::vector<double> gb2s(nt, 0.0);
-  int used_threads = 1;
-#pragma omp parallel num_threads(nt)
-  {
-    const int t = omp_get_thread_num();
-#pragma omp single
-    used_threads = omp_get_num_threads();
-    int64_t n0, n1;
-    thread_rows(N, t, omp_get_num_threads(), n0, n1);
-    Partial part{&gw1t[(size_t)t * D * Hp], &gb1[(size_t)t * Hp], &gw2s[(size_t)t * Hp], 0.0};
-    backward_range(args, n0, n1, part, (int)(Hp / 8));
-    gb2s[t] = part.gb2s;
+  const int64_t nc = row_chunks(N);
+  std::vector<float> gw1t((size_t)nc * D * Hp, 0.0f), gb1((size_t)nc * Hp), gw2s((size_t)nc * Hp);
+  std::vector<double> gb2s(nc, 0.0);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(std::max(1, n_threads))
+  for (int64_t c = 0; c < nc; ++c) {
+    Partial part{&gw1t[(size_t)c * D * Hp], &gb1[(size_t)c * Hp], &gw2s[(size_t)c * Hp], 0.0};
+    backward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), part, (int)(Hp / 8));
+    gb2s[c] = part.gb2s;
   }
-  // The threads' partial sums, reduced in thread order: deterministic for a thread count.
   at::Tensor g_w1 = at::empty({H, D}, a.options());
   at::Tensor g_b1 = at::empty({H}, a.options());
   at::Tensor g_w2s = at::empty({H}, a.options());
@@ -362,11 +353,11 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_out, const at::Tensor& 
   for (int64_t j = 0; j < H; ++j) {
     for (int64_t k = 0; k < D; ++k) {
       float s = 0.0f;
-      for (int t = 0; t < used_threads; ++t) s += gw1t[((size_t)t * D + k) * Hp + j];
+      for (int64_t t = 0; t < nc; ++t) s += gw1t[((size_t)t * D + k) * Hp + j];
       gw[j * D + k] = s;
     }
     float b = 0.0f, w = 0.0f;
-    for (int t = 0; t < used_threads; ++t) {
+    for (int64_t t = 0; t < nc; ++t) {
       b += gb1[(size_t)t * Hp + j];
       w += gw2s[(size_t)t * Hp + j];
     }
@@ -374,7 +365,7 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_out, const at::Tensor& 
     g_w2s.data_ptr<float>()[j] = w;
   }
   double b2 = 0.0;
-  for (int t = 0; t < used_threads; ++t) b2 += gb2s[t];
+  for (int64_t t = 0; t < nc; ++t) b2 += gb2s[t];
   g_b2s.data_ptr<float>()[0] = (float)b2;
   return {g_w1, g_b1, g_w2s, g_b2s, g_a, g_b};
 }
