@@ -23,11 +23,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP
 import argparse  # noqa: E402
 import ctypes  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's package, whatever the environment has installed
 
 from nis_slam_core.config import SlamConfig, apply_overrides  # noqa: E402
 from nis_slam_core.datasets import open_sequence  # noqa: E402
@@ -37,7 +41,6 @@ from nis_slam_core.slam import Semantics2D  # noqa: E402
 from nis_slam_core.synthetic import generate_scene  # noqa: E402
 from results_file import record_result, small_image  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 PATHS = ("reference", "fused")
 # The mapping rays' stratified samples before render.mapping_n_uniform / mapping_uniform_span:
 # 32 over [near, far] (43 per ray), run on the reference path as the baseline.
