@@ -144,6 +144,13 @@ def test_mapper_kernel_switch():
         m.add_keyframe(_frame(0))
 
 
+def test_mapper_falls_back_to_the_reference_beyond_the_kernels_hidden_width():
+    m = _mapper("auto")
+    m.cfg.model.hidden_dim = load_extension().max_mlp_hidden + 1
+    m.add_keyframe(_frame(0))
+    assert not m.uses_fused_kernels() and m.clock.iterations == 3
+
+
 def test_fused_loss_without_weighing_samples_matches_the_reference():
     torch.set_num_threads(2)
     model = _map()
