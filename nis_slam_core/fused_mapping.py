@@ -2,7 +2,8 @@
 
 Same objective as :func:`~nis_slam_core.render.render_rays` followed by
 :func:`~nis_slam_core.losses.total_loss` (the torch reference, and the path on CUDA or other
-dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp``:
+dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp`` (the MLPs in
+``geometry_mlp.cpp``):
 
 - :class:`_Geometry`: sample points [N,3] -> lattice features + PE -> geometry MLP -> (SDF,
   latent), then the normalised Gaussian-bell weights (no gradient needed: the backward of
