@@ -2,7 +2,8 @@
 
 Same objective as :func:`~nis_slam_core.render.render_rays` followed by
 :func:`~nis_slam_core.losses.total_loss` (the torch reference, and the path on CUDA or other
-dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp``:
+dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp`` (the MLPs in
+``geometry_mlp.cpp``):
 
 - :class:`_Geometry`: sample points [N,3] -> lattice features + PE -> geometry MLP -> (SDF,
   latent), then the normalised Gaussian-bell weights (no gradient needed: the backward of
@@ -12,9 +13,9 @@ dtypes), computed by the C++/OpenMP kernels of ``encoding/csrc/mapping_step.cpp`
 - :class:`_RenderLoss`: composited colour and depth, the colour / depth / SDF / free-space
   terms, and their gradients w.r.t. the SDF and the decoded colours.
 
-The colour and semantic decoders stay torch modules, run on the weighing samples only (as the
-reference does). Values and gradients agree with the reference to float rounding
-(tests/core/test_fused_mapping.py).
+The colour and semantic decoders run on the weighing samples only (as the reference does), their
+hidden layers through the same MLP kernels (:class:`_Decoder`). Values and gradients agree with
+the reference to float rounding (tests/core/test_mapping_fused.py).
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ from .render import Rays
 
 
 def fused_applies(model: ImplicitMap) -> bool:
-    """Whether the fused kernels can run this map: built, compiled encoding backend, CPU float32."""
-    grid = model.grid
-    return (load_extension() is not None and grid.backend == "compiled"
-            and kernel_applies(grid.table, grid.table) and model.geo[0].weight.dtype == torch.float32)
+    """Whether the fused kernels can run this map: built, compiled encoding backend, CPU float32,
+    a geometry MLP no wider than the kernels take (``max_mlp_hidden``)."""
+    grid, ext = model.grid, load_extension()
+    return (ext is not None and grid.backend == "compiled" and kernel_applies(grid.table, grid.table)
+            and model.geo[0].weight.dtype == torch.float32 and model.geo[0].out_features <= ext.max_mlp_hidden)
 
 
 class _Geometry(torch.autograd.Function):
@@ -48,13 +50,13 @@ class _Geometry(torch.autograd.Function):
         grid, pe = model.grid, model.pe
         lo = model.bounds[0].contiguous()
         extent = (model.bounds[1] - model.bounds[0]).contiguous()
-        geo, feats, pe_t, hr = getattr(ext, f"{grid.kernel}_geometry_forward")(
+        sdf, feats, pe_t, hr = getattr(ext, f"{grid.kernel}_geometry_forward")(
             points, table, grid.offsets, grid.level_scale, grid.shift, lo, extent, pe.powers, pe.phase,
             w1, b1, w2, b2)
-        sdf = geo[:, 0].reshape(z.shape).contiguous()
+        sdf = sdf.reshape(z.shape)
         w, used, ray_start = ext.bell_weights(sdf, z, model.cfg.model.truncation, delta, min_weight)
         feats_u = feats.index_select(0, used)
-        latent_u = geo.index_select(0, used)[:, 1:].contiguous()
+        latent_u = torch.addmm(b2[1:], hr.index_select(0, used)[:, :w1.shape[0]], w2[1:].t())
         pe_u = pe_t.index_select(0, used)
         ctx.save_for_backward(points, table, w1, w2, pe_t, feats, hr, extent, used)
         ctx.model = model
@@ -72,6 +74,33 @@ class _Geometry(torch.autograd.Function):
             None if g_feats_u is None else g_feats_u.contiguous(), points, table, grid.offsets, grid.level_scale,
             grid.shift, extent, pe.powers, w1, w2, pe_t, feats, hr, ctx.needs_input_grad[0])
         return g_x, g_table, g_w1, g_b1, g_w2, g_b2, None, None, None, None
+
+
+class _Decoder(torch.autograd.Function):
+    """A decoder MLP (linear -> ReLU -> linear, model.py's ``_mlp``) on the input [a [U,A], b [U,B]]
+    -> [U,O]: the hidden layer and its backward through the MLP kernels (one pass over the
+    rows instead of BLAS products on skinny operands), the small output layer in torch."""
+
+    @staticmethod
+    def forward(ctx, a, b, w1, b1, w2, b2):
+        hr = load_extension().mlp_hidden(a, b, w1, b1)  # [U, H rounded up to 8]
+        ctx.save_for_backward(a, b, w1, w2, hr)
+        return torch.addmm(b2, hr[:, :w1.shape[0]], w2.t())
+
+    @staticmethod
+    def backward(ctx, g_out):
+        a, b, w1, w2, hr = ctx.saved_tensors
+        h = hr[:, :w1.shape[0]]
+        g_w1, g_b1, g_a, g_b = load_extension().mlp_hidden_backward(
+            (g_out @ w2).contiguous(), a, b, hr, w1, ctx.needs_input_grad[0], ctx.needs_input_grad[1])
+        return (None if g_a is None else g_a[:, :a.shape[1]], None if g_b is None else g_b[:, :b.shape[1]],
+                g_w1, g_b1, g_out.t() @ h, g_out.sum(0))
+
+
+def _decode(mlp: torch.nn.Sequential, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``mlp(torch.cat([a, b], -1))`` through :class:`_Decoder`."""
+    lin1, lin2 = mlp[0], mlp[2]
+    return _Decoder.apply(a.contiguous(), b.contiguous(), lin1.weight, lin1.bias, lin2.weight, lin2.bias)
 
 
 class _RenderLoss(torch.autograd.Function):
@@ -126,7 +155,7 @@ def fused_mapping_loss(
     lin1, lin2 = model.geo[0], model.geo[2]
     sdf, w, used, ray_start, feats_u, latent_u, pe_u = _Geometry.apply(
         points, model.grid.table, lin1.weight, lin1.bias, lin2.weight, lin2.bias, model, z, delta, min_weight)
-    rgb_used = model.decode_color(feats_u, latent_u).contiguous()
+    rgb_used = torch.sigmoid(_decode(model.color, feats_u, latent_u))  # model.decode_color
     scale = None if sdf_scale is None else sdf_scale.contiguous()
     terms, _, _ = _RenderLoss.apply(sdf, rgb_used, z, w, used, ray_start, color.contiguous(), depth.contiguous(),
                                     scale, trunc, delta)
@@ -134,7 +163,7 @@ def fused_mapping_loss(
     zero = depth.new_zeros(())
     l_sem = zero
     if cfg.semantic > 0 and sem_target is not None:
-        probs = torch.softmax(model.decode_semantics(pe_u, latent_u), dim=-1)
+        probs = torch.softmax(_decode(model.semantic, pe_u, latent_u.detach()), dim=-1)  # decode_semantics
         ray_of = torch.div(used, m, rounding_mode="floor")
         sem = probs.new_zeros(r, probs.shape[1]).index_add_(0, ray_of, w.reshape(-1)[used, None] * probs)
         l_sem = semantic_loss(sem, sem_target, sem_fused, cfg.fusion_alpha, sem_valid)
