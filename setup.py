@@ -21,7 +21,7 @@ setup(
     python_requires=">=3.10",
     packages=find_packages(include=["nis_slam_core", "nis_slam_core.*", "nis_slam_ros", "nis_slam_ros.*"]),
     package_data={
-        "nis_slam_core": ["encoding/csrc/*.cpp", "encoding/*.so", "segmentation/*.yaml"],
+        "nis_slam_core": ["encoding/csrc/*.cpp", "encoding/csrc/*.h", "encoding/*.so", "segmentation/*.yaml"],
         "nis_slam_ros": ["config/*.xml", "config/*.yaml"],
     },
     data_files=[
