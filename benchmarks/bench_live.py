@@ -217,7 +217,7 @@ def run_cli(args, folder: Path, config: Path, out: Path, live: bool, seq) -> dic
     import subprocess
 
     cmd = [str(Path(sys.executable).with_name("nis-slam")), "run", str(folder), "--out", str(out), "--config",
-           str(config), "--semantic-eval-frames", "0"]
+           str(config), "--semantic-eval-frames", "0", "--overwrite"]  # the folder of an earlier run is reused
     if live:
         cmd += ["--live", "--rate", str(args.rate)]
     print(f"[bench] {'live' if live else 'exact'} CLI:\n  {' '.join(cmd)}", flush=True)
