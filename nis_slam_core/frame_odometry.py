@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.ma  # noqa: F401 - np.median imports it on first use (tens of ms): not on a live frame
 
 from .geometry import Intrinsics, backproject_pixels
 from .lie import se3_exp_np
