@@ -83,6 +83,7 @@ REPO = Path(__file__).resolve().parents[1]
 SIGINT_GRACE_S = SHUTDOWN_DEADLINE_S + 5.0  # a node bounds its own shutdown by SHUTDOWN_DEADLINE_S
 SIGTERM_GRACE_S = 5.0
 JOIN_POSE = "join_pose:="  # the tracking node parameter a restart sets (ROS argument -p)
+VIEWER = "viewer"  # the --viewer process's name (logs/viewer.log, summary exit_codes)
 LOST_FRACTION_UNHEALTHY = 0.05  # tracking is unhealthy when more of its frames were lost
 POSED_FRACTION_HEALTHY = 0.5  # ... or when fewer of the camera frames got a pose
 EXIT_RECOVERED = 3
@@ -310,7 +311,7 @@ class Launcher:
     def start_viewer(self) -> str | None:
         """``nis-slam-view`` on the run's topics (a helper, not a node: never restarted, its
         exit is no fault); its URL once it printed it (None when it did not within 30 s)."""
-        viewer = self.spawn("viewer", [sys.executable, "-m", "nis_slam_ros.viewer", "--params", str(self.args.params),
+        viewer = self.spawn(VIEWER, [sys.executable, "-m", "nis_slam_ros.viewer", "--params", str(self.args.params),
                                        "--port", str(self.args.viewer_port)], expected_exit=True)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and viewer.proc.poll() is None:
@@ -632,7 +633,9 @@ class Launcher:
         summary["exit_codes"] = exits
         summary["faults"], summary["restarts"], summary["replays"] = self.faults, self.restarts, self.replays
         late = [n for n, code in exits.items() if code == EXIT_STOPPED_LATE]
-        failed = [n for n, code in exits.items() if code not in (0, EXIT_STOPPED_LATE)]
+        failed = [n for n, code in exits.items() if code not in (0, EXIT_STOPPED_LATE) and n != VIEWER]
+        if exits.get(VIEWER) not in (None, 0):  # an onlooker: the run's results do not depend on it
+            log.warning("the viewer exited with %s (see %s)", exits[VIEWER], self.logs / f"{VIEWER}.log")
         summary["stopped_late"] = late
         summary["ok"] = ok and not failed
         if late:  # its outputs were saved before; what held it is in its log

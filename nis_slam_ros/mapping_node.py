@@ -408,7 +408,8 @@ class MappingNode(Node):
     # ------------------------------------------------------------------ services
     def _save_map(self, request, response):
         """The map folder (nis_slam_core.map_folder: map.npz, mapper_state.npz, keyframes.txt,
-        mesh.ply, semantic_mesh.ply) into ``request.path`` inside the output root (:func:`~nis_slam_ros.node_config.resolve_output_dir`), each atomically;
+        mesh.ply, semantic_mesh.ply) into ``request.path`` inside the output root
+        (:func:`~nis_slam_ros.node_config.resolve_output_dir`), each atomically;
         existing files only with ``request.overwrite``; nothing at all before the first map."""
         from .node_config import OutputRefused, output_root, refuse_overwrite, resolve_output_dir
 

@@ -117,26 +117,48 @@ if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "publish":
     sys.exit(_publish(float(sys.argv[2])))
 
 
+def _launch_with_viewer(tmp_path: Path, port: int, domain: int) -> tuple[helpers.Children, object, Path]:
+    """A 30-frame synthetic bag and nis-slam-launch --viewer on it (returns the running launcher)."""
+    from nis_slam_core.synthetic import generate_scene
+    from nis_slam_ros import bag
+
+    generate_scene(tmp_path / "scene", seed=helpers.SCENE_SEED, n_frames=30, width=helpers.WIDTH,
+                   height=helpers.HEIGHT, texture_size=64)
+    bag.convert_sequence(tmp_path / "scene", tmp_path / "bag", progress=False)
+    params = helpers.write_params(tmp_path / "params.yaml", f"/nis_test_{os.getpid()}_view", segmentation=None,
+                                  queue=34)
+    out = tmp_path / "run"
+    kids = helpers.Children(tmp_path, helpers.env_for(domain))
+    launcher = kids.start("launcher", [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(tmp_path / "bag"),
+                                       "--out", str(out), "--params", str(params), "--rate", "0.2",
+                                       "--domain-id", str(domain), "--viewer", "--viewer-port", str(port)])
+    return kids, launcher, out
+
+
+def test_a_viewer_that_cannot_start_does_not_fail_the_run(tmp_path):
+    """Its port taken: the viewer exits, the launcher says so and the run's results stand."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        kids, launcher, out = _launch_with_viewer(tmp_path, port, helpers.domain_id(37))
+        with kids:
+            assert launcher.wait(timeout=240) == 0, kids.logs()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ok"] is True and summary["exit_codes"]["viewer"] != 0, summary
+    assert "the viewer exited with" in kids.log("launcher")
+
+
 def test_launcher_viewer_serves_the_run(tmp_path):
     """nis-slam-launch --viewer: the viewer starts with the nodes on the run's domain, serves
     Rerun's page while the bag plays, is in the summary and stops cleanly with the run."""
     import urllib.request
 
-    from nis_slam_ros import bag
-    from nis_slam_core.synthetic import generate_scene
-
-    generate_scene(tmp_path / "scene", seed=helpers.SCENE_SEED, n_frames=30, width=helpers.WIDTH,
-                   height=helpers.HEIGHT, texture_size=64)
-    bag.convert_sequence(tmp_path / "scene", tmp_path / "bag", progress=False)
-    prefix = f"/nis_test_{os.getpid()}_view"
-    params = helpers.write_params(tmp_path / "params.yaml", prefix, segmentation=None, queue=34)
     port = 20000 + (os.getpid() * 17) % 20000
-    out = tmp_path / "run"
-    domain = helpers.domain_id(35)
-    with helpers.Children(tmp_path, helpers.env_for(domain)) as kids:
-        launcher = kids.start("launcher", [sys.executable, "-m", "nis_slam_ros.launch", "--bag", str(tmp_path / "bag"),
-                                           "--out", str(out), "--params", str(params), "--rate", "0.2",
-                                           "--domain-id", str(domain), "--viewer", "--viewer-port", str(port)])
+    kids, launcher, out = _launch_with_viewer(tmp_path, port, helpers.domain_id(35))
+    with kids:
         viewer_log = out / "logs" / "viewer.log"
         url = helpers.wait_for("viewer URL", lambda: viewer_log.is_file() and next(
             (json.loads(line)["viewer"] for line in viewer_log.read_text().splitlines()
