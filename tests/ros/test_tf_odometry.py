@@ -45,6 +45,16 @@ MAX_VARIANCE = 2.5
 scene_bag = helpers.scene_bag  # the tiny synthetic bag (module-scoped fixture)
 
 
+def _start_probed(kids: helpers.Children, prefix: str, events: Path, params: Path, bag_dir: Path) -> None:
+    """The probe (ready first), the tracking and mapping nodes, and the bag played at 1x."""
+    kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
+                         str(events), "--timeout", "170"])
+    helpers.wait_for("probe ready", lambda: any(e["type"] == "ready" for e in helpers.read_events(events)), 60, kids)
+    kids.start("tracking", helpers.node_cmd("tracking_node", params))
+    kids.start("mapping", helpers.node_cmd("mapping_node", params))
+    kids.start("player", helpers.player_cmd(bag_dir, 1.0))
+
+
 def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
     from nis_slam_ros.bag import CAMERA_FRAME
 
@@ -63,13 +73,7 @@ def test_tf_chain_equals_the_published_pose(tmp_path, scene_bag):
                             "semantic_cloud": {"name": f"{prefix}/semantic_cloud"}}})
     events = tmp_path / "events.jsonl"
     with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(21))) as kids:
-        kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
-                             str(events), "--timeout", "170"])
-        helpers.wait_for("probe ready", lambda: any(e["type"] == "ready" for e in helpers.read_events(events)), 60,
-                         kids)
-        kids.start("tracking", helpers.node_cmd("tracking_node", params))
-        kids.start("mapping", helpers.node_cmd("mapping_node", params))
-        kids.start("player", helpers.player_cmd(bag_dir, 1.0))
+        _start_probed(kids, prefix, events, params, bag_dir)
         helpers.wait_for("every frame tracked", lambda: len(helpers.poses_by_stamp(helpers.read_events(events)))
                          == helpers.N_FRAMES, 150, kids)
         helpers.wait_for("every odometry", lambda: sum(e["type"] == "odometry" for e in helpers.read_events(events))
@@ -149,13 +153,7 @@ def test_odometry_covariance_grows_in_front_of_a_single_wall(tmp_path):
                   "topics": {"odometry": {"name": f"{prefix}/odometry"}}})
     events = tmp_path / "events.jsonl"
     with helpers.Children(tmp_path, helpers.env_for(helpers.domain_id(36))) as kids:
-        kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
-                             str(events), "--timeout", "170"])
-        helpers.wait_for("probe ready", lambda: any(e["type"] == "ready" for e in helpers.read_events(events)), 60,
-                         kids)
-        kids.start("tracking", helpers.node_cmd("tracking_node", params))
-        kids.start("mapping", helpers.node_cmd("mapping_node", params))
-        kids.start("player", helpers.player_cmd(tmp_path / "bag", 1.0))
+        _start_probed(kids, prefix, events, params, tmp_path / "bag")
         helpers.wait_for("every odometry", lambda: sum(e["type"] == "odometry" for e in helpers.read_events(events))
                          == n, 150, kids)
         time.sleep(1.0)  # a status after the last frame
