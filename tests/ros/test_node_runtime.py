@@ -65,12 +65,13 @@ def test_a_node_leading_its_own_session_lowers_its_scheduling_group_too():
         import logging, os
         from nis_slam_ros.node_runtime import lower_priority
         lower_priority(4, logging.getLogger("probe"))
-        print(os.getpriority(os.PRIO_PROCESS, 0), open("/proc/self/autogroup").read().split()[-1])
+        group = open("/proc/self/autogroup").read().split()  # empty in the root (init's) group
+        print(os.getpriority(os.PRIO_PROCESS, 0), group[-1] if group else 0)
     """)
     own = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30,
                          start_new_session=True)
     shared = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
     thread_nice, group_nice = map(int, own.stdout.split())
     assert group_nice == thread_nice >= 4, own.stderr
-    parent_group = int(open("/proc/self/autogroup").read().split()[-1])
+    parent_group = int((open("/proc/self/autogroup").read().split() or ["0"])[-1])
     assert int(shared.stdout.split()[1]) == parent_group, shared.stderr

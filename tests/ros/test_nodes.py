@@ -697,7 +697,11 @@ def test_ros2_launch_file_builds_the_node_system(tmp_path):
 def run_probe(argv: list[str], node_name: str, subscribe) -> int:
     """A probe process: ``subscribe(node, emit, args)`` creates its subscriptions on a node of
     its own; every event ``emit(kind, **fields)`` is one JSON line (with its wall time) in
-    --events, until SIGINT or --timeout seconds. Arguments: --events, --timeout, --prefix."""
+    --events, until SIGINT or --timeout seconds. Arguments: --events, --timeout, --prefix.
+
+    Each time another of its subscriptions matches a publisher, the probe emits ``matched``
+    with the topics matched so far: a volatile topic's messages published before the match
+    never reach it (see :func:`wait_matched`)."""
     parser = argparse.ArgumentParser()
     parser.add_argument("--prefix", default="")
     parser.add_argument("--events", required=True)
@@ -719,13 +723,25 @@ def run_probe(argv: list[str], node_name: str, subscribe) -> int:
     deadline = time.monotonic() + args.timeout
     try:
         subscribe(node, emit, args)
+        matched: set[str] = set()
         while not stop and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.1)
+            now = {s.topic_name for s in node.subscriptions if s.get_publisher_count() > 0}
+            if not now <= matched:
+                matched |= now
+                emit("matched", topics=sorted(matched))
     finally:
         out.close()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def wait_matched(events: Path, topics: set[str], timeout: float, kids: Children) -> None:
+    """Wait until the probe writing ``events`` has matched a publisher on every one of
+    ``topics`` (start the publishing nodes first, their input after)."""
+    wait_for(f"probe matched {sorted(topics)}", lambda: any(
+        e["type"] == "matched" and topics <= set(e["topics"]) for e in read_events(events)), timeout, kids)
 
 
 def _probe(argv: list[str]) -> int:

@@ -46,12 +46,14 @@ scene_bag = helpers.scene_bag  # the tiny synthetic bag (module-scoped fixture)
 
 
 def _start_probed(kids: helpers.Children, prefix: str, events: Path, params: Path, bag_dir: Path) -> None:
-    """The probe (ready first), the tracking and mapping nodes, and the bag played at 1x."""
+    """The probe (ready first), the tracking and mapping nodes, and, once the probe has matched
+    the tracking node's pose, odometry and /tf publishers, the bag played at 1x."""
     kids.start("probe", [sys.executable, str(Path(__file__).resolve()), "probe", "--prefix", prefix, "--events",
                          str(events), "--timeout", "170"])
     helpers.wait_for("probe ready", lambda: any(e["type"] == "ready" for e in helpers.read_events(events)), 60, kids)
     kids.start("tracking", helpers.node_cmd("tracking_node", params))
     kids.start("mapping", helpers.node_cmd("mapping_node", params))
+    helpers.wait_matched(events, {f"{prefix}/pose", f"{prefix}/odometry", "/tf"}, 90, kids)
     kids.start("player", helpers.player_cmd(bag_dir, 1.0))
 
 
