@@ -191,6 +191,7 @@ def run_nodes(args, bag: Path, params: Path, run: Path, seq) -> dict:
         probe.close()
     got = probe.report()
     f = got["figures"]
+    write_frame_times(run / "frame_times.tsv", probe)
     last_image_ns = max(probe.images.values()) if probe.images else None
     mesh_file = run / "mesh.ply"
     finish_s = (round(mesh_file.stat().st_mtime - last_image_ns / 1e9, 1)
@@ -200,8 +201,8 @@ def run_nodes(args, bag: Path, params: Path, run: Path, seq) -> dict:
     trk = summary.get("tracking_node", {})
     return {
         "launcher_exit": proc.returncode, "finished": finished, "wall_s": round(time.perf_counter() - t0, 1),
-        "frames_in": f["frames_in"], "poses_out": f["poses_out"],
-        "pose_fraction": round(f["poses_out"] / max(f["frames_in"], 1), 3),
+        "frames_sent": len(seq), "frames_in": f["frames_in"], "poses_out": f["poses_out"],
+        "pose_fraction": round(len({s for s, _, _ in probe.poses}) / max(len(seq), 1), 3),
         "latency_p50_ms": f["latency_ms_median"], "latency_p95_ms": f["latency_ms_p95"],
         "first_pose_s": f["first_pose_s"], "queues": probe.queue_growth(),
         "ate_published_cm": ate_cm(got["trajectory"], seq), "ate_saved_cm": ate_cm(saved, seq),
@@ -210,6 +211,20 @@ def run_nodes(args, bag: Path, params: Path, run: Path, seq) -> dict:
         "tracking_drops": trk.get("drops"), "final_map_s": finish_s,
         "mesh": mesh_figures(run, seq), "processes": sampler.report(got["window"]),
     }
+
+
+def write_frame_times(path: Path, probe: StatusProbe) -> None:
+    """One row per colour image the probe saw: its stamp and when it and its first pose
+    arrived (ns, the probe's clock; empty: no pose), so a run's latency can be read frame by
+    frame."""
+    with probe.lock:
+        images = dict(probe.images)
+        poses: dict[int, int] = {}
+        for stamp, arrival, _ in probe.poses:
+            poses.setdefault(stamp, arrival)
+    rows = ["stamp_ns\timage_arrival_ns\tpose_arrival_ns"]
+    rows += [f"{s}\t{a}\t{poses.get(s, '')}" for s, a in sorted(images.items())]
+    path.write_text("\n".join(rows) + "\n")
 
 
 def run_cli(args, folder: Path, config: Path, out: Path, live: bool, seq) -> dict:

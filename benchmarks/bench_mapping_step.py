@@ -21,6 +21,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP (see bench_tracking.py)
 
 import argparse  # noqa: E402
+import copy  # noqa: E402
 import ctypes  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
@@ -82,6 +83,8 @@ def first_map(args, cfg: SlamConfig) -> dict[str, object]:
     from nis_slam_core.tracking import Tracker
 
     seq = open_scene(args)
+    cfg = copy.deepcopy(cfg)
+    cfg.mapping.first_frame_iterations = 0  # every iteration is run (and timed) below
     mapper = new_mapper(cfg, seq)
     f0, f1 = seq[0], seq[1]
     mapper.add_keyframe(KeyframeInput(0, f0.color, f0.depth, f0.pose_gt,

@@ -59,6 +59,7 @@ from nis_slam_core.frame_queue import FrameQueue, Waiting
 from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.semantics2d import Semantics2D, resize_semantics, semantic_size
+from nis_slam_core.undistortion import Undistorter
 from nis_slam_msgs.msg import KeyframePoses, MapUpdate
 from nis_slam_msgs.srv import SaveMap
 
@@ -118,7 +119,7 @@ class TrackingNode(Node):
         self.last_path = 0.0
         self.waiting_since: float | None = None  # the first map: since when a frame waits for it
         self.last_frame = 0.0  # monotonic time the newest frame was taken for tracking
-        self._undistort: tuple[Intrinsics, np.ndarray, np.ndarray] | None = None
+        self._undistort: Undistorter | None = None
 
         self.pose_pub = self.create_publisher(cv.PoseStamped, t.pose.name, qos_profile(t.pose))
         self.path_pub = self.create_publisher(PathMsg, t.path.name, qos_profile(t.path))
@@ -390,14 +391,10 @@ class TrackingNode(Node):
         return color, depth, camera, sem, n
 
     def _undistorted(self, camera: Intrinsics, color: np.ndarray, depth: np.ndarray):
-        if self._undistort is None or self._undistort[0] != camera:
-            maps = cv2.initUndistortRectifyMap(camera.K, np.array(camera.distortion), None, camera.K,
-                                               (camera.width, camera.height), cv2.CV_32FC1)
-            self._undistort = (camera, *maps)
+        if self._undistort is None or self._undistort.camera != camera:
+            self._undistort = Undistorter(camera)
             self.get_logger().info(f"undistorting images with {camera.distortion}")
-        _, m1, m2 = self._undistort
-        return (cv2.remap(color, m1, m2, cv2.INTER_LINEAR),
-                cv2.remap(depth, m1, m2, cv2.INTER_NEAREST))
+        return self._undistort(color, depth)
 
     def _set_camera(self, camera: Intrinsics, n_classes: int) -> None:
         self.camera, self.n_classes = camera, n_classes
@@ -410,7 +407,9 @@ class TrackingNode(Node):
     def _process(self, received: float, frame: SyncedFrame) -> None:
         self.counter.count("frames_processed")
         self.last_frame = time.monotonic()
+        _T = [time.monotonic()]
         color, depth, camera, sem, n_classes = self._decode(frame)
+        _T.append(time.monotonic())
         if self.front is None:
             self._set_camera(camera, n_classes)
             with self.cond:
@@ -428,7 +427,9 @@ class TrackingNode(Node):
                             f"{self.n_classes}")
         front = self.front
         joining = not front.keyframe_sent and front.have_map and bool(front.known_keyframes)
+        _T.append(time.monotonic())
         tracked = front.process(color, depth, frame.stamp_ns, time.monotonic(), sem)
+        _T.append(time.monotonic())
         if joining:
             self.get_logger().info(f"joining the running map (v{front.map_version}) after keyframe "
                                    f"{max(front.known_keyframes)}: frame {tracked.index} "
@@ -442,11 +443,15 @@ class TrackingNode(Node):
         elif tracked.fusion_view:
             self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, False))
             self.counter.count("semantic_frames_sent")
+        _T.append(time.monotonic())
         self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
         self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # TF + odometry
                                   frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value,
                                   tracked.information, tracked.weak_directions)
         self.counter.count("poses")
+        _T.append(time.monotonic())
+        if tracked.index < 14:
+            self.get_logger().info(f"TIMING {tracked.index} wait {1000*(_T[0]-received):.1f} " + " ".join(f"{1000*(b-a):.1f}" for a, b in zip(_T, _T[1:])))
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from nis_slam_core.frames import sanitize_depth
 from nis_slam_core.geometry import Intrinsics, is_rigid_transform
+from nis_slam_core.undistortion import Undistorter
 
 log = logging.getLogger(__name__)
 
@@ -219,17 +220,10 @@ class RGBDSequence(Sequence[RGBDFrame]):
         self.depth_scale = check_depth_scale(depth_scale)
         self.max_depth = max_depth
         self._raw_intrinsics = intrinsics
-        self._undistort_maps = None
+        self._undistorter = None
         if undistort and intrinsics.has_distortion:
-            self._undistort_maps = cv2.initUndistortRectifyMap(
-                intrinsics.K,
-                np.asarray(intrinsics.distortion),
-                None,
-                intrinsics.K,
-                intrinsics.size,
-                cv2.CV_32FC1,
-            )
-            intrinsics = intrinsics.undistorted()
+            self._undistorter = Undistorter(intrinsics)
+            intrinsics = self._undistorter.intrinsics
         self.intrinsics = intrinsics
         self._timestamps = np.asarray(timestamps, dtype=np.float64)
         self._timestamps.setflags(write=False)
@@ -256,10 +250,8 @@ class RGBDSequence(Sequence[RGBDFrame]):
         if self._label_paths is not None:
             labels = read_label_image(self._label_paths[i])
             self._check_size(labels, self._label_paths[i], "label")
-        if self._undistort_maps is not None:
-            mx, my = self._undistort_maps
-            color = cv2.remap(color, mx, my, cv2.INTER_LINEAR)
-            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST)
+        if self._undistorter is not None:
+            color, depth = self._undistorter(color, depth)
         pose = self._poses[i]
         return RGBDFrame(
             index=i,
