@@ -407,9 +407,7 @@ class TrackingNode(Node):
     def _process(self, received: float, frame: SyncedFrame) -> None:
         self.counter.count("frames_processed")
         self.last_frame = time.monotonic()
-        _T = [time.monotonic()]
         color, depth, camera, sem, n_classes = self._decode(frame)
-        _T.append(time.monotonic())
         if self.front is None:
             self._set_camera(camera, n_classes)
             with self.cond:
@@ -427,9 +425,7 @@ class TrackingNode(Node):
                             f"{self.n_classes}")
         front = self.front
         joining = not front.keyframe_sent and front.have_map and bool(front.known_keyframes)
-        _T.append(time.monotonic())
         tracked = front.process(color, depth, frame.stamp_ns, time.monotonic(), sem)
-        _T.append(time.monotonic())
         if joining:
             self.get_logger().info(f"joining the running map (v{front.map_version}) after keyframe "
                                    f"{max(front.known_keyframes)}: frame {tracked.index} "
@@ -443,15 +439,11 @@ class TrackingNode(Node):
         elif tracked.fusion_view:
             self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, False))
             self.counter.count("semantic_frames_sent")
-        _T.append(time.monotonic())
         self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
         self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # TF + odometry
                                   frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value,
                                   tracked.information, tracked.weak_directions)
         self.counter.count("poses")
-        _T.append(time.monotonic())
-        if tracked.index < 14:
-            self.get_logger().info(f"TIMING {tracked.index} wait {1000*(_T[0]-received):.1f} " + " ".join(f"{1000*(b-a):.1f}" for a, b in zip(_T, _T[1:])))
         self.latency.add(time.monotonic() - received)
         self.path_dirty = True
 
