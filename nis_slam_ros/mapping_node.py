@@ -113,6 +113,9 @@ class MappingNode(Node):
         self.cond = threading.Condition()
         self.queue: deque = deque()
         self.busy = False
+        # bumped (under cond) whenever the map is dropped: messages the worker took from the
+        # queue before that belong to the old map and are not mapped into the new one
+        self.map_epoch = 0
         self.lock = threading.Lock()  # the mapper and everything below
         self.version_floor = 0  # a new mapper starts above every version published before
         self.published_version = -1
@@ -133,7 +136,9 @@ class MappingNode(Node):
         if self.checkpoint_dir is not None and cfg.resume and (self.checkpoint_dir / STATE_FILE).is_file():
             self._resume()
         if cfg.load_map and self.mapper is None:  # a bad folder: ConfigError, the node exits
-            self.get_logger().info(self._adopt(*self._read_map(Path(cfg.load_map)), Path(cfg.load_map)))
+            loaded = self._read_map(Path(cfg.load_map))
+            with self.lock:
+                self.get_logger().info(self._adopt(*loaded, Path(cfg.load_map)))
         self.live = self.slam_cfg.schedule == "live"
         self.seg_queue: deque = deque(maxlen=64)  # live: segmentations of queued keyframes and views
 
@@ -255,7 +260,12 @@ class MappingNode(Node):
                 self.cond.wait(0.1)
                 return
             self.busy = True
+            epoch = self.map_epoch
         with self.lock:
+            if epoch != self.map_epoch:  # the map was dropped or replaced since they were taken
+                if msgs:
+                    self.counter.drop("reset", f"{len(msgs)} keyframes of the old map", len(msgs))
+                msgs = []
             for msg in msgs:
                 self._intake(msg)
             for msg in segs:
@@ -442,7 +452,8 @@ class MappingNode(Node):
         return response
 
     def _reset(self, request, response):
-        self._drop_map()
+        with self.lock:
+            self._drop_map()
         response.success = True
         response.message = (f"map dropped (versions up to v{self.version_floor - 1}); the next keyframe starts a "
                             "new one")
@@ -451,23 +462,24 @@ class MappingNode(Node):
 
     def _drop_map(self) -> None:
         """Forget the map and the queued keyframes; the empty KeyframePoses that tells the
-        tracking node (versions up to the one it names are the old map's)."""
+        tracking node (versions up to the one it names are the old map's). Lock: ``lock``
+        (held by the caller, so nothing is mapped between the drop and what follows it)."""
         with self.cond:
             dropped = len(self.queue)
             self.queue.clear()
-        with self.lock:
-            last = max(self.published_version, self.version_floor - 1)
-            self.backend = MappingBackEnd(self.slam_cfg, self.bounds, last + 2)
-            self.view_source = None
-            self.version_floor = last + 2
-            self.mesh_version = -1
-            if self.checkpoint_dir is not None:
-                (self.checkpoint_dir / STATE_FILE).unlink(missing_ok=True)
-                atomic_write(self.checkpoint_dir / VERSION_FILE,
-                              json.dumps({"published_version": last + 1}).encode())
-            header = cv.make_header(self.get_clock().now().nanoseconds, cv.MAP_FRAME)
-            self.poses_pub.publish(KeyframePoses(header=header, map_version=last + 1))
-            self.published_version = last + 1
+            self.map_epoch += 1
+        last = max(self.published_version, self.version_floor - 1)
+        self.backend = MappingBackEnd(self.slam_cfg, self.bounds, last + 2)
+        self.view_source = None
+        self.version_floor = last + 2
+        self.mesh_version = -1
+        if self.checkpoint_dir is not None:
+            (self.checkpoint_dir / STATE_FILE).unlink(missing_ok=True)
+            atomic_write(self.checkpoint_dir / VERSION_FILE,
+                          json.dumps({"published_version": last + 1}).encode())
+        header = cv.make_header(self.get_clock().now().nanoseconds, cv.MAP_FRAME)
+        self.poses_pub.publish(KeyframePoses(header=header, map_version=last + 1))
+        self.published_version = last + 1
         if dropped:
             self.counter.drop("reset", f"{dropped} queued keyframes of the old map", dropped)
         self.counter.count("resets")
@@ -486,12 +498,12 @@ class MappingNode(Node):
 
     def _adopt(self, mapper: Mapper, stamps: dict[int, int], source: Path) -> str:
         """Map from now on with a loaded ``mapper`` (numbered after every version published);
-        published when the node runs (the service publishes at once)."""
-        with self.lock:
-            self.backend.restore(mapper, stamps)
-            self.mesh_version = -1
-            if self.checkpoint_dir is not None:
-                self._write_checkpoint()
+        published when the node runs (the service publishes at once). Lock: ``lock`` (held
+        by the caller)."""
+        self.backend.restore(mapper, stamps)
+        self.mesh_version = -1
+        if self.checkpoint_dir is not None:
+            self._write_checkpoint()
         return (f"map loaded from {source}: {len(mapper.frame_indices)} keyframes (last frame "
                 f"{self.backend.last_index}), publishing as v{mapper.version}")
 
@@ -503,9 +515,9 @@ class MappingNode(Node):
         try:
             folder = resolve_output_dir(output_root(self.cfg), request.path, create=False)
             mapper, stamps = self._read_map(folder)  # before anything is dropped
-            self._drop_map()
-            response.message = self._adopt(mapper, stamps, folder)
-            with self.lock:
+            with self.lock:  # one section: no keyframe is mapped into the dropped map's successor
+                self._drop_map()
+                response.message = self._adopt(mapper, stamps, folder)
                 self._publish_map()
             response.success = True
         except OutputRefused as exc:
