@@ -247,7 +247,13 @@ def set_threads(n: int) -> None:
 
 def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, executor_threads: int = 3) -> int:
     """Run one node process until SIGINT/SIGTERM: DDS settings, ``rclpy.init(argv)``,
-    ``make_node()`` (a Node with ``start()`` / ``shutdown()``), a MultiThreadedExecutor.
+    ``make_node()`` (a Node with ``start()`` / ``shutdown()``), an executor of
+    ``executor_threads`` threads (1: a SingleThreadedExecutor).
+
+    Executor threads contend for the GIL with the node's own worker threads: a
+    MultiThreadedExecutor taking 90 messages/s slows a numpy-bound worker several times
+    over (one thread dispatching takes a fraction of that), so a node whose worker is
+    Python-bound and whose callbacks are short takes one thread.
 
     Exit status: 0 after a signal, 2 when the node could not start (bad configuration or
     input files: logged), 1 when the executor failed, :data:`EXIT_STOPPED_LATE` when the
@@ -256,7 +262,7 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
 
     dds.apply_dds_environment()
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     argv = sys.argv if argv is None else argv
@@ -279,7 +285,8 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
         except Exception as exc:  # noqa: BLE001 - a clear message and exit 2, not a traceback
             logging.getLogger("nis_slam").error("could not start: %s: %s", type(exc).__name__, exc)
             return 2
-        executor = MultiThreadedExecutor(num_threads=executor_threads)
+        executor = (SingleThreadedExecutor() if executor_threads <= 1
+                    else MultiThreadedExecutor(num_threads=executor_threads))
         executor.add_node(node)
         failed = []
 

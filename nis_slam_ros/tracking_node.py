@@ -552,7 +552,7 @@ class TrackingNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_node(TrackingNode, argv)
+    return run_node(TrackingNode, argv, executor_threads=1)  # short callbacks; the tracking thread is numpy-bound
 
 
 if __name__ == "__main__":
