@@ -15,6 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.ma  # noqa: F401 - np.median imports it on first use (tens of ms): not on a live frame
 
+import torch
+
+from .encoding._kernels import BUILD_HINT, load_extension
 from .geometry import Intrinsics, backproject_pixels
 from .lie import se3_exp_np
 from .plane_target import PlaneTarget
@@ -50,7 +53,11 @@ def sample_points(depth: np.ndarray, camera: Intrinsics, n: int, rng: np.random.
 class FrameOdometry:
     """Aligns each frame to the one before it. ``max_distance``: metres between associated
     points; ``huber``: metres; a frame is ``ok`` when at least ``min_matched`` of its points
-    found a plane and their median distance is under ``max_residual`` metres."""
+    found a plane and their median distance is under ``max_residual`` metres.
+
+    ``compiled``: run the Gauss-Newton loop (and the plane matching) in the C++ kernels,
+    which hold no GIL while they work; None = when they are built, False = the numpy
+    reference (:meth:`_gauss_newton`), which the kernel follows."""
 
     min_matched = 0.3
     max_residual = 0.02
@@ -58,7 +65,7 @@ class FrameOdometry:
     consistent_residual = 0.006  # metres: median point-to-plane distance of a pose that fits
 
     def __init__(self, camera: Intrinsics, points: int = 1024, iterations: int = 8, max_distance: float = 0.1,
-                 huber: float = 0.01, seed: int = 0):
+                 huber: float = 0.01, seed: int = 0, compiled: bool | None = None):
         if points < 16 or iterations < 1 or max_distance <= 0 or huber <= 0:
             raise ValueError(f"odometry: need points >= 16, iterations >= 1, max_distance > 0, huber > 0; got "
                              f"{points}, {iterations}, {max_distance}, {huber}")
@@ -69,10 +76,16 @@ class FrameOdometry:
         self.huber = huber
         self.rng = np.random.default_rng(seed)
         self.reference: PlaneTarget | None = None
+        self.compiled = compiled
+        ext = None if compiled is False else load_extension()
+        if compiled and ext is None:
+            raise RuntimeError(f"compiled odometry needs the built kernels: {BUILD_HINT}")
+        # the Gauss-Newton loop in one C++ call that leaves the GIL to the node's other threads
+        self._kernel = None if ext is None else ext.odometry_align
 
     def set_reference(self, depth: np.ndarray, pose: np.ndarray) -> None:
         """The frame the next one is aligned to: depth [H,W] metres (sanitised) at pose [4,4]."""
-        self.reference = PlaneTarget(depth, pose, self.camera)
+        self.reference = PlaneTarget(depth, pose, self.camera, self.compiled)
 
     def consistent(self, depth: np.ndarray, pose: np.ndarray) -> bool:
         """Whether a frame with depth [H,W] (metres, sanitised) at ``pose`` [4,4] fits the
@@ -97,14 +110,29 @@ class FrameOdometry:
         pts = sample_points(depth, self.camera, self.points, self.rng)
         if len(pts) < 16:
             return OdometryResult(pose, False, np.inf, 0.0)
+        if self._kernel is not None:
+            pose = self._kernel(*self.reference.kernel_args(), torch.from_numpy(np.ascontiguousarray(pts)),
+                                torch.from_numpy(pose),
+                                self.iterations, self.max_distance, self.huber, self.damping,
+                                PlaneTarget.edge_jump).numpy()
+        else:
+            pose = self._gauss_newton(pts, pose)
+        q = pts @ pose[:3, :3].T + pose[:3, 3]
+        m = self.reference.match(q, 0.5 * self.max_distance)
+        matched = float(m.ok.mean())
+        residual = float(np.median(np.abs(m.r))) if len(m.r) else np.inf
+        ok = matched >= self.min_matched and residual <= self.max_residual
+        return OdometryResult(pose, ok, residual, matched)
+
+    def _gauss_newton(self, pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """The alignment of camera points pts [N,3] from ``pose`` [4,4] (the numpy reference
+        the compiled kernel follows): the pose after the iterations."""
         weight = 1.0 / pts[:, 2] ** 2
         k = self.huber
-        matched, residual = 0.0, np.inf
         distance = self.max_distance
         for i in range(self.iterations):
             q = pts @ pose[:3, :3].T + pose[:3, 3]
             m = self.reference.match(q, distance)
-            matched = float(m.ok.mean())
             if m.ok.sum() < 6:
                 break
             qm, r, n = q[m.ok], m.r, m.n
@@ -122,13 +150,7 @@ class FrameOdometry:
             step = -np.linalg.solve(hess + self.damping * np.diag(diag.clip(min=1e-6 * diag.max())), g)
             scale = max(np.linalg.norm(step[:3]) / (0.5 * self.max_distance), np.linalg.norm(step[3:]) / 0.1, 1.0)
             pose = se3_exp_np(step / scale) @ pose
-            residual = float(np.median(a))
             distance = max(0.5 * self.max_distance, distance * 0.8)  # tighter association as it converges
             if np.abs(step).max() < 1e-5:
                 break
-        q = pts @ pose[:3, :3].T + pose[:3, 3]
-        m = self.reference.match(q, 0.5 * self.max_distance)
-        matched = float(m.ok.mean())
-        residual = float(np.median(np.abs(m.r))) if len(m.r) else np.inf
-        ok = matched >= self.min_matched and residual <= self.max_residual
-        return OdometryResult(pose, ok, residual, matched)
+        return pose

@@ -57,6 +57,10 @@ class PlaneTarget:
                                  torch.from_numpy(self.w2c),
                                  torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float64))
 
+    def kernel_args(self) -> tuple:
+        """(depth, c2w, intr) as the compiled kernels take them (float64 tensors)."""
+        return self._kernel_args[0], self._kernel_args[1], self._kernel_args[3]
+
     def _backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
         return backproject_pixels(self.camera, u, v, d)
 

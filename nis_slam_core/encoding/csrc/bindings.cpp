@@ -374,6 +374,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("plane_match", &nis_enc::plane_match, pybind11::call_guard<pybind11::gil_scoped_release>(),
         "depth [H,W], c2w [4,4], w2c [4,4], intr (fx, fy, cx, cy), q [N,3] (float64), max_distance, "
         "edge_jump -> [ok [N] bool, r [M], n [M,3]]");
+  m.def("odometry_align", &nis_enc::odometry_align, pybind11::call_guard<pybind11::gil_scoped_release>(),
+        "depth [H,W], c2w [4,4], intr (fx, fy, cx, cy), points [N,3] (camera, float64), init [4,4], "
+        "iterations, max_distance, huber, damping, edge_jump -> pose [4,4]");
   m.def("permutohedral_forward", &forward_py<nis_enc::permutohedral_forward>, kForwardDoc);
   m.def("permutohedral_backward", &backward_py<nis_enc::permutohedral_backward>, kBackwardDoc);
   m.def("hashgrid_forward", &forward_py<nis_enc::hashgrid_forward>, kForwardDoc);

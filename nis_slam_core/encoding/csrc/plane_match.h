@@ -15,4 +15,14 @@ std::vector<at::Tensor> plane_match(const at::Tensor& depth, const at::Tensor& c
                                     const at::Tensor& intr, const at::Tensor& q, double max_distance,
                                     double edge_jump);
 
+// Frame-to-frame odometry (FrameOdometry.align's Gauss-Newton loop): camera points [N,3]
+// (float64, metres) of a frame, from the pose init [4,4], aligned to the tangent planes of
+// the reference depth [H,W] at c2w [4,4] for up to ``iterations`` Huber-weighted,
+// 1/z^2-weighted point-to-plane steps on the left SE(3) update (damped by ``damping`` x the
+// diagonal; each step capped to half of max_distance and 0.1 rad; the association radius
+// shrinks from max_distance to half of it). Returns the pose [4,4].
+at::Tensor odometry_align(const at::Tensor& depth, const at::Tensor& c2w, const at::Tensor& intr,
+                          const at::Tensor& points, const at::Tensor& init, int64_t iterations,
+                          double max_distance, double huber, double damping, double edge_jump);
+
 }  // namespace nis_enc
