@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -389,6 +390,15 @@ class TrackingNode(Node):
         size = semantic_size(camera, self.slam_cfg.semantic.downsample)
         sem = resize_semantics(Semantics2D(probs, result.confidence), size)
         return color, depth, camera, sem, n
+
+    def create_publisher(self, *args, **kwargs):
+        """A publisher without rclpy's default QoS-event handlers (incompatible QoS / type
+        warnings): every handler is one more waitable the executor walks on each of the ~90
+        messages a second, holding the GIL the tracking thread needs (a 90 msg/s benchmark:
+        ten publishers' handlers cost a fifth of a numpy worker's throughput). Subscribers
+        keep theirs, and warn of a mismatch on their side."""
+        kwargs.setdefault("event_callbacks", PublisherEventCallbacks(use_default_callbacks=False))
+        return super().create_publisher(*args, **kwargs)
 
     def _undistorted(self, camera: Intrinsics, color: np.ndarray, depth: np.ndarray):
         if self._undistort is None or self._undistort.camera != camera:
