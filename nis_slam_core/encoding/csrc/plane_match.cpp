@@ -1,4 +1,5 @@
-// Projective point-to-plane association (the compiled form of PlaneTarget.match, float64).
+// Projective point-to-plane association (the compiled form of PlaneTarget.match, float64),
+// and frame-to-frame odometry's Gauss-Newton loop on it (FrameOdometry._gauss_newton).
 //
 // Every float operation follows plane_target.py's numpy reference in the same order: the
 // projection, round-half-to-even pixel choice (nearbyint), the central-difference normal of
