@@ -250,10 +250,9 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
     ``make_node()`` (a Node with ``start()`` / ``shutdown()``), an executor of
     ``executor_threads`` threads (1: a SingleThreadedExecutor).
 
-    Executor threads contend for the GIL with the node's own worker threads: a
-    MultiThreadedExecutor taking 90 messages/s slows a numpy-bound worker several times
-    over (one thread dispatching takes a fraction of that), so a node whose worker is
-    Python-bound and whose callbacks are short takes one thread.
+    Executor threads contend for the GIL with the node's own worker threads, and every extra
+    one hands the GIL back and forth on each message: a node whose worker is Python-bound
+    and whose callbacks are short takes one thread.
 
     Exit status: 0 after a signal, 2 when the node could not start (bad configuration or
     input files: logged), 1 when the executor failed, :data:`EXIT_STOPPED_LATE` when the

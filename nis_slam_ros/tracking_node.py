@@ -393,10 +393,9 @@ class TrackingNode(Node):
 
     def create_publisher(self, *args, **kwargs):
         """A publisher without rclpy's default QoS-event handlers (incompatible QoS / type
-        warnings): every handler is one more waitable the executor walks on each of the ~90
-        messages a second, holding the GIL the tracking thread needs (a 90 msg/s benchmark:
-        ten publishers' handlers cost a fifth of a numpy worker's throughput). Subscribers
-        keep theirs, and warn of a mismatch on their side."""
+        warnings): every handler is one more waitable the executor walks on every incoming
+        message, holding the GIL the tracking thread needs. Subscribers keep theirs, and
+        warn of a mismatch on their side."""
         kwargs.setdefault("event_callbacks", PublisherEventCallbacks(use_default_callbacks=False))
         return super().create_publisher(*args, **kwargs)
 
