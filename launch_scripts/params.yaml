@@ -50,7 +50,7 @@ segmentation_node:
   ros__parameters:
     model: ""                  # .onnx; "" = models/nis_segmenter.onnx of the checkout
     label_map: ""              # "" = <model stem>.labels.yaml beside the model, or its metadata
-    queue_size: 2
+    queue_size: 2              # images waiting; full: the oldest fusion view goes first (keyframes may fill 2 + 16)
     nice: 5                    # raises the nice value: tracking gets the CPU first
 
 tracking_node:
@@ -69,7 +69,7 @@ tracking_node:
 
 mapping_node:
   ros__parameters:
-    keyframe_queue_size: 16
+    keyframe_queue_size: 16    # full: the oldest fusion view goes first (keyframes may fill 16 + live.max_deferred_keyframes)
     nice: 10                   # background work: tracking gets the CPU first when cores are short
     checkpoint_dir: ""         # "" = no checkpoints (nis-slam-launch sets OUT/checkpoints)
     checkpoint_every: 5        # keyframes

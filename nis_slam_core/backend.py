@@ -11,9 +11,9 @@ live runner and the ROS mapping node all drive it.
   into the database, then ``mapping.iterations`` of bundle adjustment; the first keyframe
   initialises the map with ``mapping.first_frame_iterations``).
 - "live" schedule: keyframes queue until their semantics arrive (:meth:`add_semantics`, at
-  most ``live.semantic_wait`` s), and :meth:`step` does the next slice of work: it adds the
-  ready keyframes' rays (the first gets only ``live.first_map_iterations`` so tracking has a
-  map within seconds), then ``live.iterations_per_version`` iterations of the map (the
+  most ``live.semantic_wait`` s from their turn), and :meth:`step` does the next slice of
+  work: it adds the ready keyframes' rays (the first gets only ``live.first_map_iterations``
+  so tracking has a map within seconds), then ``live.iterations_per_version`` iterations of the map (the
   keyframe poses stay as tracked), whose batches draw a quarter of their rays from the newest
   keyframe (the map is new there), until ``live.idle_iterations`` passed without a keyframe.
   :meth:`finish` completes the pending work when the input ends, the keyframe poses refined
@@ -160,6 +160,9 @@ class MappingBackEnd:
         self.pending: deque[Keyframe] = deque()
         self.views: deque[View] = deque()
         self.iterations_since_keyframe = 0
+        # live: when the oldest pending keyframe became the oldest (the one before it was
+        # mapped): a burst of keyframes is segmented one by one, each waits from its turn
+        self.head_since = -np.inf
         # live: whether keyframes without semantics wait for a segmentation (a segmenter runs)
         self.expect_semantics = True
         if self.live:
@@ -266,7 +269,9 @@ class MappingBackEnd:
         ``optimise``: then one exact-schedule bundle-adjustment step. MappingDrop when the
         mapper refuses it (a first keyframe refused leaves no map)."""
         sem = kf.semantics
-        fused = None if sem is None else self.fusion.fuse(kf.pose, kf.depth, sem)
+        # a deferred keyframe (older than one mapped): the buffered views belong to the newest
+        behind = bool(self.mapper.frame_indices) and kf.index < max(self.mapper.frame_indices)
+        fused = None if sem is None or behind else self.fusion.fuse(kf.pose, kf.depth, sem)
         first = self.mapper.model is None
         try:
             self.mapper.add_keyframe(KeyframeInput(kf.index, kf.color, kf.depth, kf.pose,
@@ -276,7 +281,8 @@ class MappingBackEnd:
                 self.last_index = -1
             raise MappingDrop("bad_keyframe", str(exc)) from None
         terms = self.mapper.optimize() if optimise and not first else None
-        self.fusion.clear()
+        if not behind:
+            self.fusion.clear()
         self.stamps[kf.index] = kf.stamp_ns
         self.iterations_since_keyframe = 0
         return MappedKeyframe(kf.index, sem is not None, fused is not None,
@@ -284,13 +290,15 @@ class MappingBackEnd:
 
     def step(self, now: float) -> StepReport:
         """Live: map the keyframes that are ready (semantics in, none expected, or waited
-        ``live.semantic_wait`` s; ``now`` on the clock of their ``arrived``), then one chunk of
+        ``live.semantic_wait`` s since they arrived or the one before them was mapped,
+        whichever is later; ``now`` on the clock of their ``arrived``), then one chunk of
         bundle adjustment unless mapping rests. Returns what was done."""
         report = StepReport()
         lc = self.cfg.live
         while self.pending and (self.pending[0].semantics is not None or not self.expect_semantics
-                                or now - self.pending[0].arrived >= lc.semantic_wait):
+                                or now - max(self.pending[0].arrived, self.head_since) >= lc.semantic_wait):
             kf = self.pending.popleft()
+            self.head_since = now
             try:
                 report.mapped.append(self._map(kf, optimise=False))
             except MappingDrop as drop:

@@ -334,7 +334,8 @@ class LiveConfig(Validated):
     keyframe_interval: float = 2.0  # seconds: a keyframe at least this often while tracking
     min_keyframe_interval: float = 0.25  # seconds between keyframes, whatever the motion
     max_pending_keyframes: int = 1  # keyframes sent that no received map holds yet
-    # keyframes wanted while mapping was busy, kept (newest) and mapped when the input ends
+    # keyframes wanted while mapping was busy, kept spread along the path (the most redundant
+    # dropped), sent when mapping has room and none is wanted, the rest when the input ends
     max_deferred_keyframes: int = 16
     input_end: float = 1.0  # seconds without a frame: the input ended, deferred keyframes are mapped
     fusion_stride: int = 4  # every n-th tracked non-keyframe is a fusion view (segmented)

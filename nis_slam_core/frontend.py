@@ -14,7 +14,10 @@ Schedules (``SlamConfig.schedule``):
   arrived, for at most ``map_wait_timeout`` seconds (mapping node down or stuck).
 - "live": tracking never waits. A keyframe is taken by need (:class:`KeyframePolicy`), and
   only while at most ``live.max_pending_keyframes`` sent keyframes are missing from the maps
-  received, so keyframes come at the rate mapping absorbs. Before the first map, and when
+  received, so keyframes come at the rate mapping absorbs; one wanted meanwhile is deferred
+  (:class:`~nis_slam_core.deferred_keyframes.DeferredKeyframes`) and sent when mapping can
+  take it and no keyframe is wanted, or when the input ends. Fusion views are taken once a
+  map exists (a view before it has no map to fuse into). Before the first map, and when
   the map cannot place a frame, frames are tracked frame to frame
   (:class:`~nis_slam_core.frame_odometry.FrameOdometry`).
 """
@@ -29,6 +32,7 @@ from enum import Enum
 import numpy as np
 
 from .config import SlamConfig
+from .deferred_keyframes import DeferredKeyframe, DeferredKeyframes
 from .frame_odometry import FrameOdometry
 from .geometry import Intrinsics, so3_exp, so3_log
 from .frames import FrameError, sanitize_depth
@@ -54,18 +58,6 @@ class KeyframeDecision(Enum):
     DEFER = "defer"  # live: wanted, but mapping has not absorbed the last keyframe: keep it for later
 
 
-@dataclass
-class DeferredKeyframe:
-    """A live keyframe the mapper could not take when it was wanted: color [H,W,3] uint8,
-    depth [H,W] metres, pose [4,4]; sent when the input ends so the final map covers it."""
-
-    index: int
-    stamp_ns: int
-    color: np.ndarray
-    depth: np.ndarray
-    pose: np.ndarray
-
-
 class FrameDrop(Exception):
     """A frame that cannot be used: ``reason`` (a counter key) and a message."""
 
@@ -82,7 +74,8 @@ class TrackedFrame:
     information (see :class:`~nis_slam_core.tracking.TrackResult`; None when the pose came
     otherwise); degenerate: the map's geometry left some direction unconstrained;
     weak_directions [K,6]: those directions (camera-centred, see
-    :class:`~nis_slam_core.degeneracy.Constraint`; empty when none or unknown)."""
+    :class:`~nis_slam_core.degeneracy.Constraint`; empty when none or unknown); backlog: a
+    deferred keyframe (an earlier frame) to be mapped now, sent like a keyframe."""
 
     index: int
     stamp_ns: int
@@ -94,6 +87,7 @@ class TrackedFrame:
     information: np.ndarray | None = None
     degenerate: bool = False
     weak_directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    backlog: DeferredKeyframe | None = None
 
     @property
     def tracked(self) -> bool:
@@ -239,7 +233,7 @@ class TrackingFrontEnd:
         self.known_keyframes: dict[int, np.ndarray] = {}  # refined poses reported by the mapper
         self.keyframe_poses_version = self.map_floor
         self.unmapped: deque[int] = deque()  # keyframes sent that no applied map holds yet
-        self.poses_newest_kf: tuple[int, int] | None = None  # (map version, its newest keyframe)
+        self.poses_mapped: tuple[int, set[int]] | None = None  # (map version, the keyframes it holds)
         self.keyframe_sent = False
         self.last_kf: int | None = None
         self._kf_undo: tuple[int | None, bool] = (None, False)  # (last_kf, keyframe_sent) before the newest keyframe
@@ -253,8 +247,12 @@ class TrackingFrontEnd:
         self.map_failed_version: int | None = None  # live: the map version that last failed to place a frame
         self._stamp_prev: int | None = None  # stamp (ns) of the tracker's last pose
         self._gap: int | None = None  # ns between the tracker's last two poses (its velocity's time base)
-        self.deferred: deque[DeferredKeyframe] = deque(maxlen=cfg.live.max_deferred_keyframes)
-        self.deferred_dropped = 0  # deferred keyframes pushed out by newer ones
+        self.deferred = DeferredKeyframes(lc.max_deferred_keyframes, lc.keyframe_translation, lc.keyframe_rotation)
+
+    @property
+    def deferred_dropped(self) -> int:
+        """Deferred keyframes dropped as redundant when more were wanted than are kept."""
+        return self.deferred.dropped
 
     # ------------------------------------------------------------------ the map
     @property
@@ -317,22 +315,23 @@ class TrackingFrontEnd:
             self.path.set_keyframe(index, pose)
         self.keyframe_poses_version = version
         if poses:
-            self.poses_newest_kf = (version, max(poses))
+            self.poses_mapped = (version, set(poses))
             self._confirm_mapped()
         return True
 
     def _confirm_mapped(self) -> None:
-        """Drop the keyframes the applied map holds from ``unmapped`` (the mapper maps in
-        order, so one it dropped never holds tracking up)."""
-        if self.poses_newest_kf is None:
+        """Drop the keyframes the applied map holds from ``unmapped``, and every one sent
+        before them (the mapper maps in the order they were sent, so one it dropped never
+        holds tracking up)."""
+        if self.poses_mapped is None:
             return
-        version, newest = self.poses_newest_kf
+        version, mapped = self.poses_mapped
         if self.tracker.map_version < version:
             return  # the poses of a map that has not been applied yet
-        n = len(self.unmapped)
-        while self.unmapped and self.unmapped[0] <= newest:
-            self.unmapped.popleft()
-        if len(self.unmapped) < n:
+        held = [i for i, index in enumerate(self.unmapped) if index in mapped]
+        if held:
+            for _ in range(held[-1] + 1):
+                self.unmapped.popleft()
             self.map_stalled = False
 
     def reset(self, version: int) -> bool:
@@ -385,11 +384,14 @@ class TrackingFrontEnd:
         decision = self.policy.decide(tracked, first, pose, now, len(self.unmapped))
         keyframe = decision is KeyframeDecision.KEYFRAME
         fusion_view = False
+        backlog = None
         if decision is KeyframeDecision.DEFER:
-            if len(self.deferred) == self.deferred.maxlen:
-                self.deferred_dropped += 1
-            self.deferred.append(DeferredKeyframe(index, int(stamp_ns), color, depth, pose))
+            self.deferred.add(DeferredKeyframe(index, int(stamp_ns), color, depth, pose))
             self.policy.added(pose, now, deferred=True)
+        elif (decision is KeyframeDecision.NONE and self.deferred
+              and len(self.unmapped) < self.cfg.live.max_pending_keyframes):
+            backlog = self.deferred.pop_oldest()  # mapping has room and the camera needs none
+            self.unmapped.append(backlog.index)
         if keyframe:
             self.path.set_keyframe(index, pose)
             self._kf_undo = (self.last_kf, self.keyframe_sent)
@@ -399,7 +401,8 @@ class TrackingFrontEnd:
             self.since_view = 0
         elif tracked and self.cfg.semantic.fusion:
             self.since_view += 1
-            fusion_view = semantics is not None if not self.live else self.since_view % self.cfg.live.fusion_stride == 0
+            fusion_view = (semantics is not None if not self.live
+                           else self.have_map and self.since_view % self.cfg.live.fusion_stride == 0)
         self.path.add(index, self.last_kf, pose)
         self.stamps[index] = int(stamp_ns)
         self.last_pose = pose
@@ -408,13 +411,11 @@ class TrackingFrontEnd:
         return TrackedFrame(index, int(stamp_ns), pose, state, residual, keyframe, fusion_view,
                             None if result is None else result.information,
                             bool(result is not None and result.degenerate),
-                            np.zeros((0, 6)) if result is None else result.weak_directions)
+                            np.zeros((0, 6)) if result is None else result.weak_directions, backlog)
 
     def flush_deferred(self) -> list[DeferredKeyframe]:
         """The deferred keyframes, oldest first, now to be mapped (the input ended); forgotten."""
-        out = list(self.deferred)
-        self.deferred.clear()
-        return out
+        return self.deferred.take_all()
 
     def retract_keyframe(self, index: int) -> None:
         """The mapper refused keyframe ``index``, the newest frame: forget that frame, so the

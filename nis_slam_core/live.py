@@ -167,9 +167,14 @@ class LiveSlam:
             item = Keyframe(index, stamp_ns, color, depth, f.pose, None, now)
         elif f.fusion_view and self.semantics is not None:
             item = View(index, stamp_ns, depth, f.pose, None, now)
-        if item is not None:
+        items = [] if item is None else [item]
+        if f.backlog is not None:
+            d = f.backlog
+            self.stats.keyframes += 1
+            items.append(Keyframe(d.index, d.stamp_ns, d.color, d.depth, d.pose, None, now))
+        if items:
             with self._wake:
-                self._inbox.append(item)
+                self._inbox.extend(items)
                 self._wake.notify()
         return f
 

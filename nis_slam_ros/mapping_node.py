@@ -3,8 +3,11 @@ fusion, meshes) and feeds the tracking node.
 
     mapping_node --ros-args --params-file params.yaml          (or python -m nis_slam_ros.mapping_node)
 
-/nis_slam/keyframe messages are queued (at most ``keyframe_queue_size``, the oldest dropped and
-counted) for a worker thread that does the mapping side of
+/nis_slam/keyframe messages are queued
+(:class:`~nis_slam_core.keyframe_first_queue.KeyframeFirstQueue`: at most
+``keyframe_queue_size``, a full queue drops the oldest fusion view first, and keyframes alone
+may fill ``keyframe_queue_size`` + ``slam.live.max_deferred_keyframes``; drops counted) for a
+worker thread that does the mapping side of
 :class:`nis_slam_core.slam.Slam`: non-keyframes' semantics go into the
 :class:`~nis_slam_core.slam.FusionBuffer`; a keyframe gets their fused semantics, enters the
 :class:`~nis_slam_core.mapping.Mapper` (the first one initialises the map) and triggers a
@@ -59,6 +62,7 @@ from visualization_msgs.msg import Marker
 from nis_slam_core.backend import Keyframe, MappingBackEnd, MappingDrop, StepReport, View
 from nis_slam_core.config import ConfigError
 from nis_slam_core.geometry import Intrinsics
+from nis_slam_core.keyframe_first_queue import KeyframeFirstQueue
 from nis_slam_core.map_folder import MAP_FILES, MESH_FILES, write_map_files, write_mesh_files
 from nis_slam_core.mapper_state import STATE_FILE, atomic_write, load_mapper_state, save_mapper_state
 from nis_slam_core.mapping import Mapper
@@ -111,7 +115,8 @@ class MappingNode(Node):
         self.counter = DropCounter(self.get_logger())
         self.step_time = Latency()
         self.cond = threading.Condition()
-        self.queue: deque = deque()
+        self.queue: KeyframeFirstQueue = KeyframeFirstQueue(  # keyframe messages
+            self.cfg.keyframe_queue_size, self.cfg.keyframe_queue_size + self.slam_cfg.live.max_deferred_keyframes)
         self.busy = False
         # bumped (under cond) whenever the map is dropped: messages the worker took from the
         # queue before that belong to the old map and are not mapped into the new one
@@ -231,11 +236,10 @@ class MappingNode(Node):
     def _on_keyframe(self, msg) -> None:
         self.counter.count("received")
         with self.cond:
-            if len(self.queue) >= self.cfg.keyframe_queue_size:
-                old = self.queue.popleft()
-                self.counter.drop("queue_overflow", f"mapping slower than the keyframes: {len(self.queue) + 1} queued, "
-                                  f"frame {old.frame_index} dropped")
-            self.queue.append(msg)
+            old = self.queue.push(msg, msg.is_keyframe)
+            if old is not None:
+                self.counter.drop("queue_overflow", f"mapping slower than the keyframes: {len(self.queue)} queued, "
+                                  f"{'keyframe' if old.keyframe else 'fusion view'} {old.item.frame_index} dropped")
             self.cond.notify()
 
     def _on_segmentation(self, msg) -> None:
@@ -249,11 +253,10 @@ class MappingNode(Node):
         intake), then one slice of back-end work."""
         with self.cond:
             if not self.live:
-                msgs = [self.queue.popleft()] if self.queue else []
+                msgs = [self.queue.pop().item] if len(self.queue) else []
                 segs = []
             else:
-                msgs, segs = list(self.queue), list(self.seg_queue)
-                self.queue.clear()
+                msgs, segs = self.queue.take_all(), list(self.seg_queue)
                 self.seg_queue.clear()
             if not msgs and not segs and not (self.live and self.backend.busy):
                 self.busy = False
@@ -351,11 +354,11 @@ class MappingNode(Node):
             return
         self.step_time.add(seconds)
         n = len(self.mapper.frame_indices)
-        for done in report.mapped:
+        for number, done in enumerate(report.mapped, n - len(report.mapped) + 1):
             self.counter.count("keyframes_mapped")
             loss = f", loss {done.loss:.4f}" if done.loss is not None else ""
             self.get_logger().info(
-                f"keyframe {n} (frame {done.index}{', fused' if done.fused else ''}"
+                f"keyframe {number} (frame {done.index}{', fused' if done.fused else ''}"
                 f"{'' if done.semantics else ', no semantics'}) mapped in {seconds:.2f} s{loss}: map "
                 f"v{self.mapper.version}, {len(self.queue)} queued")
         self.counter.count("iterations", report.iterations)
@@ -465,8 +468,7 @@ class MappingNode(Node):
         tracking node (versions up to the one it names are the old map's). Lock: ``lock``
         (held by the caller, so nothing is mapped between the drop and what follows it)."""
         with self.cond:
-            dropped = len(self.queue)
-            self.queue.clear()
+            dropped = len(self.queue.take_all())
             self.map_epoch += 1
         last = max(self.published_version, self.version_floor - 1)
         self.backend = MappingBackEnd(self.slam_cfg, self.bounds, last + 2)

@@ -133,7 +133,9 @@ class SegmentationNodeConfig(NodeCommon):
 
     model: str = ""  # .onnx path; "" = models/nis_segmenter.onnx of the source checkout
     label_map: str = ""  # label map YAML; "" = <model stem>.labels.yaml if present, else the model's metadata
-    queue_size: int = 2  # colour images waiting for inference; overflow drops the oldest (counted)
+    # images waiting for inference; overflow drops the oldest fusion view first (counted);
+    # keyframes alone may fill queue_size + slam.live.max_deferred_keyframes
+    queue_size: int = 2
     input_height: int = 0  # network input size; 0 = the model's own / its metadata
     input_width: int = 0
 
@@ -181,7 +183,9 @@ class TrackingNodeConfig(NodeCommon):
 class MappingNodeConfig(NodeCommon):
     """mapping_node: keyframes -> fusion -> bundle adjustment -> map updates, meshes."""
 
-    keyframe_queue_size: int = 16  # keyframe messages waiting for mapping; overflow drops the oldest
+    # messages waiting for mapping; overflow drops the oldest fusion view first (counted);
+    # keyframes alone may fill keyframe_queue_size + slam.live.max_deferred_keyframes
+    keyframe_queue_size: int = 16
     # map box "xmin ymin zmin xmax ymax zmax" (m); "" = first keyframe +- slam.mapping.map_half_extent
     map_bounds: str = ""
     checkpoint_dir: str = ""  # "" = no checkpoints (and no resume)

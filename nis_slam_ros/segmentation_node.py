@@ -6,7 +6,10 @@ On the exact schedule it subscribes to ``topics.color`` (sensor_msgs/Image: rgb8
 rgba8, bgra8, mono8) and segments every image; on ``slam.schedule: live`` it subscribes to
 ``topics.keyframe`` instead and segments only the keyframes and fusion views the tracking node
 sends (the frames whose semantics are used), never in tracking's way. The callback only
-queues the image (at most ``queue_size``, the oldest dropped and counted); a worker thread
+queues the image (:class:`~nis_slam_core.keyframe_first_queue.KeyframeFirstQueue`: at most
+``queue_size``, a full queue drops the oldest fusion view first, and keyframes alone may fill
+``queue_size`` + ``slam.live.max_deferred_keyframes``, the burst of deferred keyframes sent
+when the input ends; every drop counted); a worker thread
 runs the model and publishes a nis_slam_msgs/Segmentation with the image's stamp and frame
 id. Labels, confidence and class probabilities are all at the semantic resolution, 1 /
 ``slam.semantic.downsample`` of the camera's (a fusion view arrives at it already).
@@ -18,7 +21,6 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +28,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 
+from nis_slam_core.keyframe_first_queue import KeyframeFirstQueue
 from nis_slam_core.segmentation import (
     LabelMap,
     OnnxSegmenter,
@@ -78,7 +81,9 @@ class SegmentationNode(Node):
             f"{self.segmenter.providers}); classes {self.class_names or 'from the first output'}")
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()
-        self.queue: deque[tuple[float, Image, tuple[int, int] | None]] = deque()  # (received, image, (h, w) out)
+        # (received, image, (h, w) out)
+        self.queue: KeyframeFirstQueue[tuple[float, Image, tuple[int, int] | None]] = KeyframeFirstQueue(
+            cfg.queue_size, cfg.queue_size + self.slam_cfg.live.max_deferred_keyframes)
         self.cond = threading.Condition()
         self.busy = False
         t = cfg.topics
@@ -112,16 +117,18 @@ class SegmentationNode(Node):
             size = (max(1, h // d), max(1, w // d))
         else:
             size = (msg.color.height, msg.color.width)
-        self._on_color(msg.color, size)
+        self._queue(msg.color, size, msg.is_keyframe)
 
-    def _on_color(self, msg: Image, size: tuple[int, int] | None = None) -> None:
+    def _on_color(self, msg: Image) -> None:
+        self._queue(msg, None, False)
+
+    def _queue(self, msg: Image, size: tuple[int, int] | None, keyframe: bool) -> None:
         self.counter.count("received")
         with self.cond:
-            if len(self.queue) >= self.cfg.queue_size:
-                self.queue.popleft()
-                self.counter.drop("queue_overflow", f"segmentation busy, {self.cfg.queue_size} image(s) queued: "
-                                  "the oldest is dropped")
-            self.queue.append((time.monotonic(), msg, size))
+            dropped = self.queue.push((time.monotonic(), msg, size), keyframe)
+            if dropped is not None:
+                self.counter.drop("queue_overflow", f"segmentation busy, {len(self.queue)} image(s) queued: "
+                                  f"{'a keyframe' if dropped.keyframe else 'a fusion view'} is dropped")
             self.cond.notify()
 
     def _step(self) -> None:
@@ -130,7 +137,7 @@ class SegmentationNode(Node):
                 self.busy = False
                 self.cond.wait(0.1)
                 return
-            received, msg, size = self.queue.popleft()
+            received, msg, size = self.queue.pop().item
             self.busy = True
         stamp = cv.stamp_to_ns(msg.header.stamp)
         try:

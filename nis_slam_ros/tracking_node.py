@@ -55,6 +55,7 @@ from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
+from nis_slam_core.deferred_keyframes import DeferredKeyframe
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.frame_queue import FrameQueue, Waiting
 from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
@@ -297,11 +298,16 @@ class TrackingNode(Node):
             return
         deferred = front.flush_deferred()
         for d in deferred:
-            tracked = TrackedFrame(d.index, d.stamp_ns, d.pose, TrackingState.TRACKING, 0.0, True, False)
-            self.kf_pub.publish(self._keyframe_msg(tracked, d.color, d.depth, None, 0, True))
+            self._publish_deferred(d)
         self.counter.count("deferred_keyframes_sent", len(deferred))
         self.get_logger().info(f"input ended: {len(deferred)} deferred keyframes sent to mapping "
-                               f"({front.deferred_dropped} pushed out by newer ones)")
+                               f"({front.deferred_dropped} dropped as redundant)")
+
+    def _publish_deferred(self, d: DeferredKeyframe) -> None:
+        """A keyframe deferred while mapping was busy, sent now (without semantics: the
+        segmentation node segments it like any keyframe)."""
+        tracked = TrackedFrame(d.index, d.stamp_ns, d.pose, TrackingState.TRACKING, 0.0, True, False)
+        self.kf_pub.publish(self._keyframe_msg(tracked, d.color, d.depth, None, 0, True))
 
     def _apply_map(self, msg: MapUpdate) -> None:
         front = self.front
@@ -448,6 +454,9 @@ class TrackingNode(Node):
         elif tracked.fusion_view:
             self.kf_pub.publish(self._keyframe_msg(tracked, color, depth, sem, n_classes, False))
             self.counter.count("semantic_frames_sent")
+        if tracked.backlog is not None:
+            self._publish_deferred(tracked.backlog)
+            self.counter.count("deferred_keyframes_sent")
         self.pose_pub.publish(cv.matrix_to_pose_stamped(tracked.pose, frame.stamp_ns))
         self.pose_outputs.publish(tracked.pose, frame.stamp_ns,  # TF + odometry
                                   frame.messages[self.cfg.topics.color.name].header.frame_id, tracked.state.value,

@@ -85,3 +85,38 @@ def test_live_views_join_their_semantics_by_stamp():
     back.add_view(View(1, 1001, kf.depth, kf.pose, None, 5.0))
     assert len(back.views) == 1
     assert back.add_semantics(1001, labels(None)) and not back.views and len(back.fusion.recent) == 1
+
+
+def test_live_a_deferred_keyframe_leaves_the_buffered_views_to_the_newest_one():
+    """A keyframe older than one mapped (deferred while mapping was busy) is mapped without the
+    views buffered since the newest keyframe: they belong to the next keyframe at the frontier."""
+    back = MappingBackEnd(cfg("live"))
+    back.expect_semantics = False
+    back.add_keyframe(keyframe(0), CAM, 2)
+    back.add_keyframe(keyframe(8, 0.02), CAM, 2)
+    back.step(0.0)
+    view = keyframe(9, 0.02)
+    back.add_view(View(9, 1009, view.depth, view.pose, labels(None), 0.0))
+    back.add_keyframe(keyframe(4, 0.01, semantics=True), CAM, 2)  # deferred: older than 8
+    report = back.step(0.1)
+    assert [m.index for m in report.mapped] == [4] and not report.mapped[0].fused
+    assert len(back.fusion.recent) == 1  # still waiting for the next keyframe
+    back.add_keyframe(keyframe(12, 0.03, semantics=True), CAM, 2)
+    assert back.step(0.2).mapped[0].fused and not back.fusion.recent
+
+
+def test_live_a_burst_of_keyframes_waits_for_semantics_one_turn_at_a_time():
+    """Keyframes that arrive together (deferred ones sent when the input ends) are segmented
+    one after another: each waits ``semantic_wait`` from its turn, not from the burst."""
+    back = MappingBackEnd(cfg("live", semantic_wait=1.0))
+    back.add_keyframe(keyframe(0, arrived=0.0, semantics=True), CAM, 2)
+    back.step(0.0)
+    for index in (1, 2, 3):
+        back.add_keyframe(keyframe(index, 0.01 * index, arrived=10.0), CAM, 2)
+    assert not back.step(10.5).mapped
+    report = back.step(11.0)  # the first of the burst waited its second: mapped without
+    assert [m.index for m in report.mapped] == [1] and not report.mapped[0].semantics
+    assert back.add_semantics(1002, labels(None))  # the next one's came in its turn
+    report = back.step(11.5)
+    assert [m.index for m in report.mapped] == [2] and report.mapped[0].semantics
+    assert not back.step(12.0).mapped and [m.index for m in back.step(12.5).mapped] == [3]

@@ -131,11 +131,51 @@ def test_live_deferred_keyframes_are_kept_for_the_end():
     decisions = []
     for i, tx in enumerate((0.0, 0.01, 0.02, 0.03, 0.04)):
         color, depth, _ = frame(tx)
-        decisions.append(front.process(color, depth, 100 + i, 0.1 * i).keyframe)
+        f = front.process(color, depth, 100 + i, 0.1 * i)
+        decisions.append(f.keyframe)
+        assert f.backlog is None and not f.fusion_view  # no map yet: nothing to send, nothing to fuse into
     assert decisions == [True, False, False, False, False]  # no map yet: the first is unconfirmed
     deferred = front.flush_deferred()
-    assert [d.index for d in deferred] == [3, 4] and front.deferred_dropped == 2  # the newest two
-    assert [d.stamp_ns for d in deferred] == [103, 104] and not front.deferred
+    assert [d.index for d in deferred] == [1, 4] and front.deferred_dropped == 2  # the path's two ends
+    assert [d.stamp_ns for d in deferred] == [101, 104] and not front.deferred
+
+
+def test_live_deferred_keyframes_go_to_mapping_when_it_has_room_and_the_camera_needs_none():
+    c = cfg("live", keyframe_translation=0.005, min_keyframe_interval=0.0, max_deferred_keyframes=4,
+            fusion_stride=1)
+    front = TrackingFrontEnd(c, CAM, 2, start_pose=look(0.0, 0.0, 0.0, 0.05, 0.03))
+    step = iter(range(100))
+
+    def process(tx: float):
+        i = next(step)
+        color, depth, pose = frame(tx)
+        return front.process(color, depth, 100 + i, 0.01 * i, gt_pose=pose)  # the policies, not the tracker
+
+    first = process(0.0)
+    for tx in (0.01, 0.02, 0.03):
+        assert process(tx).backlog is None  # deferred: the first map is not there
+    assert len(front.deferred) == 3
+    mapper = snapshot_with(c, 0, first.pose)
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {0: first.pose})
+    frontier = process(0.03)
+    assert frontier.keyframe and frontier.backlog is None  # the map is wanted where the camera is first
+    assert process(0.03).backlog is None  # mapping has not absorbed that one yet
+    color, depth, _ = frame(0.03)
+    mapper.add_keyframe(KeyframeInput(frontier.index, color, depth, frontier.pose))
+    mapper.optimize(1, optimize_poses=False)  # a new map version
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {0: first.pose, frontier.index: frontier.pose})
+    assert not front.behind
+    sent = process(0.03)
+    assert sent.tracked and not sent.keyframe and sent.fusion_view
+    assert sent.backlog is not None and (sent.backlog.index, sent.backlog.stamp_ns) == (1, 101)  # the oldest
+    assert front.behind and process(0.03).backlog is None  # one at a time, like keyframes
+    mapper.add_keyframe(KeyframeInput(1, color, depth, sent.backlog.pose))
+    mapper.optimize(1, optimize_poses=False)
+    front.apply_map(mapper.snapshot())  # the map that holds it
+    front.apply_keyframe_poses(mapper.version, {0: first.pose, frontier.index: frontier.pose, 1: sent.backlog.pose})
+    assert not front.behind and len(front.deferred) == 2
 
 
 def test_live_tracks_frame_to_frame_before_the_first_map_and_never_waits():
