@@ -19,7 +19,7 @@ import logging
 import math
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +29,7 @@ from scipy.sparse.csgraph import connected_components
 from skimage import measure
 
 from nis_slam_core.geometry import Intrinsics
+from nis_slam_core.sparse_volume import PointFilter, TensorFn, sample_sdf_volume
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +38,6 @@ UNKNOWN_LABEL = -1
 
 DEFAULT_VERTEX_COLOR = (128, 128, 128)
 """Vertex colour used when no ``color_fn`` is given."""
-
-TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
 
 @dataclass
@@ -211,8 +210,16 @@ def extract_mesh(
     device: str | torch.device = "cpu",
     class_names: Sequence[str] | None = None,
     class_colors: np.ndarray | None = None,
+    band: float | None = None,
+    keep: PointFilter | None = None,
 ) -> SemanticMesh:
     """Marching cubes on ``sdf_fn`` sampled over ``bounds`` [2,3] metres.
+
+    ``band``: an ``sdf_fn`` value at least this far from ``level`` means the surface is more
+    than sqrt(3) voxels away; ``keep``: points [N,3] -> bool [N], where faces matter (e.g.
+    what some camera sees; faces far from it are left out, so cull the result to the same).
+    With either, the SDF is evaluated only where a face can be and matters
+    (:func:`~nis_slam_core.sparse_volume.sample_sdf_volume`); without, at every grid point.
 
     The SDF is evaluated in chunks of ``chunk`` points under ``torch.no_grad`` (the grid points
     are generated per chunk, so memory is the float32 volume plus one chunk). Non-finite SDF
@@ -227,13 +234,13 @@ def extract_mesh(
     device = torch.device(device)
     bounds = np.asarray(bounds, dtype=np.float64)
     shape, voxel = grid_shape(bounds, voxel_size, resolution)
-    sdf = _eval_chunked(sdf_fn, None, chunk, device,
-                        grid=(bounds[0].astype(np.float32), shape, voxel))
-    if sdf.ndim == 2 and sdf.shape[1] == 1:
-        sdf = sdf[:, 0]
-    if sdf.ndim != 1:
-        raise ValueError(f"sdf_fn must return [N] values, got shape {sdf.shape}")
-    volume = sdf.astype(np.float32, copy=False).reshape(shape)
+
+    def evaluate(fn: TensorFn, points: np.ndarray | None, grid=None) -> np.ndarray:
+        return _eval_chunked(fn, points, chunk, device, grid=grid)
+
+    sampled = sample_sdf_volume(sdf_fn, bounds[0], shape, voxel, evaluate, band=band, keep=keep, level=level)
+    volume = sampled.volume
+    log.debug("extract_mesh: SDF at %d of %d grid points", sampled.evaluated, volume.size)
     bad = ~np.isfinite(volume)
     num_bad = int(bad.sum())
     if num_bad:
@@ -248,7 +255,7 @@ def extract_mesh(
                     level, bounds.tolist(), float(volume.min()), float(volume.max()))
         return empty_mesh(class_names, class_colors)
     verts, faces, _, _ = measure.marching_cubes(
-        volume, level=level, spacing=(voxel, voxel, voxel), allow_degenerate=False
+        volume, level=level, spacing=(voxel, voxel, voxel), allow_degenerate=False, mask=sampled.mask
     )
     verts = (verts + bounds[0]).astype(np.float32)
     colors = labels = None

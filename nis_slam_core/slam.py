@@ -24,7 +24,7 @@ from .config import SlamConfig
 from .frontend import FrameDrop, TrackingFrontEnd, TrackingState
 from .geometry import Intrinsics
 from .mapping import Mapper
-from .mesh import SemanticMesh, cull_mesh, extract_mesh
+from .mesh import SemanticMesh, cull_mesh, extract_mesh, visible_mask
 from .semantics2d import Semantics2D, resize_semantics, semantic_size
 from .tracking import Tracker
 
@@ -34,7 +34,8 @@ log = logging.getLogger(__name__)
 def map_mesh(mapper: Mapper, class_names: list[str] | None = None, voxel_size: float | None = None,
              class_colors: np.ndarray | None = None, max_faces: int | None = None) -> SemanticMesh:
     """Marching-cubes mesh of the mapper's map over the observed box, coloured by the colour
-    decoder, labelled by the semantic decoder, culled to what some keyframe camera saw.
+    decoder, labelled by the semantic decoder, culled to what some keyframe camera saw (the
+    SDF is evaluated only near the surface and near what they saw).
     ``max_faces``: a mesh with more faces is extracted again on a coarser grid (faces grow as
     1 / voxel^2), so viewers get a bounded triangle count."""
     model = mapper.model
@@ -51,14 +52,24 @@ def map_mesh(mapper: Mapper, class_names: list[str] | None = None, voxel_size: f
     def labels(p: torch.Tensor) -> torch.Tensor:
         return model.query(p, color=False).sem_logits
 
+    poses = mapper.keyframe_poses()
+
+    def seen(points: np.ndarray) -> np.ndarray:
+        return visible_mask(points, poses, mapper.camera, max_depth=cfg.render.far)
+
     def extract(voxel: float) -> SemanticMesh:
+        # sdf is in truncation units. A surface through a 2x2x2-cell block is within sqrt(3)
+        # voxels of a corner, read as up to 1.25 times that (a projective SDF is steeper than
+        # the distance); past about 0.9 the SDF saturates and only sign changes tell
+        band = 1.25 * math.sqrt(3.0) * voxel / cfg.model.truncation
         mesh = extract_mesh(sdf, mapper.mesh_bounds(), voxel_size=voxel, color_fn=rgb,
-                            label_fn=labels, device=cfg.device, class_names=class_names)
+                            label_fn=labels, device=cfg.device, class_names=class_names,
+                            band=band if band <= 0.9 else None, keep=seen)
         if class_colors is not None:
             mesh.class_colors = np.ascontiguousarray(class_colors, dtype=np.uint8).reshape(-1, 3)
         if mesh.is_empty:
             return mesh
-        return cull_mesh(mesh, mapper.keyframe_poses(), mapper.camera, max_depth=cfg.render.far)
+        return cull_mesh(mesh, poses, mapper.camera, max_depth=cfg.render.far)
 
     voxel = voxel_size or cfg.mapping.mesh_voxel_size
     mesh = extract(voxel)
