@@ -39,6 +39,7 @@ from .frames import FrameError, sanitize_depth
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
 from .tracking import Tracker, TrackResult
+from .undistortion import Undistorter
 
 
 class TrackingState(str, Enum):
@@ -549,3 +550,19 @@ class TrackingFrontEnd:
         keyframe poses."""
         ids, poses = self.path.poses()
         return ids, np.array([self.stamps[i] for i in ids], np.int64), poses
+
+
+def warm_up_tracking(cfg: SlamConfig) -> None:
+    """Run a throwaway front end over three frames of a synthetic textured wall (640x480,
+    undistorted first). The first front end, undistortion and odometry steps of a process cost
+    tens of milliseconds of one-time set-up (lazy imports, first allocations); a live run
+    would otherwise pay them on its first camera frames while the camera goes on."""
+    camera = Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480, distortion=(0.05, -0.05, 0.0, 0.0, 0.0))
+    rng = np.random.default_rng(0)
+    color = rng.integers(0, 256, (camera.height, camera.width, 3), dtype=np.uint8)
+    v = np.arange(camera.height, dtype=np.float32)[:, None]
+    depth = np.broadcast_to(1.5 + 0.001 * v, (camera.height, camera.width)).astype(np.float32)
+    color, depth = Undistorter(camera)(color, depth)
+    front = TrackingFrontEnd(cfg, camera.undistorted(), 0)
+    for i in range(3):
+        front.process(color, depth, i, 0.0)

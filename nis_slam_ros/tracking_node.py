@@ -58,7 +58,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from nis_slam_core.deferred_keyframes import DeferredKeyframe
 from nis_slam_core.eval.ate import Trajectory, write_tum_trajectory
 from nis_slam_core.frame_queue import FrameQueue, Waiting
-from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState
+from nis_slam_core.frontend import FrameDrop, TrackedFrame, TrackingFrontEnd, TrackingState, warm_up_tracking
 from nis_slam_core.geometry import Intrinsics
 from nis_slam_core.semantics2d import Semantics2D, resize_semantics, semantic_size
 from nis_slam_core.undistortion import Undistorter
@@ -92,6 +92,10 @@ class TrackingNode(Node):
         cfg, t = self.cfg, self.cfg.topics
         set_threads(cfg.threads)
         self.live = self.slam_cfg.schedule == "live"
+        if self.live:  # before any subscription: the one-time set-up is not paid on camera frames
+            t0 = time.monotonic()
+            warm_up_tracking(self.slam_cfg)
+            self.get_logger().info(f"tracking warmed up in {time.monotonic() - t0:.2f} s")
         self.counter = DropCounter(self.get_logger())
         self.latency = Latency()  # frame set complete -> pose published (queueing included)
         self.step_time = Latency()  # decoding + tracking + publishing of one frame

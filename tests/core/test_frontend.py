@@ -211,3 +211,22 @@ def test_a_front_end_started_mid_run_joins_the_running_map(schedule):
     assert front.join_pose is None  # used once
     later = [front.process(*render(here), 100 + i, float(i)) for i in range(1, 5)]
     assert all(f.index > 6 for f in later)
+
+
+def test_warm_up_runs_the_live_front_end_on_the_shipped_config():
+    """The tracking node warms up before it subscribes; it must work for the shipped live
+    config (odometry, keyframe policy, undistortion) and leave nothing behind."""
+    from pathlib import Path
+
+    import yaml
+
+    from nis_slam_core.frontend import warm_up_tracking
+
+    root = Path(__file__).resolve().parents[2]
+    params = yaml.safe_load((root / "launch_scripts" / "params.yaml").read_text())
+    c = config_from_dict(params["/**"]["ros__parameters"]["slam"])
+    assert c.schedule == "live"
+    warm_up_tracking(c)
+    front = TrackingFrontEnd(c, CAM, 2, start_pose=look())
+    color, depth, _ = frame()
+    assert front.process(color, depth, 0, 0.0).keyframe  # a new front end starts its own map
