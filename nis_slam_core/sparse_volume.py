@@ -1,8 +1,8 @@
 """An SDF volume for marching cubes, evaluated only where a surface can be and matters.
 
-A room's mesh box at 2 cm holds about ten million grid points, and the map's SDF costs a few
-microseconds a point on one core: tens of seconds per mesh, most of it in free space and in
-space no keyframe saw (whose faces culling removes anyway). :func:`sample_sdf_volume` works on
+A room's mesh box at 2 cm holds millions of grid points, each a full lattice and decoder
+query of the map, most of them in free space or in space no keyframe saw (whose faces culling
+removes anyway). :func:`sample_sdf_volume` works on
 blocks of 2x2x2 cells:
 
 - ``keep`` (which points matter, e.g. those some keyframe sees) is asked on every fourth grid
