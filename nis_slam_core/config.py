@@ -270,7 +270,7 @@ class TrackingConfig(Validated):
     # of up to photometric_points textured pixels (gradient >= photometric_min_gradient per
     # pixel after a Gaussian blur of photometric_blur pixels) against the last well-tracked
     # frame's image, relative to the SDF residuals (metres, weighted 1/depth^2), on the frames
-    # whose depth terms are anisotropic (degenerate_spread below); 0 = off.
+    # whose depth terms are degenerate (below); 0 = off.
     photometric_weight: float = 0.05
     photometric_points: int = 1024
     photometric_huber: float = 0.03
@@ -286,12 +286,14 @@ class TrackingConfig(Validated):
     # SDF modes: a frame's depth terms (SDF, point-to-plane) are anisotropic when they pin some
     # translation or rotation less than degenerate_spread times the best-pinned one
     # (degeneracy.Constraint.spread: a wall, a wall above the floor, a corridor). Only such
-    # frames use the photometric term (elsewhere the map alone tracks, which drifts less than
-    # chaining images; 1 = every frame) and only they can be reported degenerate: a direction
-    # of the final normal equations is weak (TrackResult.degenerate) when its marginal
-    # information per depth point (camera-centred translation or rotation, the SDF term's
-    # units: a point at 1 m depth facing it adds 1; see degeneracy.py) is below
-    # degenerate_information.
+    # frames can be reported degenerate: a direction of the final normal equations is weak
+    # (TrackResult.degenerate) when its marginal information per depth point (camera-centred
+    # translation or rotation, the SDF term's units: a point at 1 m depth facing it adds 1;
+    # see degeneracy.py) is below degenerate_information. Frames whose depth terms alone are
+    # degenerate so (TrackResult.geometry_degenerate, at the last frame's pose) use the
+    # photometric term; elsewhere the map alone tracks, which drifts less than chaining images
+    # and does not suffer colour that is not registered to depth or taken at another time
+    # (1 = every frame).
     degenerate_spread: float = 0.1
     degenerate_information: float = 0.01
     # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops

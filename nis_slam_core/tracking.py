@@ -20,9 +20,10 @@ different process from the mapper. Every frame starts from the constant-velocity
   With ``icp_weight`` > 0 the same Levenberg-Marquardt also minimises the points'
   point-to-plane distances to the last well-tracked frame's depth (projective association,
   :class:`~nis_slam_core.plane_target.PlaneTarget`), weighted alike times ``icp_weight``.
-  With ``photometric_weight`` > 0, on frames whose depth terms are anisotropic (a wall, a
-  corridor: the :attr:`~nis_slam_core.degeneracy.Constraint.spread` of the last tracked
-  frame's depth terms, :class:`DepthConstraint`, below ``degenerate_spread``), it also minimises the
+  With ``photometric_weight`` > 0, on frames whose depth terms are degenerate (a wall, a
+  corridor: the last tracked frame's depth terms, :class:`DepthConstraint`, are anisotropic,
+  :attr:`~nis_slam_core.degeneracy.Constraint.spread` below ``degenerate_spread``, and leave a
+  direction with less than ``degenerate_information`` per depth point), it also minimises the
   intensity differences of the frame's textured pixels against the last well-tracked frame's
   image (:class:`~nis_slam_core.photometric.PhotometricTarget`), coarse to fine on an image
   pyramid: texture pins the directions that one or two planes leave free. Elsewhere the map
@@ -152,12 +153,16 @@ class NormalEquations:
 @dataclass(frozen=True)
 class DepthConstraint:
     """What the depth terms alone (SDF, point-to-plane) said at a tracked pose: their
-    Gauss-Newton matrix geometry [6,6] (tracker twist order) and the spread of its per-point
-    marginal information (:attr:`~nis_slam_core.degeneracy.Constraint.spread`). The next
-    frame's photometric gate and its coarse levels' model of the depth terms."""
+    Gauss-Newton matrix geometry [6,6] (tracker twist order), the spread of its per-point
+    marginal information (:attr:`~nis_slam_core.degeneracy.Constraint.spread`) and
+    degenerate: they are anisotropic (spread below ``degenerate_spread``) and leave a
+    direction weak (marginal information per depth point below ``degenerate_information``),
+    as :attr:`TrackResult.geometry_degenerate` reports. The next frame's photometric gate
+    and its coarse levels' model of the depth terms."""
 
     geometry: np.ndarray
     spread: float
+    degenerate: bool
 
 
 def huber(r: np.ndarray, k: float) -> np.ndarray:
@@ -276,8 +281,10 @@ class Tracker:
         """The depth terms' :class:`DepthConstraint` of normal equations ``system`` at ``pose``
         [4,4], and their per-point :class:`~nis_slam_core.degeneracy.Constraint` (weak below
         ``degenerate_information``)."""
-        geometry = analyse(system.geometry / max(system.points, 1), pose, self.cfg.tracking.degenerate_information)
-        return DepthConstraint(system.geometry, geometry.spread), geometry
+        t = self.cfg.tracking
+        geometry = analyse(system.geometry / max(system.points, 1), pose, t.degenerate_information)
+        degenerate = geometry.spread < t.degenerate_spread and geometry.degenerate
+        return DepthConstraint(system.geometry, geometry.spread, degenerate), geometry
 
     def align_texture(self, init: np.ndarray, geometry: np.ndarray, term: PhotoTerm, iterations: int) -> np.ndarray:
         """Levenberg-Marquardt on one coarse pyramid level's photometric residuals (``term``)
@@ -609,10 +616,10 @@ class Tracker:
             levels: list[ImageLevel] | None = None
             terms: list[PhotoTerm] = []  # finest first
             if t.photometric_weight > 0 and self.photo is not None:
-                # anisotropic depth (spread below the gate; 1 = every frame): the last frame's, or here
+                # the depth terms degenerate (1 = every frame): at the last frame's pose, or here
                 depth = self.depth or self._depth_constraint(self._surface_system(self._surface_fit(prediction, pts)),
                                                              prediction)[0]
-                if t.degenerate_spread >= 1 or depth.spread < t.degenerate_spread:
+                if t.degenerate_spread >= 1 or depth.degenerate:
                     levels = self._pyramid(color, d)
                     terms = [PhotoTerm(select_pixels(lv, t.photometric_points, t.photometric_min_gradient), ref)
                              for lv, ref in zip(levels, self.photo.targets())]
@@ -684,9 +691,9 @@ class Tracker:
         depth terms' :class:`DepthConstraint` at the pose."""
         t = self.cfg.tracking
         result.information = system.information
-        depth, geometry = self._depth_constraint(system, result.pose)
+        depth, _ = self._depth_constraint(system, result.pose)
         if depth.spread < t.degenerate_spread:
             whole = analyse(system.hess / max(system.points, 1), result.pose, t.degenerate_information)
             result.degenerate, result.weak_directions = whole.degenerate, whole.weak
-            result.geometry_degenerate = geometry.degenerate
+            result.geometry_degenerate = depth.degenerate
         return depth

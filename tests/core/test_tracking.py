@@ -360,3 +360,21 @@ def test_the_photometric_term_is_used_only_where_the_depth_is_anisotropic(room_m
         poses[weight, spread] = res.pose
     assert np.array_equal(poses[0.0, 0.05], poses[0.05, 0.05])
     assert not np.array_equal(poses[0.0, 0.05], poses[0.05, 1.0])
+
+
+def test_the_photometric_term_stays_out_where_the_depth_leaves_nothing_weak(room_map):
+    """The wall view is anisotropic, but with degenerate_information 0 the depth terms leave
+    no direction weak: the photometric term stays out (the pose is the depth-only one, bit
+    for bit), as it does on real views whose colour is not registered to the depth."""
+    slid = WALL @ camera_pose([0.02, 0.0, 0.0], [0, 0, 0])
+    first, frame = textured_frame(1, WALL), textured_frame(2, slid)
+    poses = {}
+    for weight, information in ((0.0, 0.0), (0.05, 0.0), (0.05, 0.015)):
+        tracker = wall_tracker(room_map, photometric_weight=weight, degenerate_information=information)
+        tracker.remember_reference(first.color, first.depth, WALL)
+        tracker.set_pose(WALL)
+        res = tracker.track(frame.color, frame.depth)
+        assert res.ok and res.geometry_degenerate == (information > 0)
+        poses[weight, information] = res.pose
+    assert np.array_equal(poses[0.0, 0.0], poses[0.05, 0.0])
+    assert pose_error(poses[0.05, 0.015], slid)[0] < pose_error(poses[0.0, 0.0], slid)[0]
