@@ -54,7 +54,7 @@ import torch
 from .config import SlamConfig
 from .lie import se3_exp, se3_exp_np
 from .losses import total_loss
-from .degeneracy import Constraint, analyse
+from .degeneracy import analyse
 from .geometry import Intrinsics, backproject_pixels
 from .frames import FrameError, sanitize_depth
 from .model import ImplicitMap, MapSnapshot
@@ -277,14 +277,13 @@ class Tracker:
         t = self.cfg.tracking
         return image_pyramid(color, depth, self.camera, t.photometric_levels, t.photometric_blur)
 
-    def _depth_constraint(self, system: NormalEquations, pose: np.ndarray) -> tuple[DepthConstraint, Constraint]:
+    def _depth_constraint(self, system: NormalEquations, pose: np.ndarray) -> DepthConstraint:
         """The depth terms' :class:`DepthConstraint` of normal equations ``system`` at ``pose``
-        [4,4], and their per-point :class:`~nis_slam_core.degeneracy.Constraint` (weak below
-        ``degenerate_information``)."""
+        [4,4]."""
         t = self.cfg.tracking
         geometry = analyse(system.geometry / max(system.points, 1), pose, t.degenerate_information)
         degenerate = geometry.spread < t.degenerate_spread and geometry.degenerate
-        return DepthConstraint(system.geometry, geometry.spread, degenerate), geometry
+        return DepthConstraint(system.geometry, geometry.spread, degenerate)
 
     def align_texture(self, init: np.ndarray, geometry: np.ndarray, term: PhotoTerm, iterations: int) -> np.ndarray:
         """Levenberg-Marquardt on one coarse pyramid level's photometric residuals (``term``)
@@ -618,7 +617,7 @@ class Tracker:
             if t.photometric_weight > 0 and self.photo is not None:
                 # the depth terms degenerate (1 = every frame): at the last frame's pose, or here
                 depth = self.depth or self._depth_constraint(self._surface_system(self._surface_fit(prediction, pts)),
-                                                             prediction)[0]
+                                                             prediction)
                 if t.degenerate_spread >= 1 or depth.degenerate:
                     levels = self._pyramid(color, d)
                     terms = [PhotoTerm(select_pixels(lv, t.photometric_points, t.photometric_min_gradient), ref)
@@ -691,7 +690,7 @@ class Tracker:
         depth terms' :class:`DepthConstraint` at the pose."""
         t = self.cfg.tracking
         result.information = system.information
-        depth, _ = self._depth_constraint(system, result.pose)
+        depth = self._depth_constraint(system, result.pose)
         if depth.spread < t.degenerate_spread:
             whole = analyse(system.hess / max(system.points, 1), result.pose, t.degenerate_information)
             result.degenerate, result.weak_directions = whole.degenerate, whole.weak
