@@ -359,15 +359,19 @@ class LiveConfig(Validated):
     idle_iterations: int = 300  # iterations after the newest keyframe before mapping rests
     finish_iterations: int = 100  # iterations after the input ends, before the map is saved
     semantic_wait: float = 1.5  # seconds a keyframe waits for its segmentation before it maps without
-    odometry_points: int = 1024  # frame-to-frame point-to-plane pairs while no map is usable
+    odometry_points: int = 4096  # frame-to-frame point-to-plane pairs while no map is usable
     odometry_iterations: int = 8
+    # 1/metres: range sigma of the bilateral filter over the odometry reference's inverse depth
+    # (where its plane normals come from); 0 = none
+    odometry_smoothing: float = 0.005
     # metres: a map-tracked pose further than this from the frame-to-frame estimate is not
     # trusted, the odometry pose is taken; 0 = off (the default: the odometry's reference
     # drifts, so once it has overruled the map it would keep doing so)
     map_check: float = 0.0
-    # metres: the map tracks a frame only within this of a keyframe it holds (looking within
-    # 45 degrees of it); farther, frames go frame to frame until the map has grown; 0 = always
-    map_reach: float = 0.4
+    # the map tracks a frame only where at least this fraction of the frame's points lie in the
+    # view of keyframes it holds; elsewhere frames go frame to frame until the map has grown;
+    # 0 = always
+    map_coverage: float = 0.9
     # seconds a frame may wait for tracking (see nis_slam_core.frame_queue): a slow step is
     # caught up instead of skipping a frame; older frames are skipped; 0 = the newest only
     max_frame_age: float = 0.1
@@ -379,7 +383,8 @@ class LiveConfig(Validated):
             "input_end": POSITIVE, "fusion_stride": COUNT, "first_map_iterations": COUNT,
             "iterations_per_version": COUNT, "idle_iterations": NON_NEGATIVE, "finish_iterations": NON_NEGATIVE,
             "semantic_wait": NON_NEGATIVE, "odometry_points": Bound(16), "odometry_iterations": COUNT,
-            "map_check": NON_NEGATIVE, "map_reach": NON_NEGATIVE, "max_frame_age": NON_NEGATIVE})
+            "odometry_smoothing": NON_NEGATIVE,
+            "map_check": NON_NEGATIVE, "map_coverage": Bound(0, 1), "max_frame_age": NON_NEGATIVE})
 
 
 @dataclass

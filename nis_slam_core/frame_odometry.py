@@ -5,6 +5,9 @@ place a frame) with this: the points of the new frame, back-projected from a sub
 its valid depth pixels, are aligned to the tangent planes of the previous frame's depth
 (:class:`~nis_slam_core.plane_target.PlaneTarget`, projective association) by Gauss-Newton
 on the left SE(3) update, Huber-weighted, with 1/depth^2 weights as the map tracker uses.
+The reference depth is edge-preserving smoothed first (a bilateral filter, as KinectFusion
+does before it takes normals): the planes' normals come from +-1 pixel differences, which a
+sensor's millimetre noise turns by degrees, and tilted planes bias the steps.
 Drift accumulates, but for the seconds until a map exists it keeps a robot's pose current.
 """
 
@@ -14,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.ma  # noqa: F401 - np.median imports it on first use (tens of ms): not on a live frame
+
+import cv2
 
 import torch
 
@@ -50,10 +55,28 @@ def sample_points(depth: np.ndarray, camera: Intrinsics, n: int, rng: np.random.
     return backproject_pixels(camera, u, v, z)
 
 
+def smooth_depth(depth: np.ndarray, sigma: float, radius: int = 1, sigma_pixels: float = 1.0) -> np.ndarray:
+    """Depth [H,W] (metres, 0 = invalid) with its inverse bilateral-filtered: each valid
+    pixel's 1/depth becomes the mean over its (2 radius + 1)^2 neighbourhood weighted by a
+    Gaussian of the pixel distance (``sigma_pixels``) and of the 1/depth difference (``sigma``,
+    1/metres). In inverse depth a plane is affine in the pixel coordinates (a symmetric mean
+    leaves it where it is) and a structured-light sensor's noise is about constant; a step of
+    several sigma (an occlusion edge) stays. A small neighbourhood: wider ones round the
+    creases between surfaces, which biases every alignment to them. Invalid pixels stay 0 (a
+    neighbour's 0 is a step of 1/depth, no weight)."""
+    d = np.ascontiguousarray(depth, np.float32)
+    valid = d > 0
+    inv = np.where(valid, 1.0 / np.where(valid, d, 1.0), 0.0).astype(np.float32)
+    out = cv2.bilateralFilter(inv, 2 * radius + 1, float(sigma), float(sigma_pixels))
+    return np.where(valid & (out > 0), 1.0 / np.maximum(out, 1e-6), 0.0).astype(depth.dtype, copy=False)
+
+
 class FrameOdometry:
     """Aligns each frame to the one before it. ``max_distance``: metres between associated
     points; ``huber``: metres; a frame is ``ok`` when at least ``min_matched`` of its points
-    found a plane and their median distance is under ``max_residual`` metres.
+    found a plane and their median distance is under ``max_residual`` metres. ``smoothing``:
+    1/metres, the range sigma of the bilateral filter over the reference's inverse depth (0 =
+    none; see :func:`smooth_depth`).
 
     ``compiled``: run the Gauss-Newton loop (and the plane matching) in the C++ kernels,
     which hold no GIL while they work; None = when they are built, False = the numpy
@@ -65,11 +88,12 @@ class FrameOdometry:
     consistent_residual = 0.006  # metres: median point-to-plane distance of a pose that fits
 
     def __init__(self, camera: Intrinsics, points: int = 1024, iterations: int = 8, max_distance: float = 0.1,
-                 huber: float = 0.01, seed: int = 0, compiled: bool | None = None):
-        if points < 16 or iterations < 1 or max_distance <= 0 or huber <= 0:
-            raise ValueError(f"odometry: need points >= 16, iterations >= 1, max_distance > 0, huber > 0; got "
-                             f"{points}, {iterations}, {max_distance}, {huber}")
+                 huber: float = 0.01, seed: int = 0, compiled: bool | None = None, smoothing: float = 0.0):
+        if points < 16 or iterations < 1 or max_distance <= 0 or huber <= 0 or not smoothing >= 0:
+            raise ValueError(f"odometry: need points >= 16, iterations >= 1, max_distance > 0, huber > 0, "
+                             f"smoothing >= 0; got {points}, {iterations}, {max_distance}, {huber}, {smoothing}")
         self.camera = camera
+        self.smoothing = smoothing
         self.points = points
         self.iterations = iterations
         self.max_distance = max_distance
@@ -85,6 +109,8 @@ class FrameOdometry:
 
     def set_reference(self, depth: np.ndarray, pose: np.ndarray) -> None:
         """The frame the next one is aligned to: depth [H,W] metres (sanitised) at pose [4,4]."""
+        if self.smoothing > 0:
+            depth = smooth_depth(depth, self.smoothing)
         self.reference = PlaneTarget(depth, pose, self.camera, self.compiled)
 
     def consistent(self, depth: np.ndarray, pose: np.ndarray) -> bool:

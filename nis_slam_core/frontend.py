@@ -34,7 +34,7 @@ import numpy as np
 from .config import SlamConfig
 from .deferred_keyframes import DeferredKeyframe, DeferredKeyframes
 from .frame_odometry import FrameOdometry
-from .geometry import Intrinsics, so3_exp, so3_log
+from .geometry import Intrinsics, backproject_pixels, so3_exp, so3_log, view_coverage
 from .frames import FrameError, sanitize_depth
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
@@ -204,6 +204,7 @@ class TrackingFrontEnd:
     (restarted mid-run: its predecessor's last pose), instead of the map's newest keyframe."""
 
     odometry_reference_motion = 0.05  # metres; see _new_odometry_reference
+    coverage_columns = 40  # grid columns of the map coverage test (_map_covers)
     max_velocity_gap = 30.0  # frame gaps beyond this: the velocity prior is not extrapolated
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
@@ -226,8 +227,8 @@ class TrackingFrontEnd:
         self.tracker = Tracker(cfg, self.camera, self.n_classes)
         self.tracker.map_version = self.map_floor
         lc = cfg.live
-        self.odometry = FrameOdometry(self.camera, lc.odometry_points, lc.odometry_iterations,
-                                      seed=cfg.seed) if self.live else None
+        self.odometry = FrameOdometry(self.camera, lc.odometry_points, lc.odometry_iterations, seed=cfg.seed,
+                                      smoothing=lc.odometry_smoothing) if self.live else None
         self.policy = KeyframePolicy(cfg)
         self.path = KeyframeTrajectory()
         self.stamps: dict[int, int] = {}  # frame index -> stamp (ns)
@@ -440,7 +441,7 @@ class TrackingFrontEnd:
         if not self.have_map:
             return self._odometry(depth, index)
         if self.live and (self.map_failed_version == self.tracker.map_version
-                          or not self._near_map(self.tracker.initial_guess())):
+                          or not self._map_covers(self.tracker.initial_guess(), depth)):
             pose, state, residual = self._odometry(depth, index)
             if state is not TrackingState.LOST:
                 return pose, state, residual  # else the map may still find it
@@ -485,18 +486,24 @@ class TrackingFrontEnd:
         rel = np.linalg.inv(a) @ b
         return bool(np.linalg.norm(rel[:3, 3]) > limit or rotation_angle(rel[:3, :3]) > 0.5 * limit)
 
-    def _near_map(self, pose: np.ndarray) -> bool:
-        """Whether a camera at ``pose`` [4,4] sees what the map holds: within
-        ``live.map_reach`` metres of a keyframe the map holds, looking within 45 degrees of
-        its direction. Tracking against a map far from every keyframe fits the few points
-        inside it and slides."""
-        reach = self.cfg.live.map_reach
+    def _map_covers(self, pose: np.ndarray, depth: np.ndarray) -> bool:
+        """Whether the map has seen what a camera at ``pose`` [4,4] sees: at least
+        ``live.map_coverage`` of a grid of about ``coverage_columns`` x 3/4 of that of the
+        frame's depth [H,W] points lie in the view of keyframes the map holds
+        (:func:`~nis_slam_core.geometry.view_coverage`). A map tracks a frame that reaches
+        beyond it by the points it has learned and whatever its SDF says elsewhere, and
+        slides; the frame-to-frame odometry has no such blind part."""
+        need = self.cfg.live.map_coverage
+        if need <= 0:
+            return True
+        r = self.cfg.render
+        step = max(1, self.camera.width // self.coverage_columns)
+        d = sanitize_depth(depth[step // 2::step, step // 2::step], r.far)
+        vv, uu = np.nonzero(d > 0)
+        pts = backproject_pixels(self.camera, uu * step + step // 2, vv * step + step // 2, d[vv, uu])
         mapped = [self.known_keyframes[k] for k in self.known_keyframes if k not in self.unmapped]
-        for kf in mapped or self.path.keyframes.values():
-            if (np.linalg.norm(kf[:3, 3] - pose[:3, 3]) <= reach
-                    and float(kf[:3, 2] @ pose[:3, 2]) >= math.cos(math.radians(45.0))):
-                return True
-        return reach <= 0
+        world = pts @ pose[:3, :3].T + pose[:3, 3]
+        return view_coverage(world, mapped, self.camera, r.near, r.far) >= need
 
     def _scale_velocity(self, stamp_ns: int) -> None:
         """Scale the tracker's constant-velocity prior to the time since the last tracked frame

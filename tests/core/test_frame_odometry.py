@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from nis_slam_core.frame_odometry import FrameOdometry
+from nis_slam_core.frame_odometry import FrameOdometry, smooth_depth
 
 from .corner_scene import CAM, look, render
 
@@ -55,3 +55,39 @@ def test_the_compiled_alignment_is_the_reference():
         assert res.ok
     np.testing.assert_allclose(poses[1], poses[0], atol=1e-9)
     assert _error(poses[0], p0)[0] > 0.02  # it moved
+
+
+def test_smoothing_keeps_planes_and_edges_and_removes_noise():
+    depth = render(look(0.0, 0.0, 0.0, 0.05, 0.03))[1]
+    depth[20:30, 30:40] = 1.0  # a box in front of the walls: a step of about a metre
+    depth[0, 0] = 0.0  # an invalid pixel
+    smooth = smooth_depth(depth, 0.005)
+    assert smooth[0, 0] == 0.0 and np.all(smooth[depth > 0] > 0)
+    diff = np.abs(smooth - depth)[2:-2, 2:-2]
+    assert np.percentile(diff, 95) < 5e-4  # planes (affine in 1/depth) stay; the creases round
+    assert np.abs(smooth[20:30, 30:40] - 1.0).max() < 1e-6  # the box's edges stay sharp
+    noisy = depth + np.random.default_rng(0).normal(0.0, 0.004, depth.shape) * (depth > 0)
+    err_raw = np.abs(noisy - depth)[2:-2, 2:-2].mean()
+    err_smooth = np.abs(smooth_depth(noisy, 0.005) - depth)[2:-2, 2:-2].mean()
+    assert err_smooth < 0.6 * err_raw
+
+
+def test_smoothing_the_reference_drifts_less_on_noisy_depth():
+    """24 frames chained frame to frame with Kinect-like noise (1 mm x depth^2): normals from
+    the raw reference tilt by degrees and each step takes some of that along; over four
+    seeded noise draws the smoothed reference ends closer to the camera."""
+    poses = [look(0.004 * i, -0.002 * i, 0.003 * i, 0.05 + 0.002 * i, 0.03) for i in range(25)]
+    clean = [render(p)[1] for p in poses]
+    ends = {0.0: [], 0.005: []}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        depths = [d + rng.normal(0.0, 0.001, d.shape) * d ** 2 for d in clean]
+        for smoothing, errors in ends.items():
+            odo = FrameOdometry(CAM, points=1500, iterations=10, seed=0, smoothing=smoothing)
+            est = poses[0]
+            odo.set_reference(depths[0], est)
+            for d in depths[1:]:
+                est = odo.align(d, est).pose
+                odo.set_reference(d, est)
+            errors.append(np.linalg.norm(est[:3, 3] - poses[-1][:3, 3]))
+    assert np.mean(ends[0.005]) < 0.8 * np.mean(ends[0.0])

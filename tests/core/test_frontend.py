@@ -191,6 +191,32 @@ def test_live_tracks_frame_to_frame_before_the_first_map_and_never_waits():
     assert abs(poses[-1][0, 3] - 0.03) < 3e-3  # frame-to-frame odometry followed the camera
 
 
+@pytest.mark.parametrize("coverage", [0.9, 1.0])
+def test_live_tracks_against_the_map_only_where_its_keyframes_saw_the_view(coverage):
+    """A camera moving sideways from the map's one keyframe: its view leaves the keyframe's
+    at one side of the image. Needing 90 % of the view seen, the map tracks every frame;
+    needing all of it, the frames after the first (predicted to stay where the keyframe was)
+    go frame to frame, and still follow the camera."""
+    c = config_from_dict({**TINY, "schedule": "live", "mapping": {**TINY["mapping"], "rays": 256,
+                                                                   "first_frame_iterations": 40},
+                          "live": {"map_coverage": coverage, "keyframe_translation": 1.0,
+                                   "keyframe_interval": 100.0}})
+    start = look(0.0, 0.0, 0.0, 0.05, 0.03)
+    front = TrackingFrontEnd(c, CAM, 2, start_pose=start)
+    assert front.process(*render(start), 0, 0.0).keyframe
+    mapper = snapshot_with(c, 0, start)
+    front.apply_map(mapper.snapshot())
+    front.apply_keyframe_poses(mapper.version, {0: start})
+    states, x = [], []
+    for i in range(1, 5):
+        out = front.process(*render(look(0.01 * i, 0.0, 0.0, 0.05, 0.03)), i, 0.1 * i)
+        states.append(out.state)
+        x.append(out.pose[0, 3])
+    later = TrackingState.TRACKING if coverage < 1 else TrackingState.ODOMETRY
+    assert states == [TrackingState.TRACKING] + [later] * 3
+    assert abs(x[-1] - x[0] - 0.03) < 5e-3  # the 3 cm from the first of them to the last
+
+
 @pytest.mark.parametrize("schedule", ["exact", "live"])
 def test_a_front_end_started_mid_run_joins_the_running_map(schedule):
     """A restarted tracking node: its first frame is not a new map at start_pose but a frame

@@ -37,7 +37,9 @@ def test_every_frame_is_tracked_or_skipped_and_the_map_is_finished():
 
 
 def test_frames_faster_than_tracking_are_skipped_not_queued():
-    slam = LiveSlam(config_from_dict(CFG), CAM, 2, initial_pose=look(0.0, 0.0, 0.0, 0.05, 0.03))
+    cfg = config_from_dict(CFG)
+    cfg.live.max_frame_age = 0.0  # the newest frame only: odometry on these small frames takes ~1 ms
+    slam = LiveSlam(cfg, CAM, 2, initial_pose=look(0.0, 0.0, 0.0, 0.05, 0.03))
     replay(slam, iter(list(frames(40, 30.0))), rate=200.0)  # 6 kHz: tracking cannot keep up
     slam.finish()
     assert slam.stats.skipped > 0 and slam.stats.offered == 40
