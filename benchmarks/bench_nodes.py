@@ -45,7 +45,6 @@ import argparse
 import importlib.util
 import json
 import os
-import platform
 import signal
 import struct
 import subprocess
@@ -67,7 +66,7 @@ from nis_slam_core.eval.ate import Trajectory, evaluate_ate  # noqa: E402
 from nis_slam_ros import dds  # noqa: E402
 from nis_slam_ros.bag import bag_info  # noqa: E402
 from nis_slam_ros.node_config import config_from_params_file, qos_profile  # noqa: E402
-from results_file import record_result, small_image  # noqa: E402
+from results_file import machine as results_machine, record_result, small_image  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location("demo", ROOT / "scripts" / "demo.py")
 demo = importlib.util.module_from_spec(_spec)
@@ -355,10 +354,9 @@ def code_version() -> dict:
 
 
 def machine(load_start: tuple[float, ...]) -> dict:
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor())
-    return {"cores": os.cpu_count(), "cpu": model, "load_avg_start": [round(v, 2) for v in load_start],
-            "load_avg_end": [round(v, 2) for v in os.getloadavg()]}
+    m = results_machine()
+    return {"cores": m["cores"], "cpu": m["cpu"], "cpu_id": m["cpu_id"],
+            "load_avg_start": [round(v, 2) for v in load_start], "load_avg_end": m["load_average"]}
 
 
 def mesh_figures(metrics: dict) -> dict | None:

@@ -96,15 +96,25 @@ def code_version() -> tuple[str | None, bool]:
 
 
 def machine() -> dict[str, object]:
-    """Cores usable by this process, CPU model, memory (GiB) and the 1/5/15-min load averages."""
-    cpu = "unknown"
+    """Cores usable by this process, CPU model, its family / model numbers and widest vector
+    instructions (``cpu_id``: virtual machines of one model name differ, several times in
+    speed), memory (GiB) and the 1/5/15-min load averages."""
+    cpu, info = "unknown", {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = " ".join(line.split(":", 1)[1].split())
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model", "flags") and key not in info:
+                info[key] = " ".join(value.split())
+            if key == "flags":
                 break
     except OSError:
         pass
+    cpu = info.get("model name", cpu)
+    flags = set(info.get("flags", "").split())
+    isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd") if f in flags), "")
+    cpu_id = ", ".join(part for part in (f"family {info['cpu family']} model {info['model']}"
+                                         if "cpu family" in info and "model" in info else "", isa) if part)
     memory = None
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
@@ -114,7 +124,7 @@ def machine() -> dict[str, object]:
     except OSError:
         pass
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cores": cores, "cpu": cpu, "memory_gib": memory,
+    return {"cores": cores, "cpu": cpu, "cpu_id": cpu_id, "memory_gib": memory,
             "load_average": [round(v, 2) for v in os.getloadavg()]}
 
 

@@ -44,10 +44,12 @@ class Machine:
     cores: int | None
     cpu: str
     memory_gib: float | None
+    cpu_id: str = ""  # family / model / vector instructions; records before it was kept lack it
 
     def describe(self) -> str:
         memory = f", {self.memory_gib:g} GiB" if self.memory_gib else ""
-        return f"{self.cores} cores, {self.cpu}{memory}"
+        cpu_id = f" ({self.cpu_id})" if self.cpu_id else ""
+        return f"{self.cores} cores, {self.cpu}{cpu_id}{memory}"
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,8 @@ def parse_record(line: str, where: str, order: int) -> Record:
         return Record(bench=str(d["bench"]), config=str(d["config"]), label=str(d["label"]),
                       lab_reasons=tuple(d.get("lab_reasons", ())), commit=d.get("commit"),
                       uncommitted_changes=bool(d.get("uncommitted_changes")), date=str(d["date"]),
-                      machine=Machine(m.get("cores"), str(m.get("cpu", "unknown")), m.get("memory_gib")),
+                      machine=Machine(m.get("cores"), str(m.get("cpu", "unknown")), m.get("memory_gib"),
+                                      str(m.get("cpu_id", ""))),
                       load_average=tuple(m.get("load_average", ())), figures=dict(d["figures"]), order=order)
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
         raise ResultsError(f"{where}: not a results record ({exc.__class__.__name__}: {exc})") from None
