@@ -319,9 +319,11 @@ def live_headline(f: dict) -> str:
     parts = []
     for name, r in (f.get("sequences") or {}).items():
         n = r.get("nodes") or {}
+        missed = [k for k, ok in (r.get("checks") or {}).items() if not ok]
         parts.append(f"{name}: {pct(n.get('pose_fraction'))} % of frames posed, latency p50/p95 "
                      f"{fmt(n.get('latency_p50_ms'), 0)}/{fmt(n.get('latency_p95_ms'), 0)} ms, ATE as published "
-                     f"{fmt(n.get('ate_published_cm'))} cm (exact {fmt((r.get('exact') or {}).get('ate_saved_cm'))})")
+                     f"{fmt(n.get('ate_published_cm'))} cm (exact {fmt((r.get('exact') or {}).get('ate_saved_cm'))})"
+                     + (f", missed: {', '.join(missed)}" if missed else ""))
     return "; ".join(parts)
 
 
@@ -343,9 +345,11 @@ def live_detail(f: dict) -> tuple[list[str], list[list[str]]]:
                      f"{fmt(n.get('latency_p50_ms'), 0)} / {fmt(n.get('latency_p95_ms'), 0)}",
                      fmt(n.get("ate_published_cm"), 3), fmt(n.get("ate_saved_cm"), 3), fmt(e.get("ate_saved_cm"), 3),
                      fmt(n.get("final_map_s"), 1), mesh, cpu, rss, missed])
-    cli = next((r.get("cli_live") for r in (f.get("sequences") or {}).values() if r.get("cli_live")), None)
-    if cli:
-        rows.append(["synthetic, nis-slam run --live (one process)", "", pct(cli.get("pose_fraction")),
+    for name, r in (f.get("sequences") or {}).items():
+        cli = r.get("cli_live")
+        if not cli:
+            continue
+        rows.append([f"{name}, nis-slam run --live (one process)", "", pct(cli.get("pose_fraction")),
                      f"{fmt(cli.get('latency_p50_ms'), 0)} / {fmt(cli.get('latency_p95_ms'), 0)}",
                      fmt(cli.get("ate_published_cm"), 3), fmt(cli.get("ate_saved_cm"), 3), "", fmt(cli.get("final_map_s"), 1),
                      f"{fmt((cli.get('mesh') or {}).get('accuracy_cm'))} / {fmt((cli.get('mesh') or {}).get('completion_cm'))}",
