@@ -1,6 +1,6 @@
 """Live operation: the node system keeping pace with a 30 Hz camera (issue #14).
 
-    .venv/bin/python benchmarks/bench_live.py [--sequences synthetic,fr2desk,7scenes] [--frames 300]
+    .venv/bin/python benchmarks/bench_live.py [--sequences synthetic,synthetic_noisy,fr2desk,7scenes] [--frames 300]
                                               [--seed 11] [--rate 1.0] [--params launch_scripts/params.yaml]
                                               [--out out/bench_live] [--reference SEQS] [--no-cli]
                                               [--set SECTION.KEY=VALUE ...]
@@ -22,7 +22,8 @@ same core config, its ATE and, for synthetic scenes, both meshes' Accuracy / Com
 scene. The synthetic scene's seed 11 is held out (the live defaults were tuned on seed 7).
 
 ``ok`` per sequence: pose fraction >= 0.95, latency p50 <= 50 ms and p95 <= 100 ms, no queue
-growing, live ATE <= 1.0 cm (synthetic) or <= 1.5 x the exact ATE (real sequences), mesh
+growing, live ATE <= 1.0 cm (synthetic) or <= 1.5 x the exact ATE (real sequences and the
+synthetic room with Kinect-like depth noise, ``synthetic_noisy``), mesh
 Accuracy and Completion within 20 % of exact. Prints a table, one JSON line per sequence as it
 finishes, and all of them last as one JSON line.
 """
@@ -64,6 +65,7 @@ bench_nodes = _load("bench_nodes", ROOT / "benchmarks" / "bench_nodes.py")
 demo = _load("demo", ROOT / "scripts" / "demo.py")
 
 SHARED = (ROOT / ".." / "shared" / "data").resolve()
+SYNTHETIC = ("synthetic", "synthetic_noisy")
 REAL = {"fr2desk": SHARED / "tum_fr2_desk_first50" / "rgbd_dataset_freiburg2_desk",
         "7scenes": SHARED / "7scenes_redkitchen_150-199_png"}
 TARGETS = {"pose_fraction": 0.95, "latency_p50_ms": 50.0, "latency_p95_ms": 100.0, "synthetic_ate_cm": 1.0,
@@ -106,17 +108,19 @@ class StatusProbe(bench_nodes.Probe):
 
 
 def prepare(name: str, args, work: Path) -> tuple[Path, bool]:
-    """(dataset folder, synthetic?) of a sequence; synthetic scenes are rendered once."""
-    if name == "synthetic":
-        folder = work / f"synthetic_s{args.seed}_{args.frames}"
+    """(dataset folder, synthetic?) of a sequence; synthetic scenes are rendered once
+    ("synthetic_noisy": the same room and path with Kinect-like depth noise)."""
+    if name in SYNTHETIC:
+        noisy = name == "synthetic_noisy"
+        folder = work / f"{name}_s{args.seed}_{args.frames}"
         stamp = folder / "bench_scene.json"
-        wanted = {"frames": args.frames, "seed": args.seed, "size": [640, 480]}
+        wanted = {"frames": args.frames, "seed": args.seed, "size": [640, 480], "depth_noise": noisy}
         if not (stamp.is_file() and json.loads(stamp.read_text()) == wanted):
             from nis_slam_core.synthetic import generate_scene
 
-            print(f"[bench] rendering the synthetic scene ({args.frames} frames, seed {args.seed})", flush=True)
+            print(f"[bench] rendering the {name} scene ({args.frames} frames, seed {args.seed})", flush=True)
             generate_scene(folder, seed=args.seed, n_frames=args.frames, width=640, height=480, overwrite=True,
-                           progress=True)
+                           progress=True, depth_noise=noisy)
             stamp.write_text(json.dumps(wanted))
         return folder, True
     folder = REAL[name]
@@ -261,9 +265,9 @@ def verdict(name: str, synthetic: bool, live: dict, exact: dict | None) -> dict:
               "latency_p95": live["latency_p95_ms"] is not None and live["latency_p95_ms"] <= t["latency_p95_ms"],
               "queues_bounded": all(q["growth"] <= 1.0 for q in live.get("queues", {}).values())}
     ate = live["ate_published_cm"]
-    if synthetic:
+    if name == "synthetic":
         checks["ate"] = ate is not None and ate <= t["synthetic_ate_cm"]
-    elif exact is not None and exact.get("ate_saved_cm"):
+    elif exact is not None and exact.get("ate_saved_cm"):  # real sensors and the noisy synthetic room
         checks["ate"] = ate is not None and ate <= t["real_ate_ratio"] * exact["ate_saved_cm"]
     if exact is not None and exact.get("mesh") and live.get("mesh"):
         checks["mesh"] = all(live["mesh"][k] <= t["mesh_ratio"] * exact["mesh"][k]
@@ -273,14 +277,14 @@ def verdict(name: str, synthetic: bool, live: dict, exact: dict | None) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sequences", default="synthetic,fr2desk,7scenes")
+    ap.add_argument("--sequences", default="synthetic,synthetic_noisy,fr2desk,7scenes")
     ap.add_argument("--frames", type=int, default=300, help="synthetic scene length")
     ap.add_argument("--seed", type=int, default=11, help="synthetic scene seed (11 is held out)")
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--params", type=Path, default=ROOT / "launch_scripts" / "params.yaml")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
-    ap.add_argument("--reference", default="synthetic,fr2desk,7scenes",
+    ap.add_argument("--reference", default="synthetic,synthetic_noisy,fr2desk,7scenes",
                     help="sequences that also get the exact-schedule nis-slam run ('' = none)")
     ap.add_argument("--no-cli", action="store_true", help="skip nis-slam run --live on the synthetic scene")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
