@@ -89,13 +89,15 @@ class StatusProbe(bench_nodes.Probe):
         except ValueError:
             return
         with self.lock:
-            self.statuses.append((time.monotonic(), body))
+            self.statuses.append((time.time_ns(), body))  # the clock of the images' arrival times
 
-    def queue_growth(self) -> dict[str, dict]:
+    def queue_growth(self, window: tuple[int, int] | None) -> dict[str, dict]:
         """Per node: the largest queue seen and mean(last quarter) - mean(first quarter) of the
-        statuses sent while frames were streaming (after the first pose)."""
+        statuses that arrived while frames were streaming: ``window`` (ns, first image to last
+        pose; None: none). After the input ends the deferred keyframes go to mapping at once:
+        a queue then says nothing about keeping pace."""
         with self.lock:
-            rows = list(self.statuses)
+            rows = [(t, b) for t, b in self.statuses if window is not None and window[0] <= t <= window[1]]
         out = {}
         for name in bench_nodes.NODES:
             q = [(t, b.get("queued", 0) + b.get("pending_keyframes", 0)) for t, b in rows if b.get("node") == name]
@@ -208,7 +210,7 @@ def run_nodes(args, bag: Path, params: Path, run: Path, seq) -> dict:
         "frames_sent": len(seq), "frames_in": f["frames_in"], "poses_out": f["poses_out"],
         "pose_fraction": round(len({s for s, _, _ in probe.poses}) / max(len(seq), 1), 3),
         "latency_p50_ms": f["latency_ms_median"], "latency_p95_ms": f["latency_ms_p95"],
-        "first_pose_s": f["first_pose_s"], "queues": probe.queue_growth(),
+        "first_pose_s": f["first_pose_s"], "queues": probe.queue_growth(got["window"]),
         "ate_published_cm": ate_cm(got["trajectory"], seq), "ate_saved_cm": ate_cm(saved, seq),
         "tracking_states": {k[6:]: v for k, v in trk.get("events", {}).items() if k.startswith("state_")},
         "keyframes": summary.get("mapping_node", {}).get("keyframes"),
