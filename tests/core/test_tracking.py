@@ -344,18 +344,23 @@ def test_a_remembered_first_frame_is_the_photometric_reference(room_map):
         tracker.remember_reference(first.color[:-1], first.depth[:-1], WALL)
 
 
+def track_from(room_map, first, start: np.ndarray, frame, **tracking):
+    """The result of tracking ``frame`` with ``wall_tracker``'s settings plus ``tracking``,
+    from ``first`` remembered as the reference frame at ``start`` [4,4]."""
+    tracker = wall_tracker(room_map, **tracking)
+    tracker.remember_reference(first.color, first.depth, start)
+    tracker.set_pose(start)
+    return tracker.track(frame.color, frame.depth)
+
+
 def test_the_photometric_term_is_used_only_where_the_depth_is_anisotropic(room_map):
     """In the room with its boxes the depth pins every direction (this small map's spread at
     START: 0.10): the photometric term stays out (the pose is the depth-only one, bit for bit)
     unless degenerate_spread admits every frame."""
-    frame = textured_frame(2, TARGET)
-    first = textured_frame(1, START)
+    first, frame = textured_frame(1, START), textured_frame(2, TARGET)
     poses = {}
     for weight, spread in ((0.0, 0.05), (0.05, 0.05), (0.05, 1.0)):
-        tracker = wall_tracker(room_map, photometric_weight=weight, degenerate_spread=spread)
-        tracker.remember_reference(first.color, first.depth, START)
-        tracker.set_pose(START)
-        res = tracker.track(frame.color, frame.depth)
+        res = track_from(room_map, first, START, frame, photometric_weight=weight, degenerate_spread=spread)
         assert res.ok and not res.degenerate
         poses[weight, spread] = res.pose
     assert np.array_equal(poses[0.0, 0.05], poses[0.05, 0.05])
@@ -370,10 +375,7 @@ def test_the_photometric_term_stays_out_where_the_depth_leaves_nothing_weak(room
     first, frame = textured_frame(1, WALL), textured_frame(2, slid)
     poses = {}
     for weight, information in ((0.0, 0.0), (0.05, 0.0), (0.05, 0.015)):
-        tracker = wall_tracker(room_map, photometric_weight=weight, degenerate_information=information)
-        tracker.remember_reference(first.color, first.depth, WALL)
-        tracker.set_pose(WALL)
-        res = tracker.track(frame.color, frame.depth)
+        res = track_from(room_map, first, WALL, frame, photometric_weight=weight, degenerate_information=information)
         assert res.ok and res.geometry_degenerate == (information > 0)
         poses[weight, information] = res.pose
     assert np.array_equal(poses[0.0, 0.0], poses[0.05, 0.0])
