@@ -205,6 +205,7 @@ class TrackingFrontEnd:
 
     odometry_reference_motion = 0.05  # metres; see _new_odometry_reference
     coverage_columns = 40  # grid columns of the map coverage test (_map_covers)
+    coverage_keyframes = 32  # the mapped keyframes nearest the camera that test looks through
     max_velocity_gap = 30.0  # frame gaps beyond this: the velocity prior is not extrapolated
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int, start_pose: np.ndarray | None = None,
@@ -488,11 +489,11 @@ class TrackingFrontEnd:
 
     def _map_covers(self, pose: np.ndarray, depth: np.ndarray) -> bool:
         """Whether the map has seen what a camera at ``pose`` [4,4] sees: at least
-        ``live.map_coverage`` of a grid of about ``coverage_columns`` x 3/4 of that of the
-        frame's depth [H,W] points lie in the view of keyframes the map holds
-        (:func:`~nis_slam_core.geometry.view_coverage`). A map tracks a frame that reaches
-        beyond it by the points it has learned and whatever its SDF says elsewhere, and
-        slides; the frame-to-frame odometry has no such blind part."""
+        ``live.map_coverage`` of the frame's depth [H,W] points on a grid ``coverage_columns``
+        across lie in the view of one of the ``coverage_keyframes`` keyframes the map holds
+        nearest the camera (:func:`~nis_slam_core.geometry.view_coverage`). A map tracks a
+        frame that reaches beyond it by the points it has learned and whatever its SDF says
+        elsewhere, and slides; the frame-to-frame odometry has no such blind part."""
         need = self.cfg.live.map_coverage
         if need <= 0:
             return True
@@ -502,6 +503,9 @@ class TrackingFrontEnd:
         vv, uu = np.nonzero(d > 0)
         pts = backproject_pixels(self.camera, uu * step + step // 2, vv * step + step // 2, d[vv, uu])
         mapped = [self.known_keyframes[k] for k in self.known_keyframes if k not in self.unmapped]
+        if len(mapped) > self.coverage_keyframes:  # a long run's map: the test's cost stays bounded
+            dist = [float(np.linalg.norm(kf[:3, 3] - pose[:3, 3])) for kf in mapped]
+            mapped = [mapped[i] for i in np.argsort(dist)[:self.coverage_keyframes]]
         world = pts @ pose[:3, :3].T + pose[:3, 3]
         return view_coverage(world, mapped, self.camera, r.near, r.far) >= need
 
