@@ -264,8 +264,9 @@ def verdict(name: str, synthetic: bool, live: dict, exact: dict | None) -> dict:
     t = TARGETS
     checks = {"pose_fraction": live["pose_fraction"] >= t["pose_fraction"],
               "latency_p50": live["latency_p50_ms"] is not None and live["latency_p50_ms"] <= t["latency_p50_ms"],
-              "latency_p95": live["latency_p95_ms"] is not None and live["latency_p95_ms"] <= t["latency_p95_ms"],
-              "queues_bounded": all(q["growth"] <= 1.0 for q in live.get("queues", {}).values())}
+              "latency_p95": live["latency_p95_ms"] is not None and live["latency_p95_ms"] <= t["latency_p95_ms"]}
+    if live.get("queues"):  # a short recording streams for fewer status periods than a growth needs
+        checks["queues_bounded"] = all(q["growth"] <= 1.0 for q in live["queues"].values())
     ate = live["ate_published_cm"]
     if name == "synthetic":
         checks["ate"] = ate is not None and ate <= t["synthetic_ate_cm"]
