@@ -259,8 +259,8 @@ def run_cli(args, folder: Path, config: Path, out: Path, live: bool, seq) -> dic
     return res
 
 
-def verdict(name: str, synthetic: bool, live: dict, exact: dict | None) -> dict:
-    """Each target met or not (None: not measured)."""
+def verdict(name: str, live: dict, exact: dict | None) -> dict:
+    """Each target met or not (absent: not measured)."""
     t = TARGETS
     checks = {"pose_fraction": live["pose_fraction"] >= t["pose_fraction"],
               "latency_p50": live["latency_p50_ms"] is not None and live["latency_p50_ms"] <= t["latency_p50_ms"],
@@ -318,7 +318,7 @@ def main() -> int:
             slam.schedule = "live"
             save_config(slam, out / "live_config.yaml")
             live_cli = run_cli(args, folder, out / "live_config.yaml", out / "cli_live", True, seq)
-        checks = verdict(name, synthetic, live, exact)
+        checks = verdict(name, live, exact)
         results[name] = {"frames": len(seq), "nodes": live, "exact": exact, "cli_live": live_cli, "checks": checks,
                          "ok": bool(live["launcher_exit"] == 0 and all(checks.values()))}
         print(json.dumps({"sequence": name} | results[name]), flush=True)
