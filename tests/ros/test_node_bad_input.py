@@ -103,8 +103,11 @@ def test_bad_input_is_counted_and_the_nodes_keep_answering(tmp_path, scene):
     assert bad.get("size_mismatch", 0) >= 2 and bad.get("bad_camera_info", 0) >= 1, bad
     assert bad.get("sync_duplicate_stamp", 0) >= 2 and bad.get("sync_out_of_order", 0) >= 2, bad
     assert phases["bad_frames"]["segmentation_node"].get("bad_image", 0) >= 2
-    # 4. the burst overflows the bounded queues of both image consumers
-    assert phases["burst"]["tracking_node"].get("queue_overflow", 0) >= 1
+    # 4. the burst overflows the bounded queues of both image consumers (tracking's counts the
+    # drops by why its queue was full: tracking itself, or the exact schedule waiting for the map
+    # of its last keyframe; which one holds a burst depends on the machine's speed)
+    burst = phases["burst"]["tracking_node"]
+    assert burst.get("queue_overflow", 0) + burst.get("waiting_for_map", 0) >= 1, burst
     assert phases["burst"]["segmentation_node"].get("queue_overflow", 0) >= 1
     assert phases["burst"]["poses"] >= 1
     # 5. malformed maps, poses and keyframes
