@@ -417,7 +417,11 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
         killed_at = time.time()
         wait_for("first half tracked", lambda: len(poses_by_stamp(read_events(events))) >= N_FRAMES // 2, 60, kids)
         poses_at_kill = len(poses_by_stamp(read_events(events)))
-        kids.start("player2", player_cmd(bag_dir, 1.0, "--start-offset", str(half)))
+        # the third quarter while the mapper is down, the last once it resumed (its keyframes
+        # reach the new mapper whatever the machine's speed)
+        three_quarters = (stamps[3 * N_FRAMES // 4] - stamps[0]) / 1e9 - 0.005
+        kids.start("player2", player_cmd(bag_dir, 1.0, "--start-offset", str(half),
+                                         "--duration", str(three_quarters - half)))
         wait_for("poses while the mapper is down",
                  lambda: len(poses_by_stamp(read_events(events))) >= poses_at_kill + 2, 60, kids)
         restarted_at = time.time()
@@ -427,6 +431,7 @@ def test_mapping_node_killed_and_resumed(tmp_path, scene_bag):
             return s if s.get("resumed_from") is not None else None
 
         resumed = wait_for("resumed mapper", resumed_status, 60, kids)
+        kids.start("player3", player_cmd(bag_dir, 1.0, "--start-offset", str(three_quarters)))
         wait_for("every frame tracked", lambda: len(poses_by_stamp(read_events(events))) == N_FRAMES, 120, kids)
         def mapped_more():
             s = latest_status(read_events(events), "mapping_node")
