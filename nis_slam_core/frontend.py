@@ -34,8 +34,9 @@ import numpy as np
 from .config import SlamConfig
 from .deferred_keyframes import DeferredKeyframe, DeferredKeyframes
 from .frame_odometry import FrameOdometry
-from .geometry import Intrinsics, backproject_pixels, so3_exp, so3_log, view_coverage
+from .geometry import Intrinsics, backproject_pixels, so3_exp, so3_log
 from .frames import FrameError, sanitize_depth
+from .mesh import visible_mask
 from .model import MapSnapshot
 from .semantics2d import Semantics2D
 from .tracking import Tracker, TrackResult
@@ -491,7 +492,7 @@ class TrackingFrontEnd:
         """Whether the map has seen what a camera at ``pose`` [4,4] sees: at least
         ``live.map_coverage`` of the frame's depth [H,W] points on a grid ``coverage_columns``
         across lie in the view of one of the ``coverage_keyframes`` keyframes the map holds
-        nearest the camera (:func:`~nis_slam_core.geometry.view_coverage`). A map tracks a
+        nearest the camera (:func:`~nis_slam_core.mesh.visible_mask`). A map tracks a
         frame that reaches beyond it by the points it has learned and whatever its SDF says
         elsewhere, and slides; the frame-to-frame odometry has no such blind part."""
         need = self.cfg.live.map_coverage
@@ -506,8 +507,11 @@ class TrackingFrontEnd:
         if len(mapped) > self.coverage_keyframes:  # a long run's map: the test's cost stays bounded
             dist = [float(np.linalg.norm(kf[:3, 3] - pose[:3, 3])) for kf in mapped]
             mapped = [mapped[i] for i in np.argsort(dist)[:self.coverage_keyframes]]
-        world = pts @ pose[:3, :3].T + pose[:3, 3]
-        return view_coverage(world, mapped, self.camera, r.near, r.far) >= need
+        if not len(pts) or not mapped:
+            return False
+        seen = visible_mask(pts @ pose[:3, :3].T + pose[:3, 3], np.stack(mapped), self.camera,
+                            min_depth=r.near, max_depth=r.far)
+        return float(seen.mean()) >= need
 
     def _scale_velocity(self, stamp_ns: int) -> None:
         """Scale the tracker's constant-velocity prior to the time since the last tracked frame

@@ -486,22 +486,3 @@ def project_points(points_cam: Array, intr: Intrinsics) -> tuple[Array, Array]:
         v = intr.fy * points_cam[..., 1] / z + intr.cy
     return np.stack([u, v], axis=-1), z
 
-
-def view_coverage(points_world: np.ndarray, poses: Sequence[np.ndarray], intr: Intrinsics, near: float,
-                  far: float) -> float:
-    """Fraction of world points [N,3] (metres) inside the view of at least one camera of
-    ``poses`` ([4,4] camera-to-world each, all with intrinsics ``intr``): in front of it
-    between ``near`` and ``far`` metres and projecting into its image. 0 for no points or no
-    cameras. A neural map has learned the space its keyframes saw; elsewhere its SDF is what
-    the initialisation and the hash grid's collisions make of it."""
-    pts = np.asarray(points_world, np.float64).reshape(-1, 3)
-    if not len(pts) or not len(poses):
-        return 0.0
-    seen = np.zeros(len(pts), bool)
-    for pose in poses:
-        cam = (pts - pose[:3, 3]) @ pose[:3, :3]  # world -> camera: R^T (p - t)
-        uv, z = project_points(cam, intr)
-        with np.errstate(invalid="ignore"):
-            seen |= ((z > near) & (z < far) & (uv[:, 0] >= 0) & (uv[:, 0] < intr.width)
-                     & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height))
-    return float(seen.mean())

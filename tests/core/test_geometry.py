@@ -171,16 +171,3 @@ def test_one_rotation_to_quaternion_is_the_batched_result():
     np.testing.assert_array_equal(np.stack([rotmat_to_quat(r) for r in rs]), batched)
     assert np.all(batched[:, 3] >= 0) and np.allclose(np.linalg.norm(batched, axis=1), 1.0)
 
-
-def test_view_coverage_counts_the_points_some_camera_sees():
-    cam = g.Intrinsics(100.0, 100.0, 49.5, 39.5, 100, 80)
-    ahead = np.eye(4)  # at the origin looking along +z
-    pts = np.array([[0.0, 0.0, 1.0],  # in front, in the image
-                    [0.0, 0.0, -1.0],  # behind
-                    [2.0, 0.0, 1.0],  # in front, outside the image (u = 250)
-                    [0.0, 0.0, 9.0]])  # beyond far
-    assert g.view_coverage(pts, [ahead], cam, 0.1, 5.0) == pytest.approx(0.25)
-    back = np.diag([-1.0, 1.0, -1.0, 1.0])  # turned about y: looking along -z
-    assert g.view_coverage(pts, [ahead, back], cam, 0.1, 5.0) == pytest.approx(0.5)
-    assert g.view_coverage(pts, [], cam, 0.1, 5.0) == 0.0
-    assert g.view_coverage(np.zeros((0, 3)), [ahead], cam, 0.1, 5.0) == 0.0

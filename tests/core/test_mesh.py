@@ -344,3 +344,20 @@ def test_default_palette_is_distinct_and_never_black():
     assert len({tuple(c) for c in pal}) == 64
     assert not np.any(np.all(pal == 0, axis=1))
     np.testing.assert_array_equal(pal[:2], [[128, 0, 0], [0, 128, 0]])
+
+
+def test_visible_mask_marks_the_points_some_camera_sees_between_near_and_far():
+    from nis_slam_core.geometry import Intrinsics
+
+    cam = Intrinsics(100.0, 100.0, 49.5, 39.5, 100, 80)
+    ahead = np.eye(4)  # at the origin looking along +z
+    pts = np.array([[0.0, 0.0, 1.0],  # in front, in the image
+                    [0.0, 0.0, -1.0],  # behind
+                    [2.0, 0.0, 1.0],  # in front, outside the image (u = 250)
+                    [0.0, 0.0, 9.0]])  # beyond far
+    assert visible_mask(pts, ahead[None], cam, min_depth=0.1, max_depth=5.0).mean() == pytest.approx(0.25)
+    back = np.diag([-1.0, 1.0, -1.0, 1.0])  # turned about y: looking along -z
+    both = np.stack([ahead, back])
+    assert visible_mask(pts, both, cam, min_depth=0.1, max_depth=5.0).mean() == pytest.approx(0.5)
+    assert not visible_mask(pts, np.zeros((0, 4, 4)), cam, min_depth=0.1, max_depth=5.0).any()
+    assert visible_mask(np.zeros((0, 3)), ahead[None], cam, min_depth=0.1, max_depth=5.0).shape == (0,)
