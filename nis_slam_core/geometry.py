@@ -485,4 +485,3 @@ def project_points(points_cam: Array, intr: Intrinsics) -> tuple[Array, Array]:
         u = intr.fx * points_cam[..., 0] / z + intr.cx
         v = intr.fy * points_cam[..., 1] / z + intr.cy
     return np.stack([u, v], axis=-1), z
-
