@@ -170,4 +170,3 @@ def test_one_rotation_to_quaternion_is_the_batched_result():
     batched = rotmat_to_quat(rs)
     np.testing.assert_array_equal(np.stack([rotmat_to_quat(r) for r in rs]), batched)
     assert np.all(batched[:, 3] >= 0) and np.allclose(np.linalg.norm(batched, axis=1), 1.0)
-
