@@ -503,14 +503,13 @@ class TrackingFrontEnd:
         d = sanitize_depth(depth[step // 2::step, step // 2::step], r.far)
         vv, uu = np.nonzero(d > 0)
         pts = backproject_pixels(self.camera, uu * step + step // 2, vv * step + step // 2, d[vv, uu])
-        mapped = [self.known_keyframes[k] for k in self.known_keyframes if k not in self.unmapped]
-        if len(mapped) > self.coverage_keyframes:  # a long run's map: the test's cost stays bounded
-            dist = [float(np.linalg.norm(kf[:3, 3] - pose[:3, 3])) for kf in mapped]
-            mapped = [mapped[i] for i in np.argsort(dist)[:self.coverage_keyframes]]
-        if not len(pts) or not mapped:
+        mapped = np.array([p for k, p in self.known_keyframes.items() if k not in self.unmapped]).reshape(-1, 4, 4)
+        if not len(pts) or not len(mapped):
             return False
-        seen = visible_mask(pts @ pose[:3, :3].T + pose[:3, 3], np.stack(mapped), self.camera,
-                            min_depth=r.near, max_depth=r.far)
+        # a long run's map: the nearest keyframes only, so the test's cost stays bounded
+        mapped = mapped[np.argsort(np.linalg.norm(mapped[:, :3, 3] - pose[:3, 3], axis=1))[:self.coverage_keyframes]]
+        seen = visible_mask(pts @ pose[:3, :3].T + pose[:3, 3], mapped, self.camera, min_depth=r.near,
+                            max_depth=r.far)
         return float(seen.mean()) >= need
 
     def _scale_velocity(self, stamp_ns: int) -> None:
