@@ -1,7 +1,8 @@
 // The geometry MLP over every sample point of a mapping iteration, forward and backward, as
-// OpenMP loops over row chunks with the hidden layer in 8-float vectors (GCC vector
-// extensions; an x86-64-v3 clone, AVX2 with fused multiply-adds, is picked at load time where
-// the CPU has it). The shapes are skinny (tens of thousands of rows, a hidden layer of 32):
+// OpenMP loops over row chunks with the hidden layer in float vectors (GCC vector extensions):
+// 16-float vectors compiled for x86-64-v4 (AVX-512) where the CPU has it and the padded hidden
+// width is a multiple of 16, else 8-float vectors with an x86-64-v3 clone (AVX2 with fused
+// multiply-adds) picked at load time where the CPU has it. The shapes are skinny (tens of thousands of rows, a hidden layer of 32):
 // the weights stay in L1 and every row is read once per pass, where BLAS would pack and
 // transpose the [N, ...] operands for each product. Sums run in another order than the torch
 // reference's products (and fuse multiply-adds): values agree to float rounding.
@@ -20,14 +21,30 @@
 namespace nis_enc {
 namespace {
 
-typedef float V8 __attribute__((vector_size(8 * sizeof(float))));
+// W-float vectors (W = 8 or 16).
+template <int W>
+struct Lanes;
+template <>
+struct Lanes<8> {
+  typedef float V __attribute__((vector_size(8 * sizeof(float))));
+};
+template <>
+struct Lanes<16> {
+  typedef float V __attribute__((vector_size(16 * sizeof(float))));
+};
+template <int W>
+using Vec = typename Lanes<W>::V;
 
-inline V8 load8(const float* p) {
-  V8 v;
-  std::memcpy(&v, p, sizeof(V8));
+template <int W>
+inline Vec<W> load(const float* p) {
+  Vec<W> v;
+  std::memcpy(&v, p, sizeof(Vec<W>));
   return v;
 }
-inline void store8(float* p, const V8& v) { std::memcpy(p, &v, sizeof(V8)); }
+template <int W>
+inline void store(float* p, const Vec<W>& v) {
+  std::memcpy(p, &v, sizeof(Vec<W>));
+}
 
 // Columns c0 .. c0+n of w [H][D] as [H][stride], zero beyond n.
 std::vector<float> weight_columns(const float* w, int64_t H, int64_t D, int64_t c0, int64_t n,
@@ -59,15 +76,18 @@ struct ForwardArgs {
   int64_t A, B;
 };
 
-// Points per block of the forward: independent accumulator chains for the pipelines.
-constexpr int kForwardBlock = 3;
+// Points per block of the forward: independent accumulator chains for the pipelines (16
+// vector registers with 8-float vectors, 32 with 16-float ones).
+template <int W>
+constexpr int kForwardBlock = W == 16 ? 4 : 3;
 
-template <int HV>
+template <int W, int HV>
 inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, int64_t n0,
                                                         int64_t n1) {
-  constexpr int64_t Hp = 8 * HV;
-  constexpr int PB = kForwardBlock;
-  const V8 zero = {};
+  typedef Vec<W> V;
+  constexpr int64_t Hp = W * HV;
+  constexpr int PB = kForwardBlock<W>;
+  const V zero = {};
   for (int64_t nb = n0; nb < n1; nb += PB) {
     const int np = (int)std::min<int64_t>(PB, n1 - nb);
     const float *xa[PB], *xb[PB];  // rows past np repeat the last one (computed, not stored)
@@ -76,52 +96,37 @@ inline __attribute__((always_inline)) void forward_rows(const ForwardArgs& a, in
       xa[p] = a.a + n * a.A;
       xb[p] = a.b + n * a.B;
     }
-    V8 acc[PB][HV];
+    V acc[PB][HV];
     for (int q = 0; q < HV; ++q) {
-      const V8 b = load8(a.b1 + 8 * q);
+      const V b = load<W>(a.b1 + W * q);
       for (int p = 0; p < PB; ++p) acc[p][q] = b;
     }
     const float* w = a.w1t;
     for (int64_t k = 0; k < a.A; ++k, w += Hp) {
       for (int q = 0; q < HV; ++q) {
-        const V8 wq = load8(w + 8 * q);
+        const V wq = load<W>(w + W * q);
         for (int p = 0; p < PB; ++p) acc[p][q] += wq * xa[p][k];
       }
     }
     for (int64_t k = 0; k < a.B; ++k, w += Hp) {
       for (int q = 0; q < HV; ++q) {
-        const V8 wq = load8(w + 8 * q);
+        const V wq = load<W>(w + W * q);
         for (int p = 0; p < PB; ++p) acc[p][q] += wq * xb[p][k];
       }
     }
     for (int p = 0; p < np; ++p) {
-      V8 dot = zero;
+      V dot = zero;
       float* h = a.hr + (nb + p) * Hp;
       for (int q = 0; q < HV; ++q) {
-        const V8 r = acc[p][q] > zero ? acc[p][q] : zero;
-        store8(h + 8 * q, r);
-        if (a.w2s != nullptr) dot += r * load8(a.w2s + 8 * q);
+        const V r = acc[p][q] > zero ? acc[p][q] : zero;
+        store<W>(h + W * q, r);
+        if (a.w2s != nullptr) dot += r * load<W>(a.w2s + W * q);
       }
       if (a.w2s == nullptr) continue;
       float s = 0.0f;
-      for (int i = 0; i < 8; ++i) s += dot[i];
+      for (int i = 0; i < W; ++i) s += dot[i];
       a.out[nb + p] = s + a.b2s;
     }
-  }
-}
-
-__attribute__((target_clones("arch=x86-64-v3", "default"))) void forward_range(const ForwardArgs& a,
-                                                                    int64_t n0, int64_t n1,
-                                                                    int hv) {
-  switch (hv) {
-    case 1: forward_rows<1>(a, n0, n1); break;
-    case 2: forward_rows<2>(a, n0, n1); break;
-    case 3: forward_rows<3>(a, n0, n1); break;
-    case 4: forward_rows<4>(a, n0, n1); break;
-    case 5: forward_rows<5>(a, n0, n1); break;
-    case 6: forward_rows<6>(a, n0, n1); break;
-    case 7: forward_rows<7>(a, n0, n1); break;
-    default: forward_rows<8>(a, n0, n1); break;
   }
 }
 
@@ -149,67 +154,74 @@ struct Partial {
 };
 
 // out[p][c] = sum_j gh[p][j] w[j][c] for the block's np points, c < stride (a multiple of 16).
+template <int W>
 inline __attribute__((always_inline)) void input_grads(const float (*gh)[kMaxMlpHidden], int np,
                                                        int64_t H, const float* w,
                                                        int64_t stride, float* out) {
-  const V8 zero = {};
+  typedef Vec<W> V;
+  constexpr int NV = 16 / W;  // vectors per 16 columns
+  const V zero = {};
   for (int64_t c = 0; c < stride; c += 16) {
-    V8 acc[kPointBlock][2];
-    for (int p = 0; p < kPointBlock; ++p) acc[p][0] = acc[p][1] = zero;
+    constexpr int PB = kPointBlock;
+    V acc[PB][NV];
+    for (int p = 0; p < PB; ++p) {
+      for (int v = 0; v < NV; ++v) acc[p][v] = zero;
+    }
     for (int64_t j = 0; j < H; ++j) {
-      const V8 w0 = load8(w + j * stride + c), w1 = load8(w + j * stride + c + 8);
-      for (int p = 0; p < kPointBlock; ++p) {
-        acc[p][0] += w0 * gh[p][j];
-        acc[p][1] += w1 * gh[p][j];
+      V wv[NV];
+      for (int v = 0; v < NV; ++v) wv[v] = load<W>(w + j * stride + c + W * v);
+      for (int p = 0; p < PB; ++p) {
+        for (int v = 0; v < NV; ++v) acc[p][v] += wv[v] * gh[p][j];
       }
     }
     for (int p = 0; p < np; ++p) {
-      store8(out + p * stride + c, acc[p][0]);
-      store8(out + p * stride + c + 8, acc[p][1]);
+      for (int v = 0; v < NV; ++v) store<W>(out + p * stride + c + W * v, acc[p][v]);
     }
   }
 }
 
 // gw [width][Hp] += sum_p x[p][c] gh[p] for the block's points, two vectors of the hidden
 // layer at a time (their gh rows held in registers across the columns).
-template <int HV>
+template <int W, int HV>
 inline __attribute__((always_inline)) void weight_grads(const float (*gh)[kMaxMlpHidden],
                                                         const float* const* x, int64_t width,
                                                         float* gw) {
-  constexpr int64_t Hp = 8 * HV;
+  typedef Vec<W> V;
+  constexpr int64_t Hp = W * HV;
   constexpr int PB = kPointBlock;
-  const V8 zero = {};
+  const V zero = {};
   for (int q0 = 0; q0 < HV; q0 += 2) {
     const bool two = q0 + 1 < HV;
-    V8 g0[PB], g1[PB];
+    V g0[PB], g1[PB];
     for (int p = 0; p < PB; ++p) {
-      g0[p] = load8(gh[p] + 8 * q0);
-      g1[p] = two ? load8(gh[p] + 8 * q0 + 8) : zero;
+      g0[p] = load<W>(gh[p] + W * q0);
+      g1[p] = two ? load<W>(gh[p] + W * q0 + W) : zero;
     }
-    float* o = gw + 8 * q0;
+    float* o = gw + W * q0;
     for (int64_t c = 0; c < width; ++c, o += Hp) {
-      V8 s0 = load8(o);
-      V8 s1 = two ? load8(o + 8) : zero;
+      V s0 = load<W>(o);
+      V s1 = two ? load<W>(o + W) : zero;
       for (int p = 0; p < PB; ++p) {
         s0 += g0[p] * x[p][c];
         s1 += g1[p] * x[p][c];
       }
-      store8(o, s0);
-      if (two) store8(o + 8, s1);
+      store<W>(o, s0);
+      if (two) store<W>(o + W, s1);
     }
   }
 }
 
-template <int HV>
+template <int W, int HV>
 inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, int64_t n0,
                                                          int64_t n1, Partial& out) {
-  constexpr int64_t Hp = 8 * HV;
+  typedef Vec<W> V;
+  constexpr int64_t Hp = W * HV;
   constexpr int PB = kPointBlock;
-  const V8 zero = {};
-  V8 gb1[HV], gw2[HV];
+  const V zero = {};
+  V gb1[HV], gw2[HV];
   for (int q = 0; q < HV; ++q) gb1[q] = gw2[q] = zero;
   double gb2 = 0.0;
-  alignas(32) float gh[PB][kMaxMlpHidden];
+  alignas(64) float gh[PB][kMaxMlpHidden];
   int64_t slot[PB];  // the point's entry of used, or -1
   int64_t k = a.used == nullptr ? 0 : std::lower_bound(a.used, a.used + a.U, n0) - a.used;
   for (int64_t nb = n0; nb < n1; nb += PB) {
@@ -228,24 +240,24 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
       } else {
         slot[p] = k < a.U && a.used[k] == n ? k++ : -1;
       }
-      for (int q = 0; q < HV; ++q) store8(g + 8 * q, a.g_out != nullptr ? load8(a.w2s + 8 * q) * gs : zero);
+      for (int q = 0; q < HV; ++q) store<W>(g + W * q, a.g_out != nullptr ? load<W>(a.w2s + W * q) * gs : zero);
       if (slot[p] >= 0 && a.g_h_used != nullptr) {
         const float* gl = a.g_h_used + slot[p] * a.H;
         for (int64_t j = 0; j < a.H; ++j) g[j] += gl[j];
       }
       const float* h = a.hr + n * Hp;
       for (int q = 0; q < HV; ++q) {
-        const V8 hv = load8(h + 8 * q);
-        const V8 gv = hv > zero ? load8(g + 8 * q) : zero;  // through the ReLU
-        store8(g + 8 * q, gv);
+        const V hv = load<W>(h + W * q);
+        const V gv = hv > zero ? load<W>(g + W * q) : zero;  // through the ReLU
+        store<W>(g + W * q, gv);
         gb1[q] += gv;
         gw2[q] += hv * gs;
       }
       gb2 += gs;
     }
-    if (a.g_a != nullptr) input_grads(gh, np, a.H, a.w1a, a.A16, a.g_a + nb * a.A16);
+    if (a.g_a != nullptr) input_grads<W>(gh, np, a.H, a.w1a, a.A16, a.g_a + nb * a.A16);
     if (a.g_b != nullptr) {
-      input_grads(gh, np, a.H, a.w1b, a.B16, a.g_b + nb * a.B16);
+      input_grads<W>(gh, np, a.H, a.w1b, a.B16, a.g_b + nb * a.B16);
       for (int p = 0; p < np && a.g_b_used != nullptr; ++p) {
         if (slot[p] < 0) continue;
         float* o = a.g_b + (nb + p) * a.B16;
@@ -260,29 +272,99 @@ inline __attribute__((always_inline)) void backward_rows(const BackwardArgs& a, 
       xa[p] = a.a + n * a.A;
       xb[p] = a.b + n * a.B;
     }
-    weight_grads<HV>(gh, xa, a.A, out.gw1t);
-    weight_grads<HV>(gh, xb, a.B, out.gw1t + a.A * Hp);
+    weight_grads<W, HV>(gh, xa, a.A, out.gw1t);
+    weight_grads<W, HV>(gh, xb, a.B, out.gw1t + a.A * Hp);
   }
   for (int q = 0; q < HV; ++q) {
-    store8(out.gb1 + 8 * q, gb1[q]);
-    store8(out.gw2s + 8 * q, gw2[q]);
+    store<W>(out.gb1 + W * q, gb1[q]);
+    store<W>(out.gw2s + W * q, gw2[q]);
   }
   out.gb2s = gb2;
 }
 
-__attribute__((target_clones("arch=x86-64-v3", "default"))) void backward_range(const BackwardArgs& a,
+// 8-float vectors, Hp / 8 of them.
+__attribute__((target_clones("arch=x86-64-v3", "default"))) void forward_range8(const ForwardArgs& a,
                                                                      int64_t n0, int64_t n1,
-                                                                     Partial& out, int hv) {
+                                                                     int hv) {
   switch (hv) {
-    case 1: backward_rows<1>(a, n0, n1, out); break;
-    case 2: backward_rows<2>(a, n0, n1, out); break;
-    case 3: backward_rows<3>(a, n0, n1, out); break;
-    case 4: backward_rows<4>(a, n0, n1, out); break;
-    case 5: backward_rows<5>(a, n0, n1, out); break;
-    case 6: backward_rows<6>(a, n0, n1, out); break;
-    case 7: backward_rows<7>(a, n0, n1, out); break;
-    default: backward_rows<8>(a, n0, n1, out); break;
+    case 1: forward_rows<8, 1>(a, n0, n1); break;
+    case 2: forward_rows<8, 2>(a, n0, n1); break;
+    case 3: forward_rows<8, 3>(a, n0, n1); break;
+    case 4: forward_rows<8, 4>(a, n0, n1); break;
+    case 5: forward_rows<8, 5>(a, n0, n1); break;
+    case 6: forward_rows<8, 6>(a, n0, n1); break;
+    case 7: forward_rows<8, 7>(a, n0, n1); break;
+    default: forward_rows<8, 8>(a, n0, n1); break;
   }
+}
+
+__attribute__((target_clones("arch=x86-64-v3", "default"))) void backward_range8(const BackwardArgs& a,
+                                                                      int64_t n0, int64_t n1,
+                                                                      Partial& out, int hv) {
+  switch (hv) {
+    case 1: backward_rows<8, 1>(a, n0, n1, out); break;
+    case 2: backward_rows<8, 2>(a, n0, n1, out); break;
+    case 3: backward_rows<8, 3>(a, n0, n1, out); break;
+    case 4: backward_rows<8, 4>(a, n0, n1, out); break;
+    case 5: backward_rows<8, 5>(a, n0, n1, out); break;
+    case 6: backward_rows<8, 6>(a, n0, n1, out); break;
+    case 7: backward_rows<8, 7>(a, n0, n1, out); break;
+    default: backward_rows<8, 8>(a, n0, n1, out); break;
+  }
+}
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define NIS_MLP_WIDE 1
+// 16-float vectors (AVX-512), Hp / 16 of them; only called where wide_vectors() holds.
+__attribute__((target("arch=x86-64-v4"))) void forward_range16(const ForwardArgs& a, int64_t n0,
+                                                               int64_t n1, int hv) {
+  switch (hv) {
+    case 1: forward_rows<16, 1>(a, n0, n1); break;
+    case 2: forward_rows<16, 2>(a, n0, n1); break;
+    case 3: forward_rows<16, 3>(a, n0, n1); break;
+    default: forward_rows<16, 4>(a, n0, n1); break;
+  }
+}
+
+__attribute__((target("arch=x86-64-v4"))) void backward_range16(const BackwardArgs& a, int64_t n0,
+                                                                int64_t n1, Partial& out, int hv) {
+  switch (hv) {
+    case 1: backward_rows<16, 1>(a, n0, n1, out); break;
+    case 2: backward_rows<16, 2>(a, n0, n1, out); break;
+    case 3: backward_rows<16, 3>(a, n0, n1, out); break;
+    default: backward_rows<16, 4>(a, n0, n1, out); break;
+  }
+}
+#endif
+
+// Whether the 16-float kernels run: built for x86-64, the CPU has x86-64-v4's AVX-512
+// subsets, and the padded hidden width Hp is a multiple of 16.
+bool wide_vectors(int64_t Hp) {
+#ifdef NIS_MLP_WIDE
+  __builtin_cpu_init();
+  return Hp % 16 == 0 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+         __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq");
+#else
+  (void)Hp;
+  return false;
+#endif
+}
+
+void forward_range(const ForwardArgs& a, int64_t n0, int64_t n1, int64_t Hp, bool wide) {
+#ifdef NIS_MLP_WIDE
+  if (wide) return forward_range16(a, n0, n1, (int)(Hp / 16));
+#endif
+  (void)wide;
+  forward_range8(a, n0, n1, (int)(Hp / 8));
+}
+
+void backward_range(const BackwardArgs& a, int64_t n0, int64_t n1, Partial& out, int64_t Hp,
+                    bool wide) {
+#ifdef NIS_MLP_WIDE
+  if (wide) return backward_range16(a, n0, n1, out, (int)(Hp / 16));
+#endif
+  (void)wide;
+  backward_range8(a, n0, n1, out, (int)(Hp / 8));
 }
 
 }  // namespace
@@ -305,9 +387,10 @@ std::vector<at::Tensor> mlp_forward(const at::Tensor& a, const at::Tensor& b,
   const ForwardArgs args{a.data_ptr<float>(), b.data_ptr<float>(), w1t.data(), b1p.data(),
                          dot ? w2s.data() : nullptr, dot ? b2.data_ptr<float>()[0] : 0.0f,
                          hr.data_ptr<float>(), dot ? out.data_ptr<float>() : nullptr, A, B};
+  const bool wide = wide_vectors(Hp);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max(1, n_threads))
   for (int64_t c = 0; c < row_chunks(N); ++c) {
-    forward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), (int)(Hp / 8));
+    forward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), Hp, wide);
   }
   return {out, hr};
 }
@@ -339,10 +422,11 @@ std::vector<at::Tensor> mlp_backward(const at::Tensor& g_out, const at::Tensor& 
   const int64_t nc = row_chunks(N);
   std::vector<float> gw1t((size_t)nc * D * Hp, 0.0f), gb1((size_t)nc * Hp), gw2s((size_t)nc * Hp);
   std::vector<double> gb2s(nc, 0.0);
+  const bool wide = wide_vectors(Hp);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(std::max(1, n_threads))
   for (int64_t c = 0; c < nc; ++c) {
     Partial part{&gw1t[(size_t)c * D * Hp], &gb1[(size_t)c * Hp], &gw2s[(size_t)c * Hp], 0.0};
-    backward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), part, (int)(Hp / 8));
+    backward_range(args, c * kRowChunk, std::min(N, (c + 1) * kRowChunk), part, Hp, wide);
     gb2s[c] = part.gb2s;
   }
   at::Tensor g_w1 = at::empty({H, D}, a.options());
