@@ -3,7 +3,8 @@
 Generates (or reuses) a project synthetic scene, maps it with the GT poses (no tracking),
 extracts the mesh, culls both meshes to what the cameras saw (frustum + occlusion on a subset
 of the views, as NICE-SLAM/Co-SLAM evaluate) and prints the paper's reconstruction metrics,
-the map size reported by the code, wall time and peak RSS. Last line: one JSON object.
+the map size reported by the code, wall time and peak RSS. ``--set mapping.kernels=reference``
+(or ``fused``) picks the mapping iteration's path. Last line: one JSON object.
 
     .venv/bin/python benchmarks/bench_mapping.py --frames 2000 --size 640x480   # Replica-sized
     .venv/bin/python benchmarks/bench_mapping.py --frames 200 --size 320x240    # quick look
@@ -100,7 +101,9 @@ def main() -> None:
         "mapping_s": round(map_s, 1), "ms_per_keyframe": round(1000 * map_s / max(n_kf, 1), 1),
         "mesh_s": round(mesh_s, 1), "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "mapping_iterations": cfg.mapping.iterations, "rays": cfg.mapping.rays, "threads": cfg.threads,
-        "encoding_backend": slam.mapper.model.grid.backend, "set": args.set,
+        "encoding_backend": slam.mapper.model.grid.backend,
+        "kernels": "fused" if slam.mapper.uses_fused_kernels() else "reference",
+        "samples_per_ray": cfg.render.mapping_n_uniform + cfg.render.n_surface, "set": args.set,
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2))

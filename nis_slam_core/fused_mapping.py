@@ -25,7 +25,7 @@ import torch
 from .config import LossConfig
 from .encoding._kernels import kernel_applies, load_extension
 from .losses import LossTerms, semantic_loss
-from .model import ImplicitMap
+from .model import ImplicitMap, class_probabilities
 from .render import Rays
 
 
@@ -163,7 +163,7 @@ def fused_mapping_loss(
     zero = depth.new_zeros(())
     l_sem = zero
     if cfg.semantic > 0 and sem_target is not None:
-        probs = torch.softmax(_decode(model.semantic, pe_u, latent_u.detach()), dim=-1)  # decode_semantics
+        probs = class_probabilities(_decode(model.semantic, pe_u, latent_u.detach()))  # decode_semantics
         ray_of = torch.div(used, m, rounding_mode="floor")
         sem = probs.new_zeros(r, probs.shape[1]).index_add_(0, ray_of, w.reshape(-1)[used, None] * probs)
         l_sem = semantic_loss(sem, sem_target, sem_fused, cfg.fusion_alpha, sem_valid)

@@ -87,6 +87,18 @@ class MapSnapshot:
         return int(biases[-1][0]) if biases else None
 
 
+def class_probabilities(logits: torch.Tensor) -> torch.Tensor:
+    """softmax over the class axis of logits [N,C] -> [N,C]. Fewer than 16 classes are padded
+    to 16 with -inf logits (probability 0) first: torch's CPU softmax over a last dimension
+    shorter than its vector width takes a much slower path (about 7x, forward + backward, at
+    13500 x 10 here)."""
+    c = logits.shape[-1]
+    if c >= 16:
+        return torch.softmax(logits, dim=-1)
+    padded = torch.nn.functional.pad(logits, (0, 16 - c), value=float("-inf"))
+    return torch.softmax(padded, dim=-1)[..., :c]
+
+
 class ImplicitMap(nn.Module):
     """Lattice-feature + PE implicit map of one scene.
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from .geometry import Intrinsics, ray_directions
-from .model import ImplicitMap
+from .model import ImplicitMap, class_probabilities
 
 
 @dataclass
@@ -146,7 +146,7 @@ def render_rays(
         rgb = (weights[..., None] * decoded(model.decode_color, feats, latent).reshape(r, m, 3)).sum(dim=1)
     sem = None
     if semantics:
-        probs = decoded(lambda p, lat: torch.softmax(model.decode_semantics(p, lat), dim=-1), pe, latent)
+        probs = decoded(lambda p, lat: class_probabilities(model.decode_semantics(p, lat)), pe, latent)
         # detached weights: the semantic loss must not move the geometry (paper: stop-gradient)
         sem = (weights.detach()[..., None] * probs.reshape(r, m, -1)).sum(dim=1)
     depth = (weights * z).sum(dim=1)

@@ -429,10 +429,11 @@ VIEWS: dict[str, View] = {
         lambda f: (f"Accuracy {fmt(f.get('accuracy_cm'))} cm, Completion {fmt(f.get('completion_cm'))} cm, "
                    f"ratio {fmt(f.get('completion_ratio_percent'))} % ({fmt(f.get('frames'))} frames, "
                    f"{fmt(f.get('size'))}); map {fmt((f.get('map_bytes') or 0) / 1e6)} MB"),
-        columns=[c("frames", "frames"), c("size", "size"), c("keyframes", "keyframes"),
+        columns=[c("frames", "frames"), c("size", "size"), c("keyframes", "keyframes"), c("path", "kernels"),
+                 c("samples per ray", "samples_per_ray"),
                  c("Accuracy cm", "accuracy_cm"), c("Completion cm", "completion_cm"),
                  c("Completion ratio %", "completion_ratio_percent"), c("map MB", "map_bytes", 2, 1e-6),
-                 c("ms per keyframe", "ms_per_keyframe", 0), c("mesh s", "mesh_s", 1),
+                 c("mapping s", "mapping_s", 0), c("ms per keyframe", "ms_per_keyframe", 0), c("mesh s", "mesh_s", 1),
                  c("peak RSS MiB", "peak_rss_mib", 0)]),
     "render": View(
         "bench_render.py",

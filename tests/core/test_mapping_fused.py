@@ -198,7 +198,8 @@ def test_geometry_kernels_match_the_reference_mlp(hidden, n_frequencies, threads
         model.pe.phase, w1, b1, w2, b2)
     assert hr.shape == (n, (hidden + 7) // 8 * 8)
     assert torch.allclose(got_sdf, sdf.detach(), rtol=1e-5, atol=1e-5)
-    assert torch.allclose(got_feats, feats.detach()) and torch.allclose(got_pe, pe.detach())
+    assert torch.allclose(got_feats, feats.detach())
+    assert torch.allclose(got_pe, pe.detach(), rtol=0, atol=5e-5)  # the double-angle recurrence
     got = ext.permutohedral_geometry_backward(
         g_sdf, used, g_lat, g_feats, x, grid.table.detach(), grid.offsets, grid.level_scale, grid.shift, extent,
         model.pe.powers, w1, w2, got_pe, got_feats, hr, True)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from nis_slam_core.config import SlamConfig, config_from_dict, config_to_dict
-from nis_slam_core.model import ImplicitMap, load_checkpoint, save_checkpoint
+from nis_slam_core.model import ImplicitMap, class_probabilities, load_checkpoint, save_checkpoint
 
 BOUNDS = np.array([[-3.5, -3.0, -1.5], [3.5, 3.0, 1.5]])  # a 7 x 6 x 3 m room
 
@@ -170,3 +170,18 @@ def test_sizes_declared_by_a_checkpoint_are_capped_before_allocation(tmp_path):
         load_checkpoint(_rewrite_meta(good, tmp_path / "table.npz", config=cfg))
     with pytest.raises(ValueError, match="declared parameter shapes"):
         load_checkpoint(_rewrite_meta(good, tmp_path / "shapes.npz", shapes=[[10**6, 10**6]] * 3))
+
+
+@pytest.mark.parametrize("n_classes", [1, 10, 16, 40])
+def test_class_probabilities_are_the_softmax_with_its_gradient(n_classes):
+    """Padded (under 16 classes) or not, the probabilities and their gradient are softmax's."""
+    g = torch.Generator().manual_seed(n_classes)
+    logits = (torch.randn(300, n_classes, generator=g) * 4).requires_grad_(True)
+    weights = torch.randn(300, n_classes, generator=g)
+    got = class_probabilities(logits)
+    (grad_got,) = torch.autograd.grad((got * weights).sum(), logits)
+    want = torch.softmax(logits, dim=-1)
+    (grad_want,) = torch.autograd.grad((want * weights).sum(), logits)
+    assert got.shape == (300, n_classes)
+    assert torch.allclose(got, want, atol=1e-6) and torch.allclose(got.sum(-1), torch.ones(300))
+    assert torch.allclose(grad_got, grad_want, atol=1e-6) and torch.isfinite(grad_got).all()

@@ -31,6 +31,20 @@ struct Partials {
   std::vector<double> v;
 };
 
+// The PE layout geometry_forward's recurrence assumes (positional.py): channel pairs (sine,
+// cosine) of 2^0, 2^1, ... pi t, i.e. powers 1, 1, 2, 2, 4, 4, ... and phases 0, pi/2, ...
+void check_powers_of_two(const at::Tensor& powers, const at::Tensor& phase) {
+  const int64_t C = powers.size(0);
+  TORCH_CHECK(C % 2 == 0 && phase.size(0) == C, "the positional encoding must come in (sin, cos) pairs");
+  const float* pw = powers.data_ptr<float>();
+  const float* ph = phase.data_ptr<float>();
+  for (int64_t c = 0; c < C; c += 2) {
+    TORCH_CHECK(pw[c] == std::ldexp(1.0f, (int)(c / 2)) && pw[c + 1] == pw[c] && ph[c] == 0.0f &&
+                    ph[c + 1] == (float)(M_PI / 2),
+                "the fused geometry kernel takes the positional encoding's powers of two only");
+  }
+}
+
 }  // namespace
 
 std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, const at::Tensor& x,
@@ -40,23 +54,40 @@ std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, co
                                          const at::Tensor& w2, const at::Tensor& b2) {
   const int64_t N = p.n_points, LF = (int64_t)p.n_levels * p.n_features;
   const int64_t C = powers.size(0), P = 3 * C;
+  check_powers_of_two(powers, phase);
   const float pi = (float)M_PI;
   const float* xp = x.data_ptr<float>();
   const float* lop = lo.data_ptr<float>();
   const float* ext = extent.data_ptr<float>();
-  const float* pw = powers.data_ptr<float>();
-  const float* ph = phase.data_ptr<float>();
+  // PE: sine and cosine of the lowest frequency's angle per axis, through ATen, then the
+  // double-angle recurrence up the powers of two. It is as close to the exact values as the
+  // reference's per-channel sine of the float-rounded angle (~3e-5 at 2^7 pi), and differs
+  // from it by up to ~2e-5.
+  at::Tensor angle = at::empty({N, 3}, x.options());
+  float* an = angle.data_ptr<float>();
+#pragma omp parallel for schedule(static) num_threads(p.n_threads)
+  for (int64_t n = 0; n < N; ++n) {
+    for (int ax = 0; ax < 3; ++ax) an[3 * n + ax] = ((xp[3 * n + ax] - lop[ax]) / ext[ax]) * pi;
+  }
+  const at::Tensor sin0 = at::sin(angle), cos0 = at::cos(angle);
+  const float* s0 = sin0.data_ptr<float>();
+  const float* c0 = cos0.data_ptr<float>();
   at::Tensor pe = at::empty({N, P}, x.options());
   float* a = pe.data_ptr<float>();
 #pragma omp parallel for schedule(static) num_threads(p.n_threads)
   for (int64_t n = 0; n < N; ++n) {
     for (int ax = 0; ax < 3; ++ax) {
-      const float xn = (xp[3 * n + ax] - lop[ax]) / ext[ax];
+      float sv = s0[3 * n + ax], cv = c0[3 * n + ax];
       float* row = a + n * P + ax * C;
-      for (int64_t c = 0; c < C; ++c) row[c] = (xn * pw[c]) * pi + ph[c];
+      for (int64_t c = 0; c < C; c += 2) {
+        row[c] = sv;
+        row[c + 1] = cv;
+        const float s2 = 2.0f * sv * cv;
+        cv = (cv - sv) * (cv + sv);
+        sv = s2;
+      }
     }
   }
-  pe.sin_();
   at::Tensor feats = at::empty({N, LF}, x.options());
   forward(p, feats.data_ptr<float>());
   std::vector<at::Tensor> mlp = mlp_forward(pe, feats, w1, b1, w2, b2, p.n_threads);
