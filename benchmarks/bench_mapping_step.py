@@ -5,7 +5,9 @@ Maps a few keyframes of a synthetic room (GT poses) at the default config, then 
 same map (blocks of iterations interleaved, so load drift on a shared machine hits both; also
 the reference path at the former sampling, 32 stratified samples over [near, far]), with
 the mapper's stage clock (batch, sample, smoothness, forward, backward, step) and the process
-CPU time per iteration (all threads; less distorted than wall time on a shared machine). ``--ops`` adds a
+CPU time per iteration (all threads; less distorted than wall time on a shared machine), and
+the median over the blocks of each path's wall ms per iteration (a slow spell of the machine
+moves it less than the mean; ``median_speedup*``). ``--ops`` adds a
 torch.profiler count of the operators one iteration of each path runs. Also reports how many of
 the samples per ray carry weight (> 1e-4, the decoders' cut; and > 1e-2). Last line: one JSON
 object, also appended to ``results/mapping_step.jsonl`` (``benchmarks/results_file.py``).
@@ -170,7 +172,7 @@ def main() -> None:
     p.add_argument("--keyframe-every", type=int, default=5)
     p.add_argument("--init-iterations", type=int, default=100, help="first keyframe's iterations")
     p.add_argument("--fit-iterations", type=int, default=20, help="iterations after each later keyframe")
-    p.add_argument("--iterations", type=int, default=20, help="timed iterations per path")
+    p.add_argument("--iterations", type=int, default=60, help="timed iterations per path")
     p.add_argument("--block", type=int, default=5, help="iterations per interleaved block")
     p.add_argument("--keep-heap", action="store_true",
                    help="glibc: no mmap for large blocks, no heap trimming (keep_heap)")
@@ -217,15 +219,17 @@ def main() -> None:
         use(k)
         mapper.optimize(2)
     cpu = {k: 0.0 for k in runs}  # process CPU seconds (all threads): less hit by a shared machine
+    blocks: dict[str, list[float]] = {k: [] for k in runs}  # wall ms per iteration of each block
     done = 0
     while done < args.iterations:
         n = min(args.block, args.iterations - done)
         for k in runs:
             use(k)
             mapper.clock = clocks[k]
-            c0 = time.process_time()
+            c0, t0 = time.process_time(), time.perf_counter()
             mapper.optimize(n)
             cpu[k] += time.process_time() - c0
+            blocks[k].append(1000.0 * (time.perf_counter() - t0) / n)
         done += n
     mapper.clock = None
     use(BASELINE)
@@ -233,6 +237,7 @@ def main() -> None:
     use("fused")
     ms = {k: {s: round(1000.0 * v / c.iterations, 2) for s, v in c.seconds.items()} for k, c in clocks.items()}
     total = {k: round(sum(v.values()), 2) for k, v in ms.items()}
+    median_block = {k: round(float(np.median(v)), 2) for k, v in blocks.items()}
     for k in runs:
         print(f"{k:>23}: {total[k]:7.1f} ms/iteration  " + "  ".join(f"{s} {v:.1f}" for s, v in ms[k].items()))
     result = {
@@ -242,7 +247,10 @@ def main() -> None:
         "speedup": round(total["reference"] / total["fused"], 2),
         "cpu_ms_per_iteration": {k: round(1000.0 * cpu[k] / args.iterations, 2) for k in runs},
         "cpu_speedup": round(cpu["reference"] / cpu["fused"], 2),
+        "median_block_ms": median_block,
+        "median_speedup": round(median_block["reference"] / median_block["fused"], 2),
         **({"speedup_vs_baseline": round(total[BASELINE] / total["fused"], 2),
+            "median_speedup_vs_baseline": round(median_block[BASELINE] / median_block["fused"], 2),
             "cpu_speedup_vs_baseline": round(cpu[BASELINE] / cpu["fused"], 2)} if args.baseline else {}),
         "weighted": weighted_samples(mapper), "weighted_paper_samples": weighted_paper,
         "iterations": args.iterations, "keep_heap": args.keep_heap, "setup_s": round(setup_s, 1),

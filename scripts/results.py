@@ -368,8 +368,10 @@ def mapping_step_detail(f: dict) -> tuple[list[str], list[list[str]]]:
         return header, [[fmt(s.get("iterations")), fmt(s.get("seconds")), fmt(s.get("residual_mm")),
                          fmt(s.get("pose_error_cm"), 3), fmt(s.get("ok")), fmt(s.get("usable"))]
                         for s in f.get("steps", [])]
-    header = ["path", "ms per iteration", "CPU ms per iteration"] + [f"{s} ms" for s in MAPPING_STAGES]
-    rows = [[path, fmt(total, 1), fmt(get(f, f"cpu_ms_per_iteration.{path}"), 1)]
+    header = (["path", "ms per iteration", "median block ms per iteration", "CPU ms per iteration"]
+              + [f"{s} ms" for s in MAPPING_STAGES])
+    rows = [[path, fmt(total, 1), fmt(get(f, f"median_block_ms.{path}"), 1),
+             fmt(get(f, f"cpu_ms_per_iteration.{path}"), 1)]
             + [fmt(get(f, f"stages_ms.{path}.{s}"), 1) for s in MAPPING_STAGES]
             for path, total in (f.get("ms_per_iteration") or {}).items()]
     return header, rows
@@ -383,7 +385,9 @@ def mapping_step_headline(f: dict) -> str:
             f"{fmt(get(f, 'ms_per_iteration.reference'), 1)} ms per iteration (CPU "
             f"{fmt(get(f, 'cpu_ms_per_iteration.fused'), 1)} / {fmt(get(f, 'cpu_ms_per_iteration.reference'), 1)} ms), "
             f"{fmt(f.get('rays'))} rays at {fmt(f.get('size'))}, {fmt(f.get('samples_per_ray'))} samples per ray, "
-            f"{fmt(f.get('threads'))} threads")
+            f"{fmt(f.get('threads'))} threads"
+            + (f"; {fmt(f.get('median_speedup_vs_baseline'), 2)}x the former 43-sample reference (median block)"
+               if f.get("median_speedup_vs_baseline") is not None else ""))
 
 
 VIEWS: dict[str, View] = {
