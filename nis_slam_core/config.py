@@ -128,12 +128,15 @@ class RenderConfig(Validated):
     # "far" (the paper's [near, far]) or "depth" ([near, depth + surface_range]). Samples
     # behind the depth-guided band carry no weight and no loss reaches them, so ending the
     # stratified ones at the measured depth keeps the density where it counts with fewer
-    # samples per ray, at the same mesh quality (benchmarks/bench_mapping_step.py counts them).
-    mapping_n_uniform: int = 16
+    # samples per ray (benchmarks/bench_mapping_step.py counts them). In front of the band
+    # they only feed the free-space term, and 8 of them per ray give the mesh quality of 16
+    # (benchmarks/bench_mapping.py).
+    mapping_n_uniform: int = 8
     mapping_uniform_span: Literal["far", "depth"] = "depth"
 
     def validate(self, where: str = "render") -> None:
         _check_fields(self, where, {"n_uniform": Bound(1, 1024), "n_surface": Bound(0, 1024),
+                                    "mapping_n_uniform": Bound(1, 1024),
                                     "surface_range": POSITIVE, "surface_inner_range": NON_NEGATIVE,
                                     "near": NON_NEGATIVE, "far": POSITIVE, "delta": POSITIVE})
         if self.far <= self.near:

@@ -197,8 +197,10 @@ def test_live_tracks_against_the_map_only_where_its_keyframes_saw_the_view(cover
     at one side of the image. Needing 90 % of the view seen, the map tracks every frame;
     needing all of it, the frames after the first (predicted to stay where the keyframe was)
     go frame to frame, and still follow the camera."""
-    c = config_from_dict({**TINY, "schedule": "live", "mapping": {**TINY["mapping"], "rays": 256,
-                                                                   "first_frame_iterations": 40},
+    # a map fine enough to track the first frame to about a millimetre: where the next frame
+    # is predicted, and so which way the gate goes, follows from that pose
+    c = config_from_dict({**TINY, "schedule": "live", "encoding": {"log2_hashmap_size": 12, "n_levels": 8},
+                          "mapping": {**TINY["mapping"], "rays": 256, "first_frame_iterations": 60},
                           "live": {"map_coverage": coverage, "keyframe_translation": 1.0,
                                    "keyframe_interval": 100.0}})
     start = look(0.0, 0.0, 0.0, 0.05, 0.03)
