@@ -432,7 +432,9 @@ VIEWS: dict[str, View] = {
         "after frustum and occlusion culling, map size, time, peak RSS.",
         lambda f: (f"Accuracy {fmt(f.get('accuracy_cm'))} cm, Completion {fmt(f.get('completion_cm'))} cm, "
                    f"ratio {fmt(f.get('completion_ratio_percent'))} % ({fmt(f.get('frames'))} frames, "
-                   f"{fmt(f.get('size'))}); map {fmt((f.get('map_bytes') or 0) / 1e6)} MB"),
+                   f"{fmt(f.get('size'))}); map {fmt((f.get('map_bytes') or 0) / 1e6)} MB"
+                   + (f"; {f['kernels']} path, {fmt(f.get('samples_per_ray'))} samples per ray, mapping "
+                      f"{fmt(f.get('mapping_s'), 0)} s on {fmt(f.get('threads'))} thread(s)" if f.get("kernels") else "")),
         columns=[c("frames", "frames"), c("size", "size"), c("keyframes", "keyframes"), c("path", "kernels"),
                  c("samples per ray", "samples_per_ray"),
                  c("Accuracy cm", "accuracy_cm"), c("Completion cm", "completion_cm"),

@@ -2,10 +2,11 @@
 // OpenMP loops over row chunks with the hidden layer in float vectors (GCC vector extensions):
 // 16-float vectors compiled for x86-64-v4 (AVX-512) where the CPU has it and the padded hidden
 // width is a multiple of 16, else 8-float vectors with an x86-64-v3 clone (AVX2 with fused
-// multiply-adds) picked at load time where the CPU has it. The shapes are skinny (tens of thousands of rows, a hidden layer of 32):
-// the weights stay in L1 and every row is read once per pass, where BLAS would pack and
-// transpose the [N, ...] operands for each product. Sums run in another order than the torch
-// reference's products (and fuse multiply-adds): values agree to float rounding.
+// multiply-adds) picked at load time where the CPU has it. The shapes are skinny (tens of
+// thousands of rows, a hidden layer of 32): the weights stay in L1 and every row is read once
+// per pass, where BLAS would pack and transpose the [N, ...] operands for each product. Sums
+// run in another order than the torch reference's products (and fuse multiply-adds): values
+// agree to float rounding.
 #include "geometry_mlp.h"
 
 
