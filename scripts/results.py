@@ -9,7 +9,8 @@ Every benchmark appends one record per run to ``results/<bench>.jsonl``
 newest record of each configuration (``config``: the arguments that differed from the
 benchmark's defaults), standard runs ("default") before lab runs ("lab"), each with its commit,
 date, machine and load. The headline table holds one row per benchmark: its newest default
-record, or its newest lab record where it has none. It is written between the markers
+record, or where it has none its newest run at the benchmark's own defaults (lab for a reduction the
+benchmark makes itself), else its newest lab record. It is written between the markers
 ``<!-- results:begin -->`` and ``<!-- results:end -->`` of every file in ``--readme`` that has
 them (files without them are left alone), its links relative to the repository root (``--link``). Plots are PNGs named after a digest of the figures
 they draw, so a stale plot shows as a changed page. Nothing here reads the clock: the same
@@ -118,9 +119,11 @@ def newest_per_config(records: Sequence[Record]) -> list[Record]:
 
 
 def headline_record(records: Sequence[Record]) -> Record:
-    """The newest default record, or the newest record where none is default."""
+    """The newest default record; where none is default, the newest run of the benchmark's own
+    command (config "defaults", lab for a reduction the benchmark itself makes), else the newest."""
     default = [r for r in records if r.label == "default"]
-    return (default or list(records))[-1]
+    own = [r for r in records if r.config == "defaults"]
+    return (default or own or list(records))[-1]
 
 
 # ---- formatting -------------------------------------------------------------------------------

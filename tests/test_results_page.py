@@ -113,3 +113,19 @@ def test_bad_results_file_is_a_clear_error(files, capsys):
     (tmp / "results" / "encoding.jsonl").write_text('{"bench": "encoding"}\n')
     assert results.main(args + ["--check"]) == 2
     assert "encoding.jsonl:1: not a results record" in capsys.readouterr().err
+
+
+def test_headline_prefers_default_then_the_benchmarks_own_command(files):
+    """Newest default record first; with none, the newest run of the benchmark's own command
+    (lab for a reduction it makes itself) over a newer run with other arguments."""
+    tmp, _, _ = files
+    p = parser()
+    results_file.record_result("encoding", dict(ENCODING, compiled_ms=3.0), p, p.parse_args([]), lab=["small"])
+    results_file.record_result("encoding", dict(ENCODING, compiled_ms=4.0), p, p.parse_args(["--points", "8"]))
+    recs = results.load_records(tmp / "results")["encoding"]
+    assert [r.label for r in recs] == ["lab", "lab"]
+    assert results.headline_record(recs).figures["compiled_ms"] == 3.0
+    results_file.record_result("encoding", dict(ENCODING, compiled_ms=5.0), p, p.parse_args([]))
+    results_file.record_result("encoding", dict(ENCODING, compiled_ms=6.0), p, p.parse_args([]), lab=["small"])
+    recs = results.load_records(tmp / "results")["encoding"]
+    assert results.headline_record(recs).figures["compiled_ms"] == 5.0
