@@ -14,7 +14,9 @@ namespace nis_enc {
 // The geometry head: points x [N,3] (world metres) -> {sdf [N] = output 0 of w2 relu(w1 [PE,
 // feats] + b1) + b2, feats [N,L*F], pe [N,6n], relu(h) [N,Hp] (geometry_mlp.h: H padded with
 // zero columns)}; the latent outputs are left to the caller (needed at a few rows only). PE
-// channels as in sdf_head.h; w1 [H,6n+L*F], b1 [H], w2 [O,H], b2 [O], H <= kMaxMlpHidden.
+// channels as in sdf_head.h, by the double-angle recurrence (powers and phase must be
+// positional.py's powers of two, else an error); w1 [H,6n+L*F], b1 [H], w2 [O,H], b2 [O],
+// H <= kMaxMlpHidden.
 std::vector<at::Tensor> geometry_forward(const Problem& p, ForwardFn forward, const at::Tensor& x,
                                          const at::Tensor& lo, const at::Tensor& extent,
                                          const at::Tensor& powers, const at::Tensor& phase,
