@@ -44,5 +44,8 @@ def test_frames_faster_than_tracking_are_skipped_not_queued():
     slam.finish()
     assert slam.stats.skipped > 0 and slam.stats.offered == 40
     published = [i for i, _, _ in slam.published]
-    assert published == sorted(published) and published[0] == 0
+    assert published == sorted(published)
+    # every frame is posed or counted as skipped (frame 0 too: under load frame 1 can arrive
+    # before tracking takes frame 0, and the newer one wins)
+    assert len(published) + slam.stats.skipped + slam.stats.dropped == 40
     assert np.all(np.array(slam.stats.latencies) < 1.0)  # nothing waited in a queue
