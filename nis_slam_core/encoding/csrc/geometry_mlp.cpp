@@ -161,9 +161,9 @@ inline __attribute__((always_inline)) void input_grads(const float (*gh)[kMaxMlp
                                                        int64_t stride, float* out) {
   typedef Vec<W> V;
   constexpr int NV = 16 / W;  // vectors per 16 columns
+  constexpr int PB = kPointBlock;
   const V zero = {};
   for (int64_t c = 0; c < stride; c += 16) {
-    constexpr int PB = kPointBlock;
     V acc[PB][NV];
     for (int p = 0; p < PB; ++p) {
       for (int v = 0; v < NV; ++v) acc[p][v] = zero;
