@@ -10,8 +10,10 @@ RGB-D odometry, both its multi-scale point-to-plane ("open3d") and its hybrid me
 ("open3d-hybrid": point-to-plane and intensity, what the photometric term is measured against);
 TUM's distorted Freiburg images are undistorted for both, as ``nis-slam run`` and the
 tracking node do. Modes: the paper's "render", "sdf+render", "sdf" (the configs' tracking,
-with the photometric term where it is on) and "sdf-geometry" ("sdf" with
-``tracking.photometric_weight=0``: depth alone, to show what texture adds). Printed per
+with the photometric term where it is on), "sdf-geometry" ("sdf" with
+``tracking.photometric_weight=0``: depth alone, to show what texture adds) and "sdf-ba"
+("sdf" with ``mapping.optimize_poses=true``: the paper's keyframe pose refinement, which the
+configs leave off, to show what it does to the trajectory). Printed per
 sequence and method: ATE RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth),
 tracking ms/frame, mapping ms/keyframe, whole-run wall time against the sequence's duration,
 the share of frames reported degenerate (whole system / depth terms alone), Open3D ms/frame;
@@ -60,9 +62,12 @@ from nis_slam_core.tracking import TrackResult  # noqa: E402
 from results_file import record_result  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MODES = ("sdf", "sdf-geometry", "sdf+render", "render")
-DEFAULT_MODES = ("sdf", "sdf-geometry", "render")
-GEOMETRY_ONLY = ["tracking.photometric_weight=0"]  # "sdf-geometry": "sdf" without the photometric term
+MODES = ("sdf", "sdf-geometry", "sdf-ba", "sdf+render", "render")
+DEFAULT_MODES = ("sdf", "sdf-geometry", "sdf-ba", "render")
+VARIANTS = {  # mode -> (tracking method, overrides after the configs and --set)
+    "sdf-geometry": ("sdf", ["tracking.photometric_weight=0"]),  # without the photometric term
+    "sdf-ba": ("sdf", ["mapping.optimize_poses=true"]),  # with the paper's keyframe pose refinement
+}
 # Mapping budgets: the shipped configs' settings, or a small one that fits a loaded 2-core box.
 BUDGETS = {
     "paper": {},
@@ -216,8 +221,9 @@ def config_for(kind: str, mode: str, budget: str, overrides: list[str]) -> SlamC
     if path.is_file():
         cfg = load_config(path, cfg)
     cfg = config_from_dict(BUDGETS[budget], cfg)
-    cfg.tracking.method = "sdf" if mode == "sdf-geometry" else mode
-    return apply_overrides(cfg, overrides + (GEOMETRY_ONLY if mode == "sdf-geometry" else []))
+    method, extra = VARIANTS.get(mode, (mode, []))
+    cfg.tracking.method = method
+    return apply_overrides(cfg, overrides + extra)
 
 
 def mean(xs: list[float]) -> float | None:

@@ -202,11 +202,14 @@ class MappingConfig(Validated):
     rays: int = 2048  # M_m rays per iteration, drawn from the keyframe ray database
     keyframe_every: int = 5  # k: a keyframe and a BA step every k frames
     rays_per_keyframe: int = 2048  # ray subset stored per keyframe (Co-SLAM style)
-    optimize_poses: bool = True
-    # Adam learning rate of the keyframe pose corrections (the paper gives none). Each mapping
-    # step starts a fresh pose optimiser, whose first steps move every pose by about this much
-    # per iteration whatever the gradient; larger rates walk correct keyframe poses off
-    # (benchmarks/bench_sdf_bias.py --optimize-poses): a misregistered map.
+    # The paper's joint pose refinement: Adam steps on the keyframe poses with the rendering
+    # loss. Off: each mapping step starts a fresh pose optimiser, whose first steps move every
+    # pose by about pose_lr per iteration whatever the gradient, and the SDF tracker's
+    # keyframe poses are better than what those steps make of them; every sequence of
+    # benchmarks/bench_tracking.py (its "sdf-ba" mode beside "sdf") tracks no worse without.
+    optimize_poses: bool = False
+    # Adam learning rate of the keyframe pose corrections (the paper gives none); larger rates
+    # walk correct keyframe poses off (benchmarks/bench_sdf_bias.py --optimize-poses).
     pose_lr: float = 1e-4
     mesh_voxel_size: float = 0.02  # metres: marching-cubes grid spacing of the output meshes
     map_half_extent: float = 6.0  # metres: map box = first camera position +- this (if no bounds given)
