@@ -14,7 +14,9 @@ with the photometric term where it is on), "sdf-geometry" ("sdf" with
 ``tracking.photometric_weight=0``: depth alone, to show what texture adds) and "sdf-ba"
 ("sdf" with ``mapping.optimize_poses=true``: the paper's keyframe pose refinement, which the
 configs leave off, to show what it does to the trajectory). Printed per
-sequence and method: ATE RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth),
+sequence and method: ATE RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth;
+for NIS-SLAM the mean of ``--runs`` runs with config seeds 0, 1, ..., whose sampling of points
+and rays moves it by about as much as the methods differ on the short real sequences),
 tracking ms/frame, mapping ms/keyframe, whole-run wall time against the sequence's duration,
 the share of frames reported degenerate (whole system / depth terms alone), Open3D ms/frame;
 a table, then one JSON line.
@@ -230,12 +232,31 @@ def mean(xs: list[float]) -> float | None:
     return round(float(np.mean(xs)), 1) if xs else None
 
 
+def summarise(runs: list[RunResult]) -> dict:
+    """One mode's figures over its runs (config seeds): ate_cm the mean ATE (None if a run has
+    none), ate_cm_runs each run's, times averaged over all runs' frames and keyframes, lost
+    the worst run's, the degenerate shares averaged."""
+    ates = [r.ate_cm for r in runs]
+    shares = (lambda key: None if any(getattr(r, key) is None for r in runs)
+              else round(float(np.mean([getattr(r, key) for r in runs])), 3))
+    return {"ate_cm": None if None in ates else float(np.mean(ates)),
+            "ate_cm_runs": [None if a is None else round(a, 4) for a in ates],
+            "track_ms_per_frame": mean([t for r in runs for t in r.track_ms]),
+            "mapping_ms_per_keyframe": mean([t for r in runs for t in r.keyframe_ms]),
+            "first_keyframe_ms": round(float(np.mean([r.first_keyframe_ms for r in runs]))),
+            "wall_s": round(float(np.mean([r.wall_s for r in runs])), 1), "lost": max(r.lost for r in runs),
+            "degenerate": shares("degenerate"), "geometry_degenerate": shares("geometry_degenerate")}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=150, help="synthetic scene frames (0: no synthetic scene)")
     p.add_argument("--stress-frames", type=int, default=120, help="frames of each stress scene")
     p.add_argument("--size", default="640x480", help="synthetic scene image size WxH")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the generated scenes")
+    p.add_argument("--runs", type=int, default=3,
+                   help="NIS-SLAM runs per sequence and mode, config seeds 0..runs-1 (their sampling of "
+                        "points and rays); ATE is their mean (Open3D is deterministic: one run)")
     p.add_argument("--real-frames", type=int, default=50,
                    help="at most this many frames per real sequence (never past its last GT pose)")
     p.add_argument("--modes", default=",".join(DEFAULT_MODES),
@@ -254,6 +275,8 @@ def main() -> None:
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise SystemExit(f"--modes: unknown {bad}; choose from {MODES}")
+    if args.runs < 1:
+        raise SystemExit(f"--runs must be >= 1, got {args.runs}")
     width, height = (int(v) for v in args.size.lower().split("x"))
     torch.set_num_threads(SlamConfig().threads)
     t_start = time.perf_counter()
@@ -299,13 +322,15 @@ def main() -> None:
                                 "failed_frames": o3d_hybrid.lost}
         for mode in modes:
             m = n if mode != "render" or args.render_frames <= 0 else min(n, args.render_frames)
-            res = run_nis(seq, m, config_for(kind, mode, args.mapping_budget, args.set))
-            entry = {"ate_cm": res.ate_cm, "frames": m, "track_ms_per_frame": mean(res.track_ms),
-                     "mapping_ms_per_keyframe": mean(res.keyframe_ms), "first_keyframe_ms": round(res.first_keyframe_ms),
-                     "wall_s": round(res.wall_s, 1), "lost": res.lost, "degenerate": res.degenerate,
-                     "geometry_degenerate": res.geometry_degenerate}
+            cfg = config_for(kind, mode, args.mapping_budget, args.set)
+            runs = []
+            for k in range(args.runs):
+                cfg.seed = k
+                runs.append(run_nis(seq, m, cfg))
+            entry = summarise(runs)
+            entry["frames"] = m
             seq_s = float(seq.timestamps[m - 1] - seq.timestamps[0]) + 1.0 / 30.0
-            entry["wall_over_duration"] = round(res.wall_s / seq_s, 2)
+            entry["wall_over_duration"] = round(entry["wall_s"] / seq_s, 2)
             if m < n:  # Open3D on the same frames as this shorter run
                 short = run_open3d(seq, m, cfg0.render.far)
                 entry["open3d_same_frames_ate_cm"] = short.ate_cm

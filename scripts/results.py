@@ -216,7 +216,9 @@ def tracking_detail(f: dict) -> tuple[list[str], list[list[str]]]:
         cells += [f"{fmt(get(row, f'{m}.ate_cm'))} / {fmt(get(row, f'{m}.ms_per_frame'), 1)}" for m in OPEN3D]
         for m in modes:
             e = row.get(m, {})
-            cells.append(f"{fmt(e.get('ate_cm'))} / {fmt(e.get('track_ms_per_frame'), 1)}"
+            runs = [v for v in e.get("ate_cm_runs") or [] if v is not None]
+            spread = f" [{fmt(min(runs))}-{fmt(max(runs))}]" if len(runs) > 1 else ""
+            cells.append(f"{fmt(e.get('ate_cm'))}{spread} / {fmt(e.get('track_ms_per_frame'), 1)}"
                          + (f" ({e['frames']} frames)" if e.get("frames") != row.get("frames") else ""))
         if modes:
             e = row.get(modes[0], {})
@@ -426,7 +428,8 @@ VIEWS: dict[str, View] = {
     "tracking": View(
         "bench_tracking.py",
         "Full SLAM per tracking mode vs Open3D's RGB-D odometry on the same frames: ATE RMSE (cm, after "
-        "Horn alignment) and tracking ms per frame, mapping ms per keyframe, whole run over the sequence's duration.",
+        "Horn alignment; NIS-SLAM's the mean of its runs with config seeds 0, 1, ..., their range in brackets) "
+        "and tracking ms per frame, mapping ms per keyframe, whole run over the sequence's duration.",
         tracking_headline, detail=tracking_detail,
         plot=Plot("ATE and tracking time per sequence", tracking_plot_data, draw_tracking)),
     "mapping": View(
