@@ -66,6 +66,21 @@ def test_apply_overrides():
             apply_overrides(SlamConfig(), [bad])
 
 
+def test_exponent_floats_read_as_numbers(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e9 and 1e-6, without a dot, as strings: float fields take them
+    as numbers, from an override or a file; an int field and a word are still refused."""
+    from nis_slam_core.config import apply_overrides
+
+    cfg = apply_overrides(SlamConfig(), ["tracking.degenerate_information=1e9", "render.delta=5E-3"])
+    assert (cfg.tracking.degenerate_information, cfg.render.delta) == (1e9, 5e-3)
+    path = tmp_path / "exp.yaml"
+    path.write_text("tracking:\n  photometric_weight: 1e-6\n")
+    assert load_config(path).tracking.photometric_weight == 1e-6
+    for bad in ("mapping.iterations=1e3", "render.delta=e3", "render.delta=fast"):
+        with pytest.raises(ConfigError):
+            apply_overrides(SlamConfig(), [bad])
+
+
 @pytest.mark.parametrize(
     "data, message",
     [
