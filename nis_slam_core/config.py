@@ -272,35 +272,34 @@ class TrackingConfig(Validated):
     relocalise_candidates: int = 4
     relocalise_factor: float = 3.0
     relocalise_features: bool = True  # first try ORB + PnP against the last well-tracked frame
-    # SDF modes: the photometric odometry (nis_slam_core/pose_prior.py). Up to
-    # photometric_points textured pixels (gradient >= photometric_min_gradient per pixel after
-    # a Gaussian blur of photometric_blur pixels; intensity 0..1, Huber photometric_huber) are
-    # aligned to the last well-tracked frame's image, coarse to fine on photometric_levels
-    # pyramid levels (each half the size of the one before; photometric_level_iterations
-    # Levenberg-Marquardt steps on each coarser one bring a motion of several pixels into the
-    # full resolution's basin, photometric_iterations there). The motion it finds, with its
-    # information chained to the reference pose's, is a prior on the map fit, scaled by
-    # photometric_weight (1 = as measured; 0 = off: the map alone). photometric_frames: on
-    # "all" frames, or only on those whose depth terms are "degenerate" (below) at the last
-    # frame's pose: for cameras whose colour is not taken with the depth (Kinect v1: another
-    # instant, a rolling shutter), where the image's motion disagrees with the depth's at speed.
-    photometric_weight: float = 1.0
-    photometric_frames: Literal["all", "degenerate"] = "all"
+    # SDF modes: weight of the photometric residuals (intensity 0..1, Huber photometric_huber)
+    # of up to photometric_points textured pixels (gradient >= photometric_min_gradient per
+    # pixel after a Gaussian blur of photometric_blur pixels) against the last well-tracked
+    # frame's image, relative to the SDF residuals (metres, weighted 1/depth^2), on the frames
+    # whose depth terms are degenerate (below); 0 = off.
+    photometric_weight: float = 0.05
     photometric_points: int = 1024
     photometric_huber: float = 0.03
     photometric_blur: float = 1.0
     photometric_min_gradient: float = 0.004
+    # pyramid levels of the photometric term (1 = full resolution only), each half the size of
+    # the one before; photometric_level_iterations Levenberg-Marquardt steps on each coarser
+    # level, coarsest first, bring a motion of several pixels into the full resolution's
+    # basin (those steps model the depth terms by the last frame's normal equations: no SDF
+    # evaluation) before the sdf_iterations at full resolution.
     photometric_levels: int = 4
     photometric_level_iterations: int = 2
-    photometric_iterations: int = 4
     # SDF modes: a frame's depth terms (SDF, point-to-plane) are anisotropic when they pin some
     # translation or rotation less than degenerate_spread times the best-pinned one
     # (degeneracy.Constraint.spread: a wall, a wall above the floor, a corridor). Only such
     # frames can be reported degenerate: a direction of the final normal equations is weak
     # (TrackResult.degenerate) when its marginal information per depth point (camera-centred
     # translation or rotation, the SDF term's units: a point at 1 m depth facing it adds 1;
-    # see degeneracy.py) is below degenerate_information; TrackResult.geometry_degenerate
-    # when the depth terms alone leave it so (the pose leans on texture there).
+    # see degeneracy.py) is below degenerate_information. Frames whose depth terms alone are
+    # degenerate so (TrackResult.geometry_degenerate, at the last frame's pose) use the
+    # photometric term; elsewhere the map alone tracks, which drifts less than chaining images
+    # and does not suffer colour that is not registered to depth or taken at another time
+    # (1 = every frame).
     degenerate_spread: float = 0.1
     degenerate_information: float = 0.01
     # torch threads while a frame is tracked (0: the process's ``threads``). The SDF fit's ops
@@ -317,8 +316,7 @@ class TrackingConfig(Validated):
             "refine_iterations": NON_NEGATIVE, "icp_weight": NON_NEGATIVE, "icp_max_distance": POSITIVE,
             "relocalise_radius": NON_NEGATIVE, "relocalise_step": POSITIVE, "relocalise_candidates": COUNT,
             "relocalise_factor": POSITIVE, "threads": Bound(0, 1024), "photometric_levels": Bound(1, 8),
-            "photometric_level_iterations": NON_NEGATIVE, "photometric_iterations": NON_NEGATIVE,
-            "degenerate_spread": Bound(0, 1)})
+            "photometric_level_iterations": NON_NEGATIVE, "degenerate_spread": Bound(0, 1)})
         if self.delta_min > self.delta_max:
             raise ConfigError(f"{where}.delta_min ({self.delta_min}) must be <= delta_max ({self.delta_max})")
 

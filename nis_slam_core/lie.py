@@ -61,22 +61,3 @@ def se3_exp_np(xi: np.ndarray) -> np.ndarray:
     out[:3, :3] += a * k + b * k2
     out[:3, 3] = (np.eye(3) + b * k + c * k2) @ rho
     return out
-
-
-def se3_log_np(pose: np.ndarray) -> np.ndarray:
-    """The twist [6] (rho metres, phi radians) whose :func:`se3_exp_np` is ``pose`` [4,4]
-    (rotation angle below pi): phi the rotation vector, rho = V(phi)^-1 t."""
-    pose = np.asarray(pose, dtype=np.float64)
-    r, t = pose[:3, :3], pose[:3, 3]
-    cos = min(1.0, max(-1.0, (np.trace(r) - 1) / 2))
-    theta = math.acos(cos)
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    phi = axis * (0.5 + theta * theta / 12 if theta < 1e-4 else theta / (2 * math.sin(theta)))
-    theta2 = float(phi @ phi)
-    k = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
-    if theta2 < 1e-8:
-        c = 1.0 / 12 + theta2 / 720
-    else:
-        c = (1 - theta * math.sin(theta) / (2 * (1 - math.cos(theta)))) / theta2
-    rho = (np.eye(3) - 0.5 * k + c * (k @ k)) @ t
-    return np.concatenate([rho, phi])

@@ -59,7 +59,6 @@ from .geometry import Intrinsics, backproject_pixels
 from .frames import FrameError, sanitize_depth
 from .model import ImplicitMap, MapSnapshot
 from .photometric import ImageLevel, PhotoMatch, PhotoReference, PhotoTerm, image_pyramid, select_pixels
-from .pose_prior import PosePrior, chained_information
 from .plane_target import PlaneMatch, PlaneTarget
 from .relocalisation import FeatureRelocaliser
 from .render import pixel_rays, render_rays, sample_depths
@@ -112,8 +111,9 @@ class SurfaceFit:
     per metre, None when not needed), band [N] bool (inside the box and the surface band:
     those that carry a gradient), weight [N] (1/depth^2);
     with the point-to-plane term, plane (its matches of all N points), plane_points [P,3]
-    (world, the matched ones) and plane_weight [P] (1/depth^2 times icp_weight); prior: the
-    photometric odometry's :class:`~nis_slam_core.pose_prior.PosePrior` at this pose, if any."""
+    (world, the matched ones) and plane_weight [P] (1/depth^2 times icp_weight); with the
+    photometric term, photo (its matches of the textured pixels) and photo_points [M,3]
+    (world, the matched ones)."""
 
     cost: float
     dist: np.ndarray
@@ -125,7 +125,8 @@ class SurfaceFit:
     plane: PlaneMatch | None = None
     plane_points: np.ndarray | None = None
     plane_weight: np.ndarray | None = None
-    prior: PosePrior | None = None
+    photo: PhotoMatch | None = None
+    photo_points: np.ndarray | None = None
 
 
 @dataclass
@@ -143,25 +144,23 @@ class NormalEquations:
     points: int
 
     @property
-    def variance(self) -> float:
-        """The a-posteriori variance factor sum(w r^2) / (N - 6) (metres^2 for the SDF term's
-        weights)."""
-        return max(self.weighted_sq / max(self.count - 6, 1), 1e-300)
-
-    @property
     def information(self) -> np.ndarray:
-        """hess over :attr:`variance`."""
-        return self.hess / self.variance
+        """hess over the a-posteriori variance factor sum(w r^2) / (N - 6)."""
+        factor = self.weighted_sq / max(self.count - 6, 1)
+        return self.hess / max(factor, 1e-300)
 
 
 @dataclass(frozen=True)
 class DepthConstraint:
-    """What the depth terms alone (SDF, point-to-plane) said at a tracked pose: the spread of
-    their per-point marginal information (:attr:`~nis_slam_core.degeneracy.Constraint.spread`)
-    and degenerate: they are anisotropic (spread below ``degenerate_spread``) and leave a
+    """What the depth terms alone (SDF, point-to-plane) said at a tracked pose: their
+    Gauss-Newton matrix geometry [6,6] (tracker twist order), the spread of its per-point
+    marginal information (:attr:`~nis_slam_core.degeneracy.Constraint.spread`) and
+    degenerate: they are anisotropic (spread below ``degenerate_spread``) and leave a
     direction weak (marginal information per depth point below ``degenerate_information``),
-    as :attr:`TrackResult.geometry_degenerate` reports."""
+    as :attr:`TrackResult.geometry_degenerate` reports. The next frame's photometric gate
+    and its coarse levels' model of the depth terms."""
 
+    geometry: np.ndarray
     spread: float
     degenerate: bool
 
@@ -197,8 +196,6 @@ class Tracker:
     relocalise_floor = 0.1  # truncations: residuals below this never trigger a re-localisation
     relocalise_gain = 0.7  # a re-localised pose replaces the fit when its residual is this much smaller
     photo_unmatched = 0.1  # intensity: what a textured pixel the reference does not see costs
-    min_photo_matches = 32  # textured pixels the reference must see for the photometric odometry
-    min_photo_variance = 1e-6  # intensity^2: floor of its residuals' variance (8-bit rounding: 1.3e-6)
 
     def __init__(self, cfg: SlamConfig, camera: Intrinsics, n_classes: int):
         t = cfg.tracking
@@ -235,11 +232,7 @@ class Tracker:
         self.features = FeatureRelocaliser(camera) if t.relocalise_features else None
         self.plane: PlaneTarget | None = None  # the last well-tracked frame ("sdf" modes, icp_weight > 0)
         self.photo: PhotoReference | None = None  # its image ("sdf" modes, photometric_weight > 0)
-        # and what is known of its pose: information [6,6] (None: exact, as a fixed first
-        # pose) and its SDF term's a-posteriori variance factor (the prior's units)
-        self.reference_information: np.ndarray | None = None
-        self.sdf_variance: float | None = None
-        self.depth: DepthConstraint | None = None  # at the last tracked frame's pose (photometric_frames)
+        self.depth: DepthConstraint | None = None  # at the last tracked frame's pose (photometric gate)
 
     def update_map(self, snap: MapSnapshot) -> bool:
         """Load a snapshot if it is newer than the current map (a new map box or layout gets a
@@ -277,7 +270,7 @@ class Tracker:
             self.plane = PlaneTarget(d, pose, cam)
         if t.photometric_weight > 0:
             self.photo = PhotoReference(color, d, pose, cam, t.photometric_levels, t.photometric_blur)
-            self.reference_information = self.depth = None
+            self.depth = None
 
     def _pyramid(self, color: np.ndarray, depth: np.ndarray) -> list[ImageLevel]:
         """The photometric term's image pyramid of a frame (depth sanitised, metres)."""
@@ -290,62 +283,44 @@ class Tracker:
         t = self.cfg.tracking
         geometry = analyse(system.geometry / max(system.points, 1), pose, t.degenerate_information)
         degenerate = geometry.spread < t.degenerate_spread and geometry.degenerate
-        return DepthConstraint(geometry.spread, degenerate)
+        return DepthConstraint(system.geometry, geometry.spread, degenerate)
 
-    def align_texture(self, init: np.ndarray, term: PhotoTerm, iterations: int) -> np.ndarray:
-        """Levenberg-Marquardt on one pyramid level's photometric residuals (``term``) alone
-        from pose ``init`` [4,4] (directions the texture leaves free stay where they are, held
-        by the damping). Returns the pose [4,4]."""
+    def align_texture(self, init: np.ndarray, geometry: np.ndarray, term: PhotoTerm, iterations: int) -> np.ndarray:
+        """Levenberg-Marquardt on one coarse pyramid level's photometric residuals (``term``)
+        plus a quadratic model of the depth terms about ``init`` [4,4]: 1/2 xi^T geometry xi,
+        geometry [6,6] their Gauss-Newton matrix near it (the last tracked frame's). The
+        coarse levels only bring the image into the fine level's basin, moving the pose along
+        what the depth pins weakly and little elsewhere, at no SDF evaluation; the fine level
+        then fits the SDF itself. Returns the pose [4,4]."""
         t = self.cfg.tracking
-        pose = np.array(init, np.float64)
-        c, m, q = self._texture_cost(pose, term)
+
+        def cost(pose: np.ndarray, xi: np.ndarray) -> tuple[float, PhotoMatch, np.ndarray]:
+            q = term.points.cam @ pose[:3, :3].T + pose[:3, 3]
+            m = term.target.match(q, term.points.value)
+            r = np.full(len(q), self.photo_unmatched)
+            r[m.ok] = np.abs(m.r)
+            photo = t.photometric_weight * float(huber(r, t.photometric_huber).sum())
+            return photo + 0.5 * float(xi @ geometry @ xi), m, q[m.ok]
+
+        pose, xi = np.array(init, np.float64), np.zeros(6)  # xi: the twist from init (first order)
+        c, m, q = cost(pose, xi)
         lam = 1e-3
         for _ in range(iterations):
-            hess, g = np.zeros((6, 6)), np.zeros(6)
-            add_residuals(hess, g, m.n, q, m.r, np.ones(len(m.r)), t.photometric_huber)
+            hess, g = geometry.copy(), geometry @ xi
+            add_residuals(hess, g, m.n, q, m.r, np.full(len(m.r), t.photometric_weight), t.photometric_huber)
             diag = np.diagonal(hess)
             if not diag.max() > 0:
                 break
             step = -np.linalg.solve(hess + lam * np.diag(diag.clip(min=1e-6 * diag.max())), g)
             cand = se3_exp_np(step) @ pose
-            c_new, m_new, q_new = self._texture_cost(cand, term)
+            c_new, m_new, q_new = cost(cand, xi + step)
             if c_new < c:
-                pose, c, m, q, lam = cand, c_new, m_new, q_new, max(lam / 4, 1e-7)
+                pose, xi, c, m, q, lam = cand, xi + step, c_new, m_new, q_new, max(lam / 4, 1e-7)
                 if np.abs(step).max() < self.converged:
                     break
             else:
                 lam *= 8
         return pose
-
-    def _texture_cost(self, pose: np.ndarray, term: PhotoTerm) -> tuple[float, PhotoMatch, np.ndarray]:
-        """(Huber cost, matches, matched world points [M,3]) of ``term``'s textured pixels at
-        ``pose`` [4,4]; a pixel the reference does not see costs ``photo_unmatched``, so
-        dropping matches never pays."""
-        q = term.points.cam @ pose[:3, :3].T + pose[:3, 3]
-        m = term.target.match(q, term.points.value)
-        r = np.full(len(q), self.photo_unmatched)
-        r[m.ok] = np.abs(m.r)
-        return float(huber(r, self.cfg.tracking.photometric_huber).sum()), m, q[m.ok]
-
-    def align_images(self, init: np.ndarray, terms: list[PhotoTerm]) -> tuple[np.ndarray, np.ndarray] | None:
-        """The photometric odometry: the pose [4,4] at which the frame's textured pixels best
-        match the reference image, from ``init`` [4,4], coarse to fine over ``terms`` (finest
-        first: ``photometric_level_iterations`` steps on each coarser level, which brings a
-        motion of several pixels into the fine level's basin, ``photometric_iterations`` on
-        the finest), and that alignment's information [6,6] (Gauss-Newton matrix over the
-        a-posteriori variance of its residuals; see :mod:`~nis_slam_core.pose_prior`).
-        None where fewer than ``min_photo_matches`` pixels match."""
-        t = self.cfg.tracking
-        pose = init
-        for term in terms[:0:-1]:
-            pose = self.align_texture(pose, term, t.photometric_level_iterations)
-        pose = self.align_texture(pose, terms[0], t.photometric_iterations)
-        _, m, q = self._texture_cost(pose, terms[0])
-        if len(m.r) < self.min_photo_matches:
-            return None
-        hess, g = np.zeros((6, 6)), np.zeros(6)
-        sq, count = add_residuals(hess, g, m.n, q, m.r, np.ones(len(m.r)), t.photometric_huber)
-        return pose, hess / max(sq / max(count - 6, 1), self.min_photo_variance)
 
     def correct_last_pose(self, pose: np.ndarray) -> None:
         """Replace the last pose by a BA-refined one, keeping the velocity between them."""
@@ -426,13 +401,13 @@ class Tracker:
         return torch.from_numpy(pts.astype(np.float32)).to(self.device)
 
     def _surface_fit(self, pose: np.ndarray, pts: torch.Tensor, gradient: bool = True,
-                     plane: bool = True, prior: PosePrior | None = None) -> SurfaceFit:
+                     plane: bool = True, photo: PhotoTerm | None = None) -> SurfaceFit:
         """Forward pass of the SDF alignment of camera points pts [N,3] at pose [4,4] (float64);
         ``gradient``: also the SDF gradient, for :meth:`_surface_system`; ``plane``: add the
-        term against the last well-tracked frame when there is one: point-to-plane
+        terms against the last well-tracked frame when there are some: point-to-plane
         (unmatched points cost ``icp_max_distance``, as points off the SDF band cost one
-        truncation, so dropping matches never pays); ``prior``: the photometric odometry's
-        pose prior (:mod:`~nis_slam_core.pose_prior`)."""
+        truncation, so dropping matches never pays) and ``photo``, photometric on textured
+        pixels at one pyramid level (unmatched ones cost ``photo_unmatched``)."""
         t = self.cfg.tracking
         k = t.sdf_huber
         cam_pts = pts.cpu().numpy().astype(np.float64)
@@ -453,9 +428,13 @@ class Tracker:
             r[m.ok] = np.abs(m.r)
             fit.cost += t.icp_weight * float((weight * huber(r, k)).sum())
             fit.plane, fit.plane_points, fit.plane_weight = m, qw[m.ok], t.icp_weight * weight[m.ok]
-        if prior is not None:
-            fit.cost += prior.cost(pose)
-            fit.prior = prior
+        if plane and photo is not None and len(photo.points) and t.photometric_weight > 0:
+            qp = photo.points.cam @ pose[:3, :3].T + pose[:3, 3]
+            pm = photo.target.match(qp, photo.points.value)
+            r = np.full(len(qp), self.photo_unmatched)
+            r[pm.ok] = np.abs(pm.r)
+            fit.cost += t.photometric_weight * float(huber(r, t.photometric_huber).sum())
+            fit.photo, fit.photo_points = pm, qp[pm.ok]
         return fit
 
     def _surface_distance(self, q: np.ndarray, sdf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -468,9 +447,8 @@ class Tracker:
         band = ((q >= lo) & (q <= hi)).all(axis=1) & (a < self.surface_band)  # NaN, inf: False
         return band, np.where(band, a * trunc, trunc)
 
-    def _surface_system(self, fit: SurfaceFit, pose: np.ndarray) -> NormalEquations:
-        """Gauss-Newton normal equations of the left update at ``fit``'s pose [4,4]; the pose
-        prior adds to hess and grad, not to the residual statistics."""
+    def _surface_system(self, fit: SurfaceFit) -> NormalEquations:
+        """Gauss-Newton normal equations of the left update at ``fit``'s pose."""
         t = self.cfg.tracking
         trunc = self.cfg.model.truncation
         hess, g = np.zeros((6, 6)), np.zeros(6)
@@ -489,24 +467,25 @@ class Tracker:
         if fit.plane is not None and len(fit.plane.r):
             add(fit.plane.n, fit.plane_points, fit.plane.r, fit.plane_weight)
         geometry = hess.copy()
-        if fit.prior is not None:
-            fit.prior.add_to(hess, g, pose)
+        if fit.photo is not None and len(fit.photo.r):
+            add(fit.photo.n, fit.photo_points, fit.photo.r, np.full(len(fit.photo.r), t.photometric_weight),
+                t.photometric_huber)
         return NormalEquations(hess, g, geometry, stats[0], stats[1], len(fit.dist))
 
     def align_surface(self, init: np.ndarray, pts: torch.Tensor, iterations: int, plane: bool = True,
-                      prior: PosePrior | None = None) -> tuple[np.ndarray, np.ndarray, NormalEquations | None]:
+                      photo: PhotoTerm | None = None) -> tuple[np.ndarray, np.ndarray, NormalEquations | None]:
         """Levenberg-Marquardt on the points' signed distances (and, with ``plane`` and a
-        reference frame, point-to-plane distances; with ``prior``, the photometric odometry's
-        pose prior) from pose ``init`` [4,4]. Returns (pose [4,4], the points' SDF
+        reference frame, point-to-plane distances and the ``photo`` term's intensity
+        differences) from pose ``init`` [4,4]. Returns (pose [4,4], the points' SDF
         distances [N] metres at it, see :class:`SurfaceFit`, the last normal equations solved
         or None)."""
         pose = np.array(init, dtype=np.float64)  # the 6x6 algebra in numpy: torch's per-op cost dominates it
-        fit = self._surface_fit(pose, pts, plane=plane, prior=prior)
+        fit = self._surface_fit(pose, pts, plane=plane, photo=photo)
         lam = 1e-3
         system = solved = None
         for i in range(iterations):
             if system is None:
-                system = self._surface_system(fit, pose)
+                system = self._surface_system(fit)
             solved = system
             hess, g = system.hess, system.grad
             diag = np.diagonal(hess)
@@ -517,7 +496,7 @@ class Tracker:
             cand = se3_exp_np(step) @ pose
             converging = np.abs(step).max() < self.converged  # accepted, it ends the fit
             # neither the last step's nor a converging step's fit needs a system (its gradient)
-            new = self._surface_fit(cand, pts, gradient=i + 1 < iterations and not converging, plane=plane, prior=prior)
+            new = self._surface_fit(cand, pts, gradient=i + 1 < iterations and not converging, plane=plane, photo=photo)
             if new.cost < fit.cost:
                 pose, fit, system, lam = cand, new, None, max(lam / 4, 1e-7)
                 if converging:
@@ -634,16 +613,24 @@ class Tracker:
             fine = self.surface_points(d, confidence, t.final_points) if t.final_iterations > 0 else None
             limit = self.max_surface_residual * self.cfg.model.truncation
             levels: list[ImageLevel] | None = None
-            prior: PosePrior | None = None
-            if t.photometric_weight > 0 and self.photo is not None and (
-                    t.photometric_frames == "all" or self._depth_degenerate(prediction, pts)):
-                levels = self._pyramid(color, d)
-                prior = self._odometry_prior(prediction, levels, pts)
+            terms: list[PhotoTerm] = []  # finest first
+            if t.photometric_weight > 0 and self.photo is not None:
+                # the depth terms degenerate (1 = every frame): at the last frame's pose, or here
+                depth = self.depth or self._depth_constraint(self._surface_system(self._surface_fit(prediction, pts)),
+                                                             prediction)
+                if t.degenerate_spread >= 1 or depth.degenerate:
+                    levels = self._pyramid(color, d)
+                    terms = [PhotoTerm(select_pixels(lv, t.photometric_points, t.photometric_min_gradient), ref)
+                             for lv, ref in zip(levels, self.photo.targets())]
+            photo = terms[0] if terms else None
 
             def estimate(init: np.ndarray, scale: int) -> tuple[np.ndarray, float, NormalEquations | None]:
-                pose, dist, system = self.align_surface(init, pts, scale * t.sdf_iterations, prior=prior)
+                pose = init
+                for term in terms[:0:-1]:  # coarse to fine: a motion of pixels is under one up there
+                    pose = self.align_texture(pose, depth.geometry, term, scale * t.photometric_level_iterations)
+                pose, dist, system = self.align_surface(pose, pts, scale * t.sdf_iterations, photo=photo)
                 if fine is not None:
-                    pose, dist, last = self.align_surface(pose, fine, t.final_iterations, prior=prior)
+                    pose, dist, last = self.align_surface(pose, fine, t.final_iterations, photo=photo)
                     system = last or system
                 if t.method == "sdf":
                     return pose, float(np.median(dist)), system
@@ -687,42 +674,12 @@ class Tracker:
         result = TrackResult(pose, ok, res, n_valid, recovered, relocalised)
         if t.method != "render":
             if system is None:  # re-localised: the map's normal equations at the pose it found
-                system = self._surface_system(self._surface_fit(pose, pts, plane=False), pose)
+                system = self._surface_system(self._surface_fit(pose, pts, plane=False))
             depth = self._report_constraint(result, system)
             self.depth = depth if ok else None
-            if ok and t.photometric_weight > 0:  # the next frame's reference
+            if ok and t.photometric_weight > 0:  # after the report: its reference is this frame's predecessor
                 self.photo = PhotoReference(color, d, pose, cam, t.photometric_levels, t.photometric_blur, levels)
-                self.reference_information, self.sdf_variance = result.information, system.variance
         return result
-
-    def _depth_degenerate(self, prediction: np.ndarray, pts: torch.Tensor) -> bool:
-        """Whether the depth terms leave a direction weak (:class:`DepthConstraint`): at the
-        last tracked frame's pose, or, without one, those of the points pts [N,3] at
-        ``prediction`` [4,4]."""
-        depth = self.depth or self._depth_constraint(
-            self._surface_system(self._surface_fit(prediction, pts, plane=False), prediction), prediction)
-        return depth.degenerate
-
-    def _odometry_prior(self, prediction: np.ndarray, levels: list[ImageLevel], pts: torch.Tensor) -> PosePrior | None:
-        """The photometric odometry's :class:`~nis_slam_core.pose_prior.PosePrior` on this
-        frame's pose: its textured pixels (``levels``: the frame's pyramid) aligned to the
-        reference image from ``prediction`` [4,4], with the alignment's information chained to
-        the reference pose's (:func:`~nis_slam_core.pose_prior.chained_information`) times
-        ``photometric_weight``, in the SDF term's units (times its a-posteriori variance
-        factor: the reference frame's, else that of the points pts at the prediction). None
-        where too few pixels match."""
-        t = self.cfg.tracking
-        terms = [PhotoTerm(select_pixels(lv, t.photometric_points, t.photometric_min_gradient), ref)
-                 for lv, ref in zip(levels, self.photo.targets())]
-        measured = self.align_images(prediction, terms)
-        if measured is None:
-            return None
-        target, alignment = measured
-        variance = self.sdf_variance
-        if variance is None:
-            variance = self._surface_system(self._surface_fit(prediction, pts, plane=False), prediction).variance
-        information = chained_information(alignment, self.reference_information)
-        return PosePrior(target, t.photometric_weight * variance * information)
 
     def _report_constraint(self, result: TrackResult, system: NormalEquations) -> DepthConstraint:
         """Fill ``result``'s information matrix and degeneracy from the final normal equations:
