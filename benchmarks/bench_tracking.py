@@ -25,7 +25,7 @@ Mapping at the paper's settings costs minutes per keyframe on a loaded 2-core CP
 default run maps with a smaller budget (``--mapping-budget``, the same for every mode) and
 says so in the JSON; ``--mapping-budget paper`` keeps the configs' settings.
 
-    .venv/bin/python benchmarks/bench_tracking.py                          # ~30 min, 2 cores
+    .venv/bin/python benchmarks/bench_tracking.py                          # ~20-40 min, 2 cores
     .venv/bin/python benchmarks/bench_tracking.py --frames 100 --modes sdf --real-frames 20
     .venv/bin/python benchmarks/bench_tracking.py --frames 2000 --mapping-budget paper
     .venv/bin/python benchmarks/bench_tracking.py --sequences stress_wall,stress_corridor_plain --seed 1

@@ -205,8 +205,9 @@ class MappingConfig(Validated):
     # The paper's joint pose refinement: Adam steps on the keyframe poses with the rendering
     # loss. Off: each mapping step starts a fresh pose optimiser, whose first steps move every
     # pose by about pose_lr per iteration whatever the gradient, and the SDF tracker's
-    # keyframe poses are better than what those steps make of them; every sequence of
-    # benchmarks/bench_tracking.py (its "sdf-ba" mode beside "sdf") tracks no worse without.
+    # keyframe poses are better than what those steps make of them: without, the real
+    # sequences of benchmarks/bench_tracking.py (its "sdf-ba" mode beside "sdf") track better
+    # and its synthetic ones as well or better.
     optimize_poses: bool = False
     # Adam learning rate of the keyframe pose corrections (the paper gives none); larger rates
     # walk correct keyframe poses off (benchmarks/bench_sdf_bias.py --optimize-poses).
