@@ -15,8 +15,9 @@ with the photometric term where it is on), "sdf-geometry" ("sdf" with
 ("sdf" with ``mapping.optimize_poses=true``: the paper's keyframe pose refinement, which the
 configs leave off, to show what it does to the trajectory). Printed per
 sequence and method: ATE RMSE (cm, Horn/Umeyama alignment, over the frames with ground truth;
-for NIS-SLAM the mean of ``--runs`` runs with config seeds 0, 1, ..., whose sampling of points
-and rays moves it by about as much as the methods differ on the short real sequences),
+for NIS-SLAM the mean of ``--runs`` runs with config seeds s, s + 1, ... (s: the config's,
+0 unless ``--set seed=...``), whose sampling of points and rays moves it by about as much as
+the methods differ on the short real sequences),
 tracking ms/frame, mapping ms/keyframe, whole-run wall time against the sequence's duration,
 the share of frames reported degenerate (whole system / depth terms alone), Open3D ms/frame;
 a table, then one JSON line.
@@ -233,7 +234,7 @@ def mean(xs: list[float]) -> float | None:
 
 
 def summarise(runs: list[RunResult]) -> dict:
-    """One mode's figures over its runs (config seeds): ate_cm the mean ATE (None if a run has
+    """One mode's figures over its runs (consecutive config seeds): ate_cm the mean ATE (None if a run has
     none), ate_cm_runs each run's, times averaged over all runs' frames and keyframes, lost
     the worst run's, the degenerate shares averaged."""
     ates = [r.ate_cm for r in runs]
@@ -255,8 +256,9 @@ def main() -> None:
     p.add_argument("--size", default="640x480", help="synthetic scene image size WxH")
     p.add_argument("--seed", type=int, default=0, help="seed of the generated scenes")
     p.add_argument("--runs", type=int, default=3,
-                   help="NIS-SLAM runs per sequence and mode, config seeds 0..runs-1 (their sampling of "
-                        "points and rays); ATE is their mean (Open3D is deterministic: one run)")
+                   help="NIS-SLAM runs per sequence and mode, config seeds s..s+runs-1 from the config's "
+                        "seed s (their sampling of points and rays); ATE is their mean (Open3D is "
+                        "deterministic: one run)")
     p.add_argument("--real-frames", type=int, default=50,
                    help="at most this many frames per real sequence (never past its last GT pose)")
     p.add_argument("--modes", default=",".join(DEFAULT_MODES),
@@ -323,10 +325,7 @@ def main() -> None:
         for mode in modes:
             m = n if mode != "render" or args.render_frames <= 0 else min(n, args.render_frames)
             cfg = config_for(kind, mode, args.mapping_budget, args.set)
-            runs = []
-            for k in range(args.runs):
-                cfg.seed = k
-                runs.append(run_nis(seq, m, cfg))
+            runs = [run_nis(seq, m, apply_overrides(cfg, [f"seed={cfg.seed + k}"])) for k in range(args.runs)]
             entry = summarise(runs)
             entry["frames"] = m
             seq_s = float(seq.timestamps[m - 1] - seq.timestamps[0]) + 1.0 / 30.0
